@@ -1,0 +1,220 @@
+"""The driver interface: one base class owns limits, lifecycle and safe shutdown.
+
+A driver plays per-joint commands ``(q_ref, qd_ref, kp, kd, tau_ff)``, the MIT motor's own
+command, and applies ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` at its own inner rate,
+clamped to the torque limit. It reports the measured state ``(q, qd, tau)``.
+
+Lifecycle::
+
+    open() -> enable() -> { read(), write() } per tick -> disable() -> close()
+
+``close()`` may be called twice, also after an exception, and always leaves the arm safe
+(disabled: zero torque, or damping where the hardware offers it). The context manager opens on
+entry and closes on exit. Subclasses fill the narrow hooks ``_open``, ``_enable``, ``_read``,
+``_write``, ``_disable``, ``_close``; they never need to repeat the lifecycle bookkeeping.
+
+Per-tick calls (``read``, ``write``) do not allocate: they fill and read preallocated arrays.
+"""
+
+from __future__ import annotations
+
+import enum
+import warnings
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
+
+import numpy as np
+
+from runtime.errors import DriverFault
+
+if TYPE_CHECKING:
+    from runtime.config import RunConfig
+
+
+class JointCommand(NamedTuple):
+    """One tick's command, arrays of shape (n,): rad, rad/s, N m/rad, N m s/rad, N m."""
+
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+
+    @classmethod
+    def zeros(cls, n: int) -> JointCommand:
+        return cls(*(np.zeros(n) for _ in range(5)))
+
+
+class JointState(NamedTuple):
+    """Measured state, arrays of shape (n,): position rad, velocity rad/s, torque N m."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+
+    @classmethod
+    def zeros(cls, n: int) -> JointState:
+        return cls(np.zeros(n), np.zeros(n), np.zeros(n))
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits: position window (rad), speed (rad/s), torque (N m)."""
+
+    position_min: np.ndarray
+    position_max: np.ndarray
+    velocity: np.ndarray
+    torque: np.ndarray
+
+    @property
+    def joints(self) -> int:
+        return self.torque.shape[0]
+
+
+class DriverState(enum.Enum):
+    CLOSED = "closed"
+    OPEN = "open"
+    ENABLED = "enabled"
+
+
+class Driver(ABC):
+    """Base class of every driver. See the module docstring for the lifecycle."""
+
+    name: ClassVar[str] = "driver"
+
+    def __init__(self, joint_names: tuple[str, ...], limits: JointLimits, period_s: float):
+        if limits.joints != len(joint_names):
+            raise ValueError("limits and joint names disagree on the number of joints")
+        self.joint_names = tuple(joint_names)
+        self.limits = limits
+        self.period_s = float(period_s)
+        self.state = DriverState.CLOSED
+        self._tau_clamped = np.zeros(len(joint_names))
+        self._ever_opened = False
+
+    # -- construction -----------------------------------------------------------------------
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, config: RunConfig, *, gui: bool = False) -> Driver:
+        """Build the driver a validated run configuration describes (no I/O yet)."""
+
+    @property
+    def joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def missed_replies(self) -> int:
+        """Replies the hardware failed to deliver so far (0 for drivers without replies)."""
+        return 0
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def open(self) -> Driver:
+        if self.state is DriverState.CLOSED:
+            self._ever_opened = True
+            self._open()
+            self.state = DriverState.OPEN
+        return self
+
+    def enable(self) -> None:
+        if self.state is DriverState.CLOSED:
+            raise DriverFault(f"{self.name}: enable() before open()")
+        if self.state is DriverState.OPEN:
+            try:
+                self._enable()
+            except BaseException:
+                self._safe_disable()
+                raise
+            self.state = DriverState.ENABLED
+
+    def disable(self) -> None:
+        """Command the arm safe (zero torque or damping). Idempotent."""
+        if self.state is DriverState.ENABLED:
+            self.state = DriverState.OPEN
+            self._disable()
+
+    def close(self) -> None:
+        """Disable if needed and release the hardware. May be called twice; never raises twice."""
+        if self.state is DriverState.CLOSED:
+            return
+        try:
+            self._safe_disable()
+        finally:
+            self.state = DriverState.CLOSED
+            self._close()
+
+    def _safe_disable(self) -> None:
+        # Disabling is attempted even when a previous hook failed, so the arm is never left
+        # with a live torque command.
+        try:
+            self._disable()
+        finally:
+            if self.state is DriverState.ENABLED:
+                self.state = DriverState.OPEN
+
+    def __enter__(self) -> Driver:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "state", DriverState.CLOSED) is not DriverState.CLOSED:
+            warnings.warn(
+                f"{type(self).__name__} was never closed; closing it now",
+                ResourceWarning,
+                stacklevel=1,
+            )
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - finaliser must not raise
+                pass
+
+    # -- per tick ---------------------------------------------------------------------------
+
+    def read(self, out: JointState) -> JointState:
+        """Fill ``out`` with the latest measured state and return it."""
+        self._read(out.q, out.qd, out.tau)
+        return out
+
+    def write(self, cmd: JointCommand) -> None:
+        """Send one tick's command; the feedforward torque is clamped to the torque limit."""
+        if self.state is not DriverState.ENABLED:
+            raise DriverFault(f"{self.name}: write() while {self.state.value}")
+        tau = np.clip(cmd.tau_ff, -self.limits.torque, self.limits.torque, out=self._tau_clamped)
+        self._write(cmd.q_ref, cmd.qd_ref, cmd.kp, cmd.kd, tau)
+
+    # -- hooks ------------------------------------------------------------------------------
+
+    @abstractmethod
+    def _open(self) -> None:
+        """Connect to the hardware or start the simulation."""
+
+    @abstractmethod
+    def _enable(self) -> None:
+        """Make the arm accept commands (e.g. enter motor mode after a zero command)."""
+
+    @abstractmethod
+    def _read(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        """Fill the arrays in place with the latest state. Raise DriverFault on a fault."""
+
+    @abstractmethod
+    def _write(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+    ) -> None:
+        """Send one tick's command (and, for lockstep simulations, advance one period)."""
+
+    @abstractmethod
+    def _disable(self) -> None:
+        """Leave the arm safe. Must be idempotent and must not assume ``_enable`` succeeded."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Release the hardware or simulation."""

@@ -1,0 +1,1 @@
+"""One module per ``malc`` command; each has ``main(args) -> exit code``."""

@@ -1,0 +1,272 @@
+"""Run configuration: TOML, validated in full before anything moves.
+
+A CONFIG argument is a TOML path or the name of a packaged config (``runtime/configs/*.toml``).
+A file only needs the keys it changes: everything else takes the defaults below, which are the
+packaged ``default`` run (simulated two-link arm, vertical plane, the paper's Example 2 path,
+inertia-only model of eq. 25, ``mac`` with impedance gains, real time at 1 kHz).
+
+Unknown keys, wrong types and out-of-range values are one-line ``ConfigError`` messages naming
+the key; lists given per joint must have one entry per joint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from drivers.can.config import MitCanConfig
+from drivers.sim.config import SimConfig
+from runtime.configschema import parse_section, spec
+from runtime.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Joint limits the task, the learner and the safety monitor all respect."""
+
+    position_min: list[float] = spec([-2.9, -2.9])
+    position_max: list[float] = spec([2.9, 2.9])
+    velocity: list[float] = spec([8.0, 8.0], min=0.0, exclusive_min=True, help="rad/s")
+    torque: list[float] = spec([60.0, 18.0], min=0.0, exclusive_min=True, help="N m")
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    name: str = "arm1"
+    joints: list[str] = spec(["shoulder", "elbow"])
+    plane: Literal["vertical", "horizontal"] = "vertical"
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    name: str = "sim"
+    sim: SimConfig = field(default_factory=SimConfig)
+    mit_can: MitCanConfig = field(default_factory=MitCanConfig)
+
+
+@dataclass(frozen=True)
+class WaypointsConfig:
+    """Joint waypoints turned by ruckig into a time-optimal, jerk-limited desired path."""
+
+    points: list[list[float]] = spec([[0.0, 0.0], [0.8, -0.6], [0.3, 0.9], [0.0, 0.0]])
+    velocity: list[float] = spec([2.0, 2.0], min=0.0, exclusive_min=True)
+    acceleration: list[float] = spec([8.0, 8.0], min=0.0, exclusive_min=True)
+    jerk: list[float] = spec([80.0, 80.0], min=0.0, exclusive_min=True)
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """``paper``: eq. (23) on every joint over ``duration``; ``waypoints``: a ruckig path."""
+
+    kind: Literal["paper", "waypoints"] = "paper"
+    duration: float = spec(1.0, min=0.0, exclusive_min=True, max=600.0, help="s")
+    waypoints: WaypointsConfig = field(default_factory=WaypointsConfig)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = spec(1000.0, min=1.0, max=20_000.0)
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    spin_us: int = spec(200, min=0, max=100_000, help="spin this long before each deadline")
+    realtime_priority: int = spec(50, min=0, max=99, help="SCHED_FIFO priority, 0 = don't ask")
+    cpu: int = spec(-1, min=-1, help="CPU to pin the loop to, -1 = the last CPU")
+    overrun_budget: int = spec(
+        20, min=1, help="leaky overrun counter: +1 per overrun, -1 per 100 good ticks; abort above"
+    )
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The model ``g`` the learner inverts, with the *modelled* parameters (Table I)."""
+
+    kind: Literal["two-link-inertia", "two-link", "urdf"] = "two-link-inertia"
+    m1: float = spec(1.5, min=0.0, exclusive_min=True)
+    m2: float = spec(1.5, min=0.0, exclusive_min=True)
+    l: float = spec(0.4, min=0.0, exclusive_min=True)  # noqa: E741 - the paper's symbol
+    urdf: str = ""
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    law: Literal["mac", "arimoto-d", "arimoto-pd"] = "mac"
+    s: list[float] = spec([0.95, 0.95], min=0.0, exclusive_min=True, max=1.0)
+    gamma_p: list[float] = spec([0.0, 0.0], min=0.0, help="arimoto-pd: gain on e")
+    gamma_d: list[float] = spec([0.5, 0.5], min=0.0, help="arimoto: gain on d/dt e")
+    kp: list[float] = spec([200.0, 60.0], min=0.0, help="N m/rad, 0 = the paper exactly")
+    kd: list[float] = spec([5.0, 2.0], min=0.0, help="N m s/rad")
+    filter_hz: float = spec(0.0, min=0.0, help="zero-phase low-pass on the update, 0 = off")
+    tolerance_deg: float = spec(1.0, min=0.0, exclusive_min=True)
+    max_trials: int = spec(30, min=1, max=100_000)
+
+    @property
+    def tolerance(self) -> float:
+        """Convergence tolerance in rad."""
+        return math.radians(self.tolerance_deg)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    envelope_deg: float = spec(30.0, min=0.0, exclusive_min=True, help="max tracking error")
+    torque_margin: float = spec(1.0, min=1.0, help="abort when |tau| > margin * limit")
+
+
+@dataclass(frozen=True)
+class ResetConfig:
+    """The ruckig move back to the start state, and the settle check before each trial."""
+
+    velocity: list[float] = spec([1.5, 1.5], min=0.0, exclusive_min=True)
+    acceleration: list[float] = spec([6.0, 6.0], min=0.0, exclusive_min=True)
+    jerk: list[float] = spec([60.0, 60.0], min=0.0, exclusive_min=True)
+    kp: list[float] = spec([200.0, 60.0], min=0.0)
+    kd: list[float] = spec([5.0, 2.0], min=0.0)
+    settle_deg: float = spec(0.05, min=0.0, exclusive_min=True)
+    settle_velocity: float = spec(0.01, min=0.0, exclusive_min=True, help="rad/s")
+    settle_timeout: float = spec(5.0, min=0.0, exclusive_min=True, help="s")
+
+
+@dataclass(frozen=True)
+class LogsConfig:
+    enabled: bool = True
+    dir: str = "logs"
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """Zenoh status: loopback only unless endpoints are configured."""
+
+    enabled: bool = True
+    listen: list[str] = spec(["tcp/127.0.0.1:7447"])
+    connect: list[str] = spec([])
+    key_prefix: str = "malc"
+    lease_ms: int = spec(1000, min=100, max=600_000)
+    telemetry_hz: float = spec(50.0, min=0.0, max=1000.0)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    reset: ResetConfig = field(default_factory=ResetConfig)
+    logs: LogsConfig = field(default_factory=LogsConfig)
+    status: StatusConfig = field(default_factory=StatusConfig)
+    source: str = "default"
+
+    @property
+    def joints(self) -> int:
+        return len(self.arm.joints)
+
+    @property
+    def period(self) -> float:
+        """Control period in seconds."""
+        return 1.0 / self.loop.rate_hz
+
+    def replace(self, **changes: Any) -> RunConfig:
+        """A copy with sections or dotted keys changed: ``replace(**{"loop.clock": "lockstep"})``."""
+        config = self
+        for dotted, value in changes.items():
+            config = _replace_dotted(config, dotted.split("."), value)
+        return config
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _replace_dotted(obj: Any, path: list[str], value: Any) -> Any:
+    head, rest = path[0], path[1:]
+    new = value if not rest else _replace_dotted(getattr(obj, head), rest, value)
+    return dataclasses.replace(obj, **{head: new})
+
+
+PER_JOINT = {
+    "arm.limits": ("position_min", "position_max", "velocity", "torque"),
+    "driver.sim": ("friction", "coulomb"),
+    "driver.mit_can": ("motor_ids", "models"),
+    "task.waypoints": ("velocity", "acceleration", "jerk"),
+    "learning": ("s", "gamma_p", "gamma_d", "kp", "kd"),
+    "reset": ("velocity", "acceleration", "jerk", "kp", "kd"),
+}
+
+
+def validate(config: RunConfig) -> RunConfig:
+    """Checks across sections: per-joint list lengths, limits that make sense."""
+    n = config.joints
+    if n < 1:
+        raise ConfigError("arm.joints: at least one joint is needed")
+    if len(set(config.arm.joints)) != n:
+        raise ConfigError("arm.joints: joint names must be unique")
+    for section, keys in PER_JOINT.items():
+        obj: Any = config
+        for part in section.split("."):
+            obj = getattr(obj, part)
+        for key in keys:
+            if len(getattr(obj, key)) != n:
+                raise ConfigError(
+                    f"{section}.{key}: needs one entry per joint ({n}), "
+                    f"got {len(getattr(obj, key))}"
+                )
+    limits = config.arm.limits
+    for j in range(n):
+        if not limits.position_min[j] < limits.position_max[j]:
+            raise ConfigError(f"arm.limits.position_min[{j}]: must be below position_max[{j}]")
+    for i, point in enumerate(config.task.waypoints.points):
+        if len(point) != n:
+            raise ConfigError(
+                f"task.waypoints.points[{i}]: needs one entry per joint ({n}), got {len(point)}"
+            )
+    if config.task.kind == "waypoints" and len(config.task.waypoints.points) < 2:
+        raise ConfigError("task.waypoints.points: at least two waypoints are needed")
+    if config.model.kind.startswith("two-link") and n != 2:
+        raise ConfigError(f"model.kind: {config.model.kind!r} needs exactly 2 joints, got {n}")
+    if config.model.kind == "urdf" and not config.model.urdf:
+        raise ConfigError("model.urdf: a URDF path is needed for model.kind = 'urdf'")
+    return config
+
+
+def packaged_configs() -> list[str]:
+    """Names of the configs shipped in the package."""
+    root = resources.files("runtime") / "configs"
+    return sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_config(name_or_path: str | None = None) -> RunConfig:
+    """Load, validate and return a run configuration (packaged name or TOML path)."""
+    name = name_or_path or "default"
+    path = Path(name)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"{name}: no such config file")
+        text = path.read_text(encoding="utf-8")
+        source = str(path)
+    else:
+        resource = resources.files("runtime") / "configs" / f"{name}.toml"
+        if not resource.is_file():
+            raise ConfigError(
+                f"{name}: not a config file nor a packaged config "
+                f"(packaged: {', '.join(packaged_configs())})"
+            )
+        text = resource.read_text(encoding="utf-8")
+        source = name
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    return config_from_dict(data, source=source)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> RunConfig:
+    """Validate a parsed TOML document into a RunConfig."""
+    if "source" in data:
+        raise ConfigError("source: unknown key")
+    config = parse_section(RunConfig, data, "")
+    return validate(dataclasses.replace(config, source=source))
