@@ -186,6 +186,22 @@ class Driver(ABC):
         tau = np.clip(cmd.tau_ff, -self.limits.torque, self.limits.torque, out=self._tau_clamped)
         self._write(cmd.q_ref, cmd.qd_ref, cmd.kp, cmd.kd, tau)
 
+    def read_into(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        """The loop's fast path for ``read``: fill the given arrays (e.g. a record's rows)."""
+        self._read(q, qd, tau)
+
+    def write_unchecked(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+    ) -> None:
+        """The loop's fast path for ``write``: the caller has checked that the driver is
+        enabled and clamped ``tau_ff`` to the torque limit for the whole trial at once."""
+        self._write(q_ref, qd_ref, kp, kd, tau_ff)
+
     # -- hooks ------------------------------------------------------------------------------
 
     @abstractmethod

@@ -172,7 +172,7 @@ class RunConfig:
         return 1.0 / self.loop.rate_hz
 
     def replace(self, **changes: Any) -> RunConfig:
-        """A copy with sections or dotted keys changed: ``replace(**{"loop.clock": "lockstep"})``."""
+        """A copy with dotted keys changed: ``replace(**{"loop.clock": "lockstep"})``."""
         config = self
         for dotted, value in changes.items():
             config = _replace_dotted(config, dotted.split("."), value)

@@ -1,0 +1,226 @@
+"""``malc run``: learn the task on an arm, trial after trial.
+
+Everything that can be wrong with the input (config, task limits, log folder, status session)
+is found before the driver is opened; from then on every path out closes the driver, which
+leaves the arm safe, and finishes the logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import orjson
+
+from drivers import get_driver
+from drivers.base import Driver
+from runtime.config import RunConfig, load_config
+from runtime.errors import EXIT_SAFETY, BadInput, DriverFault
+from runtime.learning import make_learner
+from runtime.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.preflight import check_task, desired_path
+from runtime.sequencer import RunResult, Sequencer
+
+
+def configure(args: argparse.Namespace) -> RunConfig:
+    """The run's configuration: the file or packaged name, then the command line's overrides."""
+    config = load_config(args.config)
+    changes: dict[str, object] = {}
+    if args.driver:
+        get_driver(args.driver)  # an unknown driver is bad input before anything else
+        changes["driver.name"] = args.driver
+    if args.fast:
+        changes["loop.clock"] = "lockstep"
+    if args.logs:
+        changes["logs.dir"] = args.logs
+    if args.no_status:
+        changes["status.enabled"] = False
+    if args.trials is not None and args.trials < 1:
+        raise BadInput(f"--trials: must be at least 1, got {args.trials}")
+    return config.replace(**changes) if changes else config
+
+
+def new_run_id(root: Path, arm: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_id = f"{stamp}-{arm}"
+    suffix = 1
+    while (root / run_id).exists():
+        suffix += 1
+        run_id = f"{stamp}-{arm}-{suffix}"
+    return run_id
+
+
+class Progress:
+    """One line per trial: human text on stderr, or JSON lines on stdout."""
+
+    def __init__(self, json_lines: bool, tolerance: float) -> None:
+        self.json = json_lines
+        self.tolerance_deg = math.degrees(tolerance)
+
+    def trial(self, summary: dict) -> None:
+        if self.json:
+            sys.stdout.buffer.write(orjson.dumps(summary) + b"\n")
+            sys.stdout.flush()
+            return
+        errors = " ".join(f"{math.degrees(e):8.3f}" for e in summary["max_error"])
+        flags = ""
+        if summary["converged"]:
+            flags = "  converged"
+        elif summary["aborted"]:
+            flags = f"  ABORTED: {summary['abort_reason']}"
+        print(
+            f"trial {summary['trial']:3d}  max |e| {errors} deg (tol {self.tolerance_deg:g})"
+            f"  lateness p99 {summary['lateness_p99_ns'] / 1000:7.1f} us"
+            f"  overruns {summary['overruns']}"
+            + (f"  missed {summary['missed_replies']}" if summary["missed_replies"] else "")
+            + flags,
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def notice(self, text: str) -> None:
+        print(f"malc: {text}", file=sys.stderr, flush=True)
+
+    def done(self, result: RunResult, run_id: str, log_dir: str | None) -> None:
+        if self.json:
+            line = {
+                "run": run_id,
+                "trials": result.trials,
+                "converged": result.converged,
+                "log_dir": log_dir,
+                "exit_code": result.exit_code,
+            }
+            sys.stdout.buffer.write(orjson.dumps(line) + b"\n")
+            sys.stdout.flush()
+            return
+        verdict = {
+            0: "converged" if result.converged else "done",
+            1: "not converged",
+            3: "aborted",
+            130: "stopped by signal",
+        }.get(result.exit_code, "ended")
+        why = f" ({result.reason})" if result.reason and result.exit_code else ""
+        where = f"; logs in {log_dir}" if log_dir else ""
+        print(f"malc: {verdict} after {result.trials} trials{why}{where}", file=sys.stderr)
+
+
+def install_signal_handlers(stop: StopFlag) -> None:
+    def handler(signum: int, frame: object) -> None:
+        stop.set(f"stopped by {signal.Signals(signum).name}", signum)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(args: argparse.Namespace) -> int:
+    progress = Progress(args.json, 0.0)
+    resume = None
+    if args.resume:
+        from runtime.logs import resume_point
+
+        run_log, next_trial, last = resume_point(Path(args.resume))
+        config = run_log.config
+        if args.fast:
+            config = config.replace(**{"loop.clock": "lockstep"})
+        if args.no_status:
+            config = config.replace(**{"status.enabled": False})
+        resume = (run_log, next_trial, last)
+    else:
+        config = configure(args)
+    progress.tolerance_deg = math.degrees(config.learning.tolerance)
+
+    desired = desired_path(config)
+    check_task(config, desired)
+    learner = make_learner(config, desired)
+    driver_class = get_driver(config.driver.name)
+    driver = driver_class.from_config(config, gui=getattr(args, "gui", False))
+
+    if resume is not None:
+        run_log, first_trial, last = resume
+        run_dir = Path(run_log.run_dir)
+        root, run_id = run_dir.parent, run_dir.name
+        plan = learner.update(last.record) if last is not None else learner.first_plan()
+        plan.trial = first_trial
+    else:
+        root = Path(config.logs.dir)
+        run_id = new_run_id(root, config.arm.name)
+        first_trial = 0
+        plan = learner.first_plan()
+
+    status = None
+    logger = None
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    try:
+        if config.status.enabled:
+            from runtime.status.publisher import open_status
+
+            status = open_status(config.status, config.arm.name, required=True)
+        if config.logs.enabled:
+            from runtime.logs import RunLogger
+
+            try:
+                root.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise BadInput(f"--logs {root}: cannot create ({exc.strerror})") from exc
+            logger = RunLogger(
+                root, run_id, config, list(config.arm.joints), resume=resume is not None
+            )
+        rate = config.loop.rate_hz
+        period_ns = round(1e9 / rate)
+        clock = (
+            RealTimeClock(config.loop.spin_us * 1000)
+            if config.loop.clock == "realtime"
+            else LockstepClock()
+        )
+        loop = Loop(driver, clock, period_ns, overrun_budget=config.loop.overrun_budget, stop=stop)
+        try:
+            result = _drive(
+                driver,
+                dict(
+                    config=config,
+                    learner=learner,
+                    desired=desired,
+                    loop=loop,
+                    run_id=run_id,
+                    logger=logger,
+                    status=status,
+                    on_trial=progress.trial,
+                    on_notice=progress.notice,
+                ),
+                dict(
+                    plan=plan,
+                    first_trial=first_trial,
+                    max_trials=args.trials,
+                    trials_requested=args.trials is not None,
+                    forever=args.forever,
+                ),
+            )
+        except DriverFault as exc:
+            progress.notice(f"error: {exc}")
+            result = RunResult(EXIT_SAFETY, 0, False, [], str(exc))
+    finally:
+        if logger is not None:
+            logger.close()
+        if status is not None:
+            status.close()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    log_dir = str(logger.run_dir) if logger is not None else None
+    progress.done(result, run_id, log_dir)
+    return result.exit_code
+
+
+def _drive(
+    driver: Driver, sequencer_args: dict, run_args: dict
+) -> RunResult:
+    """Enable the driver, run the sequencer, and always close the driver (arm safe)."""
+    with driver:
+        driver.enable()
+        result = Sequencer(driver=driver, **sequencer_args).run(**run_args)
+        driver.disable()
+    return result

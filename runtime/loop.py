@@ -1,0 +1,274 @@
+"""The fixed-rate loop: plays a Plan row by row through a Driver and fills a Record.
+
+Two clocks sit behind one interface:
+
+- ``RealTimeClock``: sleeps until ``spin_ns`` before each deadline, then spins on
+  ``time.perf_counter_ns`` (FACTS.md: sleeping straight to the deadline is 100-300 us late; sleep
+  then spin is sub-microsecond at p99). ``realtime_section`` freezes the garbage collector for
+  the trial and asks for SCHED_FIFO and a CPU of its own, with a one-line notice when refused.
+- ``LockstepClock``: never waits. Each tick advances the simulation by one period (the driver's
+  ``write`` steps the physics), so a trial runs as fast as the machine can and is deterministic.
+
+Per tick: wait for the deadline, read the state into the record's row, check safety, write the
+plan's row ``i``, advance ``record.progress``. Nothing on this path logs, prints, publishes or
+grows a container; other threads and processes read the record's rows behind ``progress``.
+
+Lateness is ``actual - scheduled`` in integer nanoseconds. A tick later than one period is an
+overrun; a leaky counter (+1 per overrun, -1 per ``OVERRUN_LEAK_TICKS`` good ticks) above the
+configured budget aborts the trial.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import Driver
+from runtime.errors import DriverFault
+from runtime.safety import SafetyMonitor
+from runtime.trial import Record
+
+OVERRUN_LEAK_TICKS = 100
+
+
+class StopFlag:
+    """Set by a signal handler (or another thread); the loop checks it once per tick."""
+
+    __slots__ = ("reason", "signal")
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self.reason: str | None = None
+
+    def set(self, reason: str, signum: int | None = None) -> None:
+        self.reason = reason
+        self.signal = signum
+
+    def __bool__(self) -> bool:
+        return self.reason is not None
+
+
+class Clock:
+    """Base of the two clocks: ``now_ns`` and ``wait_until(deadline_ns) -> actual_ns``."""
+
+    realtime = False
+
+    def now_ns(self) -> int:
+        raise NotImplementedError
+
+    def wait_until(self, deadline_ns: int) -> int:
+        raise NotImplementedError
+
+    def epoch_offset_ns(self) -> int:
+        """Add to this clock's times to get wall-clock (Unix epoch) nanoseconds."""
+        return 0
+
+
+class RealTimeClock(Clock):
+    """Sleep until ``spin_ns`` before the deadline, then spin (monotonic perf counter)."""
+
+    realtime = True
+
+    def __init__(self, spin_ns: int = 200_000) -> None:
+        self.spin_ns = int(spin_ns)
+
+    def now_ns(self) -> int:
+        return time.perf_counter_ns()
+
+    def wait_until(self, deadline_ns: int) -> int:
+        clock = time.perf_counter_ns
+        remaining = deadline_ns - clock() - self.spin_ns
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        now = clock()
+        while now < deadline_ns:
+            now = clock()
+        return now
+
+    def epoch_offset_ns(self) -> int:
+        return time.time_ns() - time.perf_counter_ns()
+
+
+class LockstepClock(Clock):
+    """Simulated time: every deadline is met exactly, nothing waits."""
+
+    def __init__(self, start_ns: int | None = None) -> None:
+        self._now = time.time_ns() if start_ns is None else int(start_ns)
+
+    def now_ns(self) -> int:
+        return self._now
+
+    def wait_until(self, deadline_ns: int) -> int:
+        if deadline_ns > self._now:
+            self._now = deadline_ns
+        return self._now
+
+
+@dataclass
+class RealtimeReport:
+    """What ``realtime_section`` obtained from the operating system."""
+
+    fifo: bool = False
+    cpu: int | None = None
+    notice: str | None = None
+
+
+@contextlib.contextmanager
+def realtime_section(priority: int = 50, cpu: int = -1) -> Iterator[RealtimeReport]:
+    """Freeze the GC and ask for SCHED_FIFO and one CPU for the calling thread, then restore.
+
+    Threads started inside the section inherit its policy, so start helper threads (log writer,
+    status) before entering it.
+    """
+    report = RealtimeReport()
+    notices = []
+    old_affinity = None
+    old_policy = None
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            old_affinity = os.sched_getaffinity(0)
+            cpus = sorted(old_affinity)
+            target = cpus[-1] if cpu < 0 else cpu
+            if len(cpus) > 1 or cpu >= 0:
+                os.sched_setaffinity(0, {target})
+                report.cpu = target
+        except (OSError, ValueError) as exc:
+            notices.append(f"CPU affinity refused ({exc.strerror or exc})")
+            old_affinity = None
+    if priority > 0 and hasattr(os, "sched_setscheduler"):
+        try:
+            old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            report.fifo = True
+        except (OSError, AttributeError) as exc:
+            notices.append(f"SCHED_FIFO refused ({getattr(exc, 'strerror', None) or exc})")
+            old_policy = None
+    if notices:
+        report.notice = "; ".join(notices) + ": running with normal scheduling"
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield report
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+        gc.unfreeze()
+        if old_policy is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, old_policy[0], old_policy[1])
+        if old_affinity is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, old_affinity)
+
+
+class Loop:
+    """Plays plans through one driver at ``period_ns`` on one clock."""
+
+    def __init__(
+        self,
+        driver: Driver,
+        clock: Clock,
+        period_ns: int,
+        *,
+        overrun_budget: int = 20,
+        stop: StopFlag | None = None,
+    ) -> None:
+        self.driver = driver
+        self.clock = clock
+        self.period_ns = int(period_ns)
+        self.overrun_budget = int(overrun_budget)
+        self.stop = stop if stop is not None else StopFlag()
+
+    def play(
+        self,
+        record: Record,
+        safety: SafetyMonitor | None = None,
+        reference: np.ndarray | None = None,
+    ) -> Record:
+        """Play ``record.plan`` tick by tick into ``record``; return it with how it ended.
+
+        ``reference`` (default: the desired path) is what the tracking-error envelope compares
+        the measured position with. A safety violation, driver fault, overrun budget or stop
+        flag ends the trial at that tick: ``record.aborted``/``interrupted`` and
+        ``abort_reason`` say why, ``record.progress`` how far it got. Nothing is raised.
+        """
+        plan = record.plan
+        driver = self.driver
+        clock = self.clock
+        stop = self.stop
+        period = self.period_ns
+        budget = self.overrun_budget
+        ref = record.desired.q if reference is None else reference
+        q_rec, qd_rec, tau_rec = record.q, record.qd, record.tau
+        sched_rec, actual_rec = record.scheduled_ns, record.actual_ns
+        late_rec, over_rec = record.lateness_ns, record.overrun
+        progress = record.progress
+        q_ref, qd_ref, tau_ff = plan.q_ref, plan.qd_ref, plan.tau_ff
+        kp, kd = plan.kp, plan.kd
+        read = driver.read_into
+        write = driver.write_unchecked
+        # Clamp the whole trial's feedforward once, so the per-tick write need not.
+        tau_ff = np.clip(tau_ff, -driver.limits.torque, driver.limits.torque)
+        check = safety.check if safety is not None else None
+        missed_before = driver.missed_replies
+        offset = clock.epoch_offset_ns()
+        leaky = 0
+        good = 0
+        t0 = clock.now_ns() + period
+        ticks = plan.ticks
+        i = 0
+        try:
+            for i in range(ticks):
+                deadline = t0 + i * period
+                now = clock.wait_until(deadline)
+                q_i = q_rec[i]
+                read(q_i, qd_rec[i], tau_rec[i])
+                if check is not None:
+                    reason = check(q_i, qd_rec[i], tau_rec[i], ref[i])
+                    if reason is not None:
+                        record.aborted = True
+                        record.abort_reason = f"tick {i}: {reason}"
+                        break
+                if stop:
+                    record.interrupted = True
+                    record.abort_reason = f"tick {i}: {stop.reason}"
+                    break
+                write(q_ref[i], qd_ref[i], kp, kd, tau_ff[i])
+                late = now - deadline
+                sched_rec[i] = deadline + offset
+                actual_rec[i] = now + offset
+                late_rec[i] = late
+                if late > period:
+                    over_rec[i] = True
+                    leaky += 1
+                    good = 0
+                    if leaky > budget:
+                        progress[0] = i + 1
+                        record.aborted = True
+                        record.abort_reason = f"tick {i}: overrun budget exceeded ({leaky})"
+                        break
+                else:
+                    good += 1
+                    if good >= OVERRUN_LEAK_TICKS and leaky:
+                        leaky -= 1
+                        good = 0
+                progress[0] = i + 1
+        except DriverFault as exc:
+            record.aborted = True
+            record.abort_reason = f"tick {i}: {exc}"
+        record.missed_replies = driver.missed_replies - missed_before
+        return record
+
+
+def print_notice(message: str) -> None:
+    """One-line human notice on stderr (never on stdout, which may carry JSON lines)."""
+    print(f"malc: {message}", file=sys.stderr)

@@ -1,0 +1,79 @@
+"""Before anything moves: the desired path of the configured task, and whether the arm can do it.
+
+``desired_path`` samples the task at the loop rate. ``check_task`` refuses a path that leaves the
+position window, the speed limit, or (by the best model at hand, with the *modelled* parameters
+and gravity included when the arm moves in a vertical plane) the torque limit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.config import RunConfig
+from runtime.errors import BadInput
+from runtime.models import GRAVITY, TwoLinkArm
+from runtime.trial import DesiredPath
+
+
+class TaskRefused(BadInput):
+    """The task's path leaves the arm's limits; nothing has moved."""
+
+
+def desired_path(config: RunConfig) -> DesiredPath:
+    """The task's desired path ``xD`` sampled at the loop rate."""
+    task = config.task
+    if task.kind == "paper":
+        from runtime.tasks import paper_path
+
+        return paper_path(task.duration, config.loop.rate_hz, config.joints)
+    from runtime.motion import waypoint_path
+
+    wp = task.waypoints
+    return waypoint_path(
+        np.asarray(wp.points, float),
+        np.asarray(wp.velocity, float),
+        np.asarray(wp.acceleration, float),
+        np.asarray(wp.jerk, float),
+        config.loop.rate_hz,
+    )
+
+
+def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
+    """The torques the path needs by the full model with the modelled parameters, N m."""
+    m = config.model
+    if m.kind == "urdf":
+        from runtime.urdf_model import UrdfArm
+
+        model = UrdfArm(config)
+    else:
+        gravity = GRAVITY if config.arm.plane == "vertical" else 0.0
+        model = TwoLinkArm(m.m1, m.m2, m.l, gravity=gravity, inertia_only=False)
+    return model.inverse_dynamics(desired.q, desired.qd, desired.qdd)
+
+
+def check_task(config: RunConfig, desired: DesiredPath) -> dict:
+    """Refuse a task whose path leaves the limits; return the peak demands per joint."""
+    limits = config.arm.limits
+    names = config.arm.joints
+    t = desired.t
+    q_lo, q_hi = np.asarray(limits.position_min), np.asarray(limits.position_max)
+    qd_max, tau_max = np.asarray(limits.velocity), np.asarray(limits.torque)
+    tau = torque_estimate(config, desired)
+    checks = (
+        ("position", desired.q, q_lo, q_hi, "rad"),
+        ("velocity", desired.qd, -qd_max, qd_max, "rad/s"),
+        ("torque", tau, -tau_max, tau_max, "N m"),
+    )
+    for what, values, lo, hi, unit in checks:
+        bad = (values < lo) | (values > hi) | ~np.isfinite(values)
+        if bad.any():
+            tick, joint = np.argwhere(bad)[0]
+            raise TaskRefused(
+                f"task refused: {names[joint]} {what} {values[tick, joint]:.4g} {unit} at "
+                f"t = {t[tick]:.3f} s leaves the limit [{lo[joint]:g}, {hi[joint]:g}] {unit}"
+            )
+    return {
+        "peak_position": np.abs(desired.q).max(axis=0).tolist(),
+        "peak_velocity": np.abs(desired.qd).max(axis=0).tolist(),
+        "peak_torque": np.abs(tau).max(axis=0).tolist(),
+    }
