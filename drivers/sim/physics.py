@@ -1,0 +1,368 @@
+"""The arm's physics in PyBullet: shared by the ``sim`` driver and the CAN motor emulator.
+
+``PyBulletArm`` loads a URDF arm (by default the packaged two-link arm with Table I's true
+values), turns the plane of motion into a base orientation, and plays the MIT motor law
+
+    tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff,   clamped to the torque limit,
+
+at every physics step (``substeps`` steps per control period), as real motors close that loop at
+their own inner rate. Optional plant differences: viscous and Coulomb joint friction, a point
+payload at the tip, Gaussian position-sensor noise.
+
+Frames (the packaged URDF's convention): joint axes along the base z axis, links along x, angles
+from the base x axis. In the vertical plane the base is turned so its y axis points up (gravity
+acts in the plane of motion); in the horizontal plane the joint axes are vertical, along gravity,
+so gravity exerts no joint torque. A user URDF is placed the same way.
+
+Importing this module imports PyBullet with its build banner kept off stdout and stderr, so
+``malc run --json`` keeps stdout to JSON lines.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import sys
+import weakref
+import xml.etree.ElementTree as ET
+from importlib import resources
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from runtime.errors import BadInput, ConfigError
+from runtime.models import GRAVITY
+
+if TYPE_CHECKING:
+    from runtime.config import RunConfig
+
+
+def _import_pybullet_quietly() -> ModuleType:
+    """Import pybullet with fds 1 and 2 pointed at /dev/null: its banner is printed from C."""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        import pybullet
+
+        # The banner may sit in C stdio's buffer (stdout is block-buffered on a pipe): flush it
+        # into /dev/null before the real fds come back.
+        ctypes.CDLL(None).fflush(None)
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+    return pybullet
+
+
+pybullet = _import_pybullet_quietly()
+
+PACKAGED_URDF_NAME = "two_link.urdf"
+TIP_LINK = "tip"
+
+
+def packaged_urdf() -> Path:
+    """Path of the packaged two-link URDF (Table I's true values)."""
+    return Path(str(resources.files("drivers.sim") / "urdf" / PACKAGED_URDF_NAME))
+
+
+def is_packaged_urdf(name: str) -> bool:
+    """True for "" and for names of the packaged two-link URDF ("two_link", its file or path)."""
+    if name in ("", "two_link", PACKAGED_URDF_NAME):
+        return True
+    try:
+        return Path(name).resolve() == packaged_urdf().resolve()
+    except OSError:
+        return False
+
+
+def two_link_urdf_text(m1: float, m2: float, l: float) -> str:  # noqa: E741 - the paper's symbol
+    """The packaged two-link URDF with other masses and link length (uniform links kept).
+
+    Used for models with *modelled* parameters (Table I's ``m1M, m2M, lM``): link i's centre of
+    mass sits at l/2, its inertia about it is ``m l^2 / 12``, joint 2 and the tip at l.
+    """
+    tree = ET.parse(packaged_urdf())
+    root = tree.getroot()
+    for name, mass in (("link1", m1), ("link2", m2)):
+        inertial = root.find(f"./link[@name='{name}']/inertial")
+        assert inertial is not None, "packaged URDF lost its inertial block"
+        inertial.find("origin").set("xyz", f"{l / 2!r} 0 0")  # type: ignore[union-attr]
+        inertial.find("mass").set("value", repr(float(mass)))  # type: ignore[union-attr]
+        rod = mass * l**2 / 12
+        inertia = inertial.find("inertia")
+        assert inertia is not None
+        inertia.set("iyy", repr(rod))
+        inertia.set("izz", repr(rod))
+        visual = root.find(f"./link[@name='{name}']/visual")
+        if visual is not None:
+            visual.find("origin").set("xyz", f"{l / 2!r} 0 0")  # type: ignore[union-attr]
+            visual.find("geometry/cylinder").set("length", repr(l))  # type: ignore[union-attr]
+    for joint in ("elbow", "tip_joint"):
+        root.find(f"./joint[@name='{joint}']/origin").set("xyz", f"{l!r} 0 0")  # type: ignore[union-attr]
+    return ET.tostring(root, encoding="unicode")
+
+
+def resolve_urdf(name: str, where: str) -> Path:
+    """The URDF file a config names ("" = packaged); a missing file is a ConfigError."""
+    if is_packaged_urdf(name):
+        return packaged_urdf()
+    path = Path(name).expanduser()
+    if not path.is_file():
+        raise ConfigError(f"{where}: no such URDF file: {name}")
+    return path
+
+
+def base_orientation(plane: str) -> tuple[float, float, float, float]:
+    """Base quaternion: vertical turns base +y to world +z (up), horizontal keeps z up."""
+    if plane == "vertical":
+        return tuple(pybullet.getQuaternionFromEuler((math.pi / 2, 0.0, 0.0)))  # type: ignore[return-value]
+    return (0.0, 0.0, 0.0, 1.0)
+
+
+def load_arm(client: int, urdf: Path, plane: str, joints: int, where: str) -> tuple[int, list[int]]:
+    """Load ``urdf`` fixed at the origin for ``plane``; return the body and its movable joints.
+
+    Damping is set to zero on every link (PyBullet's default of 0.04 would add a drag the
+    equations don't have) and the default velocity motors are switched off, so that torque
+    control acts alone.
+    """
+    try:
+        body = pybullet.loadURDF(
+            str(urdf),
+            basePosition=(0.0, 0.0, 0.0),
+            baseOrientation=base_orientation(plane),
+            useFixedBase=True,
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=client,
+        )
+    except pybullet.error as exc:
+        raise ConfigError(f"{where}: PyBullet cannot load {urdf}: {exc}") from exc
+    movable = [
+        j
+        for j in range(pybullet.getNumJoints(body, physicsClientId=client))
+        if pybullet.getJointInfo(body, j, physicsClientId=client)[2] != pybullet.JOINT_FIXED
+    ]
+    if len(movable) != joints:
+        raise ConfigError(
+            f"{where}: {urdf.name} has {len(movable)} movable joints, arm.joints names {joints}"
+        )
+    for link in range(-1, pybullet.getNumJoints(body, physicsClientId=client)):
+        pybullet.changeDynamics(
+            body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+            physicsClientId=client,
+        )
+    pybullet.setJointMotorControlArray(
+        body, movable, pybullet.VELOCITY_CONTROL, forces=[0.0] * joints, physicsClientId=client
+    )
+    return body, movable
+
+
+def find_link(client: int, body: int, name: str) -> int | None:
+    """Index of the link called ``name``, or None."""
+    for j in range(pybullet.getNumJoints(body, physicsClientId=client)):
+        if pybullet.getJointInfo(body, j, physicsClientId=client)[12].decode() == name:
+            return j
+    return None
+
+
+class PyBulletArm:
+    """A URDF arm in its own PyBullet client, torque-controlled by the MIT motor law.
+
+    Parameters
+    ----------
+    config:
+        A validated run configuration: ``config.arm`` (joints, plane, limits),
+        ``config.driver.sim`` (urdf, substeps, friction, coulomb, payload_kg, noise_rad,
+        noise_seed); the control period is ``config.period``.
+    gui:
+        Open a PyBullet window instead of the headless DIRECT mode.
+
+    Per-tick calls (``step``, ``read``) allocate no numpy arrays: they fill preallocated ones.
+    ``step`` turns the command into Python floats once per call, as PyBullet's own calls build
+    small tuples of floats; with the collector frozen for a trial neither costs a pause.
+    """
+
+    def __init__(self, config: RunConfig, *, gui: bool = False) -> None:
+        arm, sim = config.arm, config.driver.sim
+        self.joints: int = config.joints
+        self.period: float = config.period
+        self.substeps: int = sim.substeps
+        self.physics_dt: float = self.period / self.substeps
+        self.plane: str = arm.plane
+        urdf = resolve_urdf(sim.urdf, "driver.sim.urdf")
+
+        self._client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
+        if self._client < 0:
+            raise BadInput("PyBullet: cannot open a physics client" + (" (GUI)" if gui else ""))
+        self._finalizer = weakref.finalize(self, _disconnect, self._client)
+        try:
+            self._setup(config, urdf, gui)
+        except BaseException:
+            self.close()
+            raise
+
+        n = self.joints
+        self._q = np.zeros(n)
+        self._qd = np.zeros(n)
+        self._tau = np.zeros(n)  # motor torque of the last physics step
+        self._motor = [0.0] * n  # motor torque, N m
+        self._forces = [0.0] * n  # motor torque minus viscous friction, N m
+        self._tau_hi = [float(x) for x in arm.limits.torque]
+        self._tau_lo = [-x for x in self._tau_hi]
+        self._viscous_list = [float(x) for x in sim.friction]
+        self._noise_std = float(sim.noise_rad)
+        self._noise = np.zeros(n)
+        self._rng = np.random.default_rng(sim.noise_seed)
+        self._sense()
+
+    def _setup(self, config: RunConfig, urdf: Path, gui: bool) -> None:
+        c, sim = self._client, config.driver.sim
+        pybullet.resetSimulation(physicsClientId=c)
+        pybullet.setGravity(0.0, 0.0, -GRAVITY, physicsClientId=c)
+        pybullet.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_dt, numSubSteps=0, physicsClientId=c
+        )
+        self.body, self.joint_indices = load_arm(
+            c, urdf, self.plane, self.joints, "driver.sim.urdf"
+        )
+        if sim.payload_kg > 0:
+            tip = find_link(c, self.body, TIP_LINK)
+            if tip is None:
+                raise ConfigError(
+                    f"driver.sim.payload_kg: {urdf.name} has no link named {TIP_LINK!r} to carry it"
+                )
+            # A point mass: its own inertia is negligible, its lever arm is the tip's position.
+            pybullet.changeDynamics(
+                self.body, tip, mass=float(sim.payload_kg), localInertiaDiagonal=(1e-9,) * 3,
+                physicsClientId=c,
+            )
+        coulomb = [float(x) for x in sim.coulomb]
+        if any(coulomb):
+            # Coulomb friction with true stiction: a velocity motor held at zero speed whose force
+            # is capped at the friction torque; the constraint solver handles the sticking phase.
+            pybullet.setJointMotorControlArray(
+                self.body, self.joint_indices, pybullet.VELOCITY_CONTROL,
+                targetVelocities=[0.0] * self.joints, forces=coulomb, physicsClientId=c,
+            )
+        if gui:
+            pybullet.resetDebugVisualizerCamera(
+                cameraDistance=2.0, cameraYaw=0.0,
+                cameraPitch=-10.0 if self.plane == "vertical" else -80.0,
+                cameraTargetPosition=(0.3, 0.0, 0.0), physicsClientId=c,
+            )
+
+    # -- state ------------------------------------------------------------------------------
+
+    @property
+    def client(self) -> int:
+        """The PyBullet physics client id of this arm."""
+        return self._client
+
+    def _sense(self) -> None:
+        self._states = pybullet.getJointStates(
+            self.body, self.joint_indices, physicsClientId=self._client
+        )
+        q, qd = self._q, self._qd
+        for j, state in enumerate(self._states):
+            q[j] = state[0]
+            qd[j] = state[1]
+
+    def reset_state(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Put the arm at joint positions ``q`` (rad) and velocities ``qd`` (rad/s), at once."""
+        c = self._client
+        for j, index in enumerate(self.joint_indices):
+            pybullet.resetJointState(
+                self.body, index, float(q[j]), float(qd[j]), physicsClientId=c
+            )
+        self._tau[:] = 0.0
+        self._motor[:] = [0.0] * self.joints
+        self._sense()
+
+    def step(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+        steps: int | None = None,
+    ) -> None:
+        """Advance ``steps`` physics steps (default ``substeps``: one control period).
+
+        At every physics step ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` from the
+        current state, clamped to the torque limit, minus viscous friction; Coulomb friction
+        and the payload act through the physics.
+        """
+        # For a handful of joints, plain floats beat numpy ufuncs (about 0.3 us per call) several
+        # times over, so the law runs on the floats PyBullet hands back and on the command as
+        # Python floats (converted once per control period, zero-order hold).
+        c, body, index, n = self._client, self.body, self.joint_indices, self.joints
+        q_ref_, qd_ref_, kp_, kd_, tau_ff_ = (
+            q_ref.tolist(), qd_ref.tolist(), kp.tolist(), kd.tolist(), tau_ff.tolist()
+        )
+        hi, lo, viscous = self._tau_hi, self._tau_lo, self._viscous_list
+        motor, forces = self._motor, self._forces
+        states = self._states
+        get_states, set_control, step = (
+            pybullet.getJointStates, pybullet.setJointMotorControlArray, pybullet.stepSimulation
+        )
+        torque_control = pybullet.TORQUE_CONTROL
+        for _ in range(self.substeps if steps is None else steps):
+            for j in range(n):
+                q, qd = states[j][0], states[j][1]
+                tau = kp_[j] * (q_ref_[j] - q) + kd_[j] * (qd_ref_[j] - qd) + tau_ff_[j]
+                tau = hi[j] if tau > hi[j] else lo[j] if tau < lo[j] else tau
+                motor[j] = tau
+                forces[j] = tau - viscous[j] * qd
+            # TORQUE_CONTROL holds for one physics step only: set it before each step.
+            set_control(body, index, torque_control, forces=forces, physicsClientId=c)
+            step(physicsClientId=c)
+            states = get_states(body, index, physicsClientId=c)
+        self._states = states
+        q_, qd_, tau_ = self._q, self._qd, self._tau
+        for j in range(n):
+            q_[j] = states[j][0]
+            qd_[j] = states[j][1]
+            tau_[j] = motor[j]
+
+    def read(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        """Fill ``q`` (with sensor noise if configured), ``qd`` and ``tau`` in place.
+
+        ``tau`` is the motor torque applied in the last physics step (what a motor reports;
+        friction is the plant's and is not in it).
+        """
+        if self._noise_std > 0:
+            self._rng.standard_normal(out=self._noise)
+            np.multiply(self._noise, self._noise_std, out=q)
+            np.add(q, self._q, out=q)
+        else:
+            q[:] = self._q
+        qd[:] = self._qd
+        tau[:] = self._tau
+
+    def close(self) -> None:
+        """Disconnect the physics client. May be called twice."""
+        self._finalizer()
+
+    def __enter__(self) -> PyBulletArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _disconnect(client: int) -> None:
+    try:
+        pybullet.disconnect(physicsClientId=client)
+    except pybullet.error:
+        pass  # already gone (e.g. the GUI window was closed by the user)
