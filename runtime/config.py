@@ -239,14 +239,17 @@ def packaged_configs() -> list[str]:
     return sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-def load_config(name_or_path: str | None = None) -> RunConfig:
-    """Load, validate and return a run configuration (packaged name or TOML path)."""
+def read_config_document(name_or_path: str | None = None) -> tuple[dict[str, Any], str]:
+    """The parsed TOML of a config path or packaged name, and where it came from."""
     name = name_or_path or "default"
     path = Path(name)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ConfigError(f"{name}: no such config file")
-        text = path.read_text(encoding="utf-8")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{name}: cannot read ({exc})") from exc
         source = str(path)
     else:
         resource = resources.files("runtime") / "configs" / f"{name}.toml"
@@ -258,15 +261,23 @@ def load_config(name_or_path: str | None = None) -> RunConfig:
         text = resource.read_text(encoding="utf-8")
         source = name
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text), source
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+
+
+def load_config(name_or_path: str | None = None) -> RunConfig:
+    """Load, validate and return a run configuration (packaged name or TOML path)."""
+    data, source = read_config_document(name_or_path)
     return config_from_dict(data, source=source)
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> RunConfig:
     """Validate a parsed TOML document into a RunConfig."""
-    if "source" in data:
-        raise ConfigError("source: unknown key")
-    config = parse_section(RunConfig, data, "")
-    return validate(dataclasses.replace(config, source=source))
+    try:
+        if "source" in data:
+            raise ConfigError("source: unknown key")
+        config = parse_section(RunConfig, data, "")
+        return validate(dataclasses.replace(config, source=source))
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None

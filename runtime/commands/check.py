@@ -1,0 +1,82 @@
+"""``malc check [CONFIG]``: validate without moving anything, and estimate convergence.
+
+For a linear-plant document (a ``[linear_plant]`` table, e.g. the packaged ``paper-example-1``)
+it prints the estimate of the paper's condition (14), ``rho = ||I - L PM S||`` on the lifted
+system, and whether it is below 1. For a run configuration it validates every section, samples
+the task and checks it against the arm's limits (exactly what ``malc run`` does before the arm
+moves), and builds the learner's first plan.
+
+Exit 0 when the config is valid (and, for a linear plant, ``rho < 1``), 1 when the linear
+plant's ``S`` does not contract, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import orjson
+
+from runtime.config import config_from_dict, read_config_document
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+
+
+def main(args: argparse.Namespace) -> int:
+    data, source = read_config_document(args.config)
+    from runtime.check import check_linear_plant, format_check, is_linear_plant
+
+    if is_linear_plant(data):
+        report = check_linear_plant(data, source)
+        print(orjson.dumps(report).decode() if args.json else format_check(report))
+        return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
+
+    config = config_from_dict(data, source=source)
+    from runtime.learning import make_learner
+    from runtime.preflight import check_task, desired_path
+
+    desired = desired_path(config)
+    demands = check_task(config, desired)
+    plan = make_learner(config, desired).first_plan()
+    report = {
+        "config": source,
+        "valid": True,
+        "arm": config.arm.name,
+        "driver": config.driver.name,
+        "plane": config.arm.plane,
+        "task": config.task.kind,
+        "duration_s": float(desired.t[-1]),
+        "ticks": desired.ticks,
+        "law": config.learning.law,
+        "model": config.model.kind,
+        "tolerance_deg": config.learning.tolerance_deg,
+        **demands,
+        "torque_limit": list(config.arm.limits.torque),
+        "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
+    }
+    if args.json:
+        print(orjson.dumps(report).decode())
+        return EXIT_OK
+    names = config.arm.joints
+
+    def row(label: str, values: list[float], unit: str, scale: float = 1.0) -> str:
+        cells = "  ".join(f"{n} {v * scale:8.3f}" for n, v in zip(names, values, strict=True))
+        return f"  {label:<24}{cells} {unit}"
+
+    print(f"{source}: valid")
+    print(
+        f"  arm {config.arm.name} ({config.arm.plane} plane), driver {config.driver.name}, "
+        f"{config.loop.rate_hz:g} Hz {config.loop.clock}"
+    )
+    print(
+        f"  task {config.task.kind}: {desired.t[-1]:.3f} s, {desired.ticks} ticks; "
+        f"law {config.learning.law}, model {config.model.kind}, "
+        f"tolerance {config.learning.tolerance_deg:g} deg"
+    )
+    print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
+    print(row("peak velocity", demands["peak_velocity"], "rad/s"))
+    print(row("peak torque (model)", demands["peak_torque"], "N m"))
+    print(row("torque limit", list(config.arm.limits.torque), "N m"))
+    print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
+    print("  the task is within the arm's limits; nothing moved")
+    return EXIT_OK
