@@ -1,0 +1,11 @@
+"""Trial logs: one MCAP file per trial, streamed from shared memory by a writer process.
+
+- ``RunLogger`` (``runtime.logs.writer``): ``run.json`` and the trial files of a run.
+- ``read_trial``, ``read_run``, ``resume_point`` (``runtime.logs.reader``): files back into
+  ``Record`` objects, ``.part`` recovery, where a resumed run continues.
+- ``runtime.logs.channels``: topics, schema names and the shipped JSON Schemas.
+"""
+
+from runtime.logs.writer import LogWriterError, RunLogger
+
+__all__ = ["LogWriterError", "RunLogger"]

@@ -1,0 +1,252 @@
+"""The log writer process: turns the rows the loop fills in shared memory into MCAP messages.
+
+Started by ``runtime.logs.writer.RunLogger`` as ``python -m runtime.logs._writer_process IN OUT``
+with two pipe file descriptors (commands in, replies out; pickled tuples). Serialising and
+compressing happen here, in another process, so they never take the loop's GIL.
+
+Per trial: ``begin`` maps the trial's shared-memory record and opens ``trial-NNNN.mcap.part``;
+every ``POLL_S`` the process reads the loop's progress counter and writes each new tick's four
+messages (log time = the tick's ``actual_ns``), closing a small zstd chunk and flushing the file at
+least every ``FLUSH_S``; ``end`` writes the rest and the ``/malc/trial`` summary, finishes the
+file with its summary index, fsyncs it and renames it into place. When the parent dies (pipe EOF
+or a new parent pid) the process writes every row the loop completed, flushes, and exits, so the
+``.part`` holds everything up to the parent's last tick.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import signal
+import sys
+import time
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+from mcap.writer import CompressionType, Writer
+
+from runtime import __version__
+from runtime.logs import channels as ch
+
+POLL_S = 0.05
+FLUSH_S = 0.2
+# Chunks close on time (FLUSH_S) or on size, whichever comes first; small chunks keep each
+# flush cheap and bound what a crash can lose.
+CHUNK_BYTES = 256 * 1024
+
+_dumps = orjson.dumps
+
+
+def _attach(name: str, size: int) -> mmap.mmap:
+    # POSIX shared memory lives in /dev/shm on Linux; mapping it directly (rather than through
+    # multiprocessing.shared_memory) keeps this process out of the resource tracker, so the
+    # segment's lifetime stays with the RunLogger that created it.
+    fd = os.open(f"/dev/shm/{name}", os.O_RDONLY)
+    try:
+        return mmap.mmap(fd, size, prot=mmap.PROT_READ)
+    finally:
+        os.close(fd)
+
+
+class TrialFile:
+    """One trial's MCAP file being streamed from a shared-memory Record."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.trial: int = spec["trial"]
+        self.part_path = Path(spec["part_path"])
+        self.final_path = Path(spec["final_path"])
+        self._mm = _attach(spec["shm_name"], spec["shm_size"])
+        self.rows = {
+            name: np.ndarray(shape, dtype=np.dtype(dtype), buffer=self._mm, offset=offset)
+            for name, (offset, shape, dtype) in spec["layout"].items()
+        }
+        self.ticks: int = spec["ticks"]
+        self.names: list[str] = list(spec["joint_names"])
+        plan, desired = spec["plan"], spec["desired"]
+        # Plan and desired path never change during a trial: convert once, index per row.
+        self.plan_t = plan["t"].tolist()
+        self.q_ref = plan["q_ref"].tolist()
+        self.qd_ref = plan["qd_ref"].tolist()
+        self.tau_ff = plan["tau_ff"].tolist()
+        self.kp = plan["kp"].tolist()
+        self.kd = plan["kd"].tolist()
+        self.desired_t = desired["t"].tolist()
+        self.desired_q = desired["q"].tolist()
+        self.desired_qd = desired["qd"].tolist()
+        self.desired_qdd = desired["qdd"].tolist()
+        self.written = 0
+        self.last_time_ns = 0
+        self.unflushed = False
+        self.last_flush = time.monotonic()
+
+        self._file = open(self.part_path, "wb")  # noqa: SIM115 - closed in finish/abandon
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"malc {__version__}")
+        self.channel: dict[str, int] = {}
+        for topic, schema_name in ch.SCHEMA_NAMES.items():
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding=ch.SCHEMA_ENCODING, data=ch.schema_text(schema_name)
+            )
+            self.channel[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=ch.MESSAGE_ENCODING, schema_id=schema_id
+            )
+        self._writer.add_metadata(ch.METADATA_TRIAL, spec["metadata"])
+        self._writer.add_metadata(ch.METADATA_LAYOUT, spec["layout_metadata"])
+        self._writer.flush()
+
+    def write_rows(self, upto: int | None = None) -> int:
+        """Write the messages of every tick completed since the last call; returns ticks written."""
+        done = int(self.rows["progress"][0]) if upto is None else upto
+        a, b = self.written, min(done, self.ticks)
+        if b <= a:
+            return 0
+        r = self.rows
+        # Slices first, then lists: one pass through numpy per array, not per element.
+        actual = r["actual_ns"][a:b].tolist()
+        scheduled = r["scheduled_ns"][a:b].tolist()
+        lateness = r["lateness_ns"][a:b].tolist()
+        overrun = r["overrun"][a:b].tolist()
+        q, qd, tau = r["q"][a:b].tolist(), r["qd"][a:b].tolist(), r["tau"][a:b].tolist()
+        add = self._writer.add_message
+        js_id, cmd_id = self.channel[ch.JOINT_STATES], self.channel[ch.COMMAND]
+        des_id, tim_id = self.channel[ch.DESIRED], self.channel[ch.TIMING]
+        names, kp, kd = self.names, self.kp, self.kd
+        for k in range(b - a):
+            i = a + k
+            t_ns = actual[k]
+            sec, nsec = divmod(t_ns, 1_000_000_000)
+            add(js_id, t_ns, _dumps({
+                "timestamp": {"sec": sec, "nsec": nsec}, "name": names,
+                "position": q[k], "velocity": qd[k], "effort": tau[k],
+            }), t_ns, i)
+            add(cmd_id, t_ns, _dumps({
+                "tick": i, "time_ns": t_ns, "t": self.plan_t[i], "q_ref": self.q_ref[i],
+                "qd_ref": self.qd_ref[i], "kp": kp, "kd": kd, "tau_ff": self.tau_ff[i],
+            }), t_ns, i)
+            add(des_id, t_ns, _dumps({
+                "tick": i, "time_ns": t_ns, "t": self.desired_t[i], "q": self.desired_q[i],
+                "qd": self.desired_qd[i], "qdd": self.desired_qdd[i],
+            }), t_ns, i)
+            add(tim_id, t_ns, _dumps({
+                "tick": i, "scheduled_ns": scheduled[k], "actual_ns": t_ns,
+                "lateness_ns": lateness[k], "overrun": overrun[k],
+            }), t_ns, i)
+        self.written = b
+        self.last_time_ns = actual[-1]
+        self.unflushed = True
+        return b - a
+
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if self.unflushed and now - self.last_flush >= FLUSH_S:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        self._writer.flush()  # closes the open chunk and flushes the file object
+        self.unflushed = False
+        self.last_flush = time.monotonic() if now is None else now
+
+    def finish(self, summary: dict[str, Any] | None, ticks_done: int) -> Path:
+        """Write the rest and the summary, finish the file, rename it from ``.part``."""
+        self.write_rows(ticks_done)
+        if summary is not None:
+            t_ns = self.last_time_ns if self.written else time.time_ns()
+            self._writer.add_message(self.channel[ch.TRIAL], t_ns, _dumps(summary), t_ns, 0)
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        os.replace(self.part_path, self.final_path)
+        self._release()
+        return self.final_path
+
+    def abandon(self) -> Path:
+        """Write what the loop completed and leave the file as ``.part`` (no summary index)."""
+        try:
+            self.write_rows()
+            self.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+            self._release()
+        return self.part_path
+
+    def _release(self) -> None:
+        self.rows.clear()
+        self._mm.close()
+
+
+def serve(conn_in: Connection, conn_out: Connection, parent_pid: int) -> None:
+    """Answer the RunLogger's commands until told to stop or the parent goes away."""
+    trial: TrialFile | None = None
+    failure: str | None = None  # an error while streaming, reported at the next command
+    conn_out.send(("ready", os.getpid()))
+    while True:
+        try:
+            message = conn_in.recv() if conn_in.poll(POLL_S) else None
+        except (EOFError, OSError):
+            message = ("parent-gone",)
+        if message is None and os.getppid() != parent_pid:
+            message = ("parent-gone",)
+        if message is not None:
+            kind = message[0]
+            if kind == "parent-gone":
+                if trial is not None and failure is None:
+                    trial.abandon()
+                return
+            try:
+                if failure is not None and kind in ("end", "abandon"):
+                    raise RuntimeError(failure)
+                if kind == "begin":
+                    if trial is not None:
+                        raise RuntimeError(f"trial {trial.trial} is still open")
+                    failure = None
+                    trial = TrialFile(message[1])
+                    conn_out.send(("ok", trial.trial))
+                elif kind == "end":
+                    assert trial is not None, "end without begin"
+                    path = trial.finish(message[1], message[2])
+                    trial = None
+                    conn_out.send(("ok", str(path)))
+                elif kind == "abandon":
+                    path = trial.abandon() if trial is not None else None
+                    trial = None
+                    conn_out.send(("ok", None if path is None else str(path)))
+                elif kind == "stop":
+                    conn_out.send(("ok", None))
+                    return
+                else:
+                    raise RuntimeError(f"unknown command {kind!r}")
+            except Exception as exc:  # noqa: BLE001 - reported to the RunLogger, which raises
+                traceback.print_exc(file=sys.stderr)
+                trial, failure = None, None
+                conn_out.send(("error", f"{type(exc).__name__}: {exc}"))
+            continue
+        if trial is not None and failure is None:
+            try:
+                trial.write_rows()
+                trial.maybe_flush()
+            except Exception as exc:  # noqa: BLE001 - kept for the next command's reply
+                traceback.print_exc(file=sys.stderr)
+                failure = f"writing trial {trial.trial} failed: {type(exc).__name__}: {exc}"
+
+
+def main(argv: list[str]) -> int:
+    # Ctrl-C goes to the main process, which stops the trial and finishes its log through us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    fd_in, fd_out, parent_pid = (int(x) for x in argv[1:4])
+    conn_in = Connection(fd_in, writable=False)
+    conn_out = Connection(fd_out, readable=False)
+    try:
+        serve(conn_in, conn_out, parent_pid)
+    except (BrokenPipeError, EOFError):
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

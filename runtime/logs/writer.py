@@ -1,0 +1,349 @@
+"""Streaming a run's trials to MCAP without touching the loop: ``RunLogger``.
+
+The loop runs in this process and must not lose microseconds to logging, so serialising and
+compression happen in a separate writer process (``runtime.logs._writer_process``). The hand-over
+is shared memory: ``begin_trial`` allocates the trial's ``Record`` arrays in one
+``multiprocessing.shared_memory`` segment (pre-faulted, so the loop never takes a page fault), the
+loop fills row ``i`` and advances ``record.progress[0] = i + 1``, and the writer process polls the
+progress counter every 50 ms and streams the new rows. The loop's side costs nothing per tick
+beyond writing its arrays.
+
+Files (DESIGN.md, Logs): ``<root>/<run_id>/run.json`` (configuration and version) and
+``trial-NNNN.mcap``, streamed as ``trial-NNNN.mcap.part`` and renamed when the trial ends.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import subprocess
+import sys
+import time
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import orjson
+
+from runtime import __version__
+from runtime.errors import LogFileError, MalcError
+from runtime.logs import channels as ch
+from runtime.trial import DesiredPath, Plan, Record
+
+if TYPE_CHECKING:
+    from runtime.config import RunConfig
+
+RUN_JSON = "run.json"
+_ALIGN = 64  # cache-line alignment of every shared array
+_RECORD_ARRAYS = ("q", "qd", "tau", "scheduled_ns", "actual_ns", "lateness_ns", "overrun",
+                  "progress")
+_STARTUP_TIMEOUT_S = 30.0
+_REPLY_TIMEOUT_S = 120.0
+
+
+class LogWriterError(MalcError, RuntimeError):
+    """The log writer process failed or died; the trial's log is incomplete."""
+
+
+def config_document(config: RunConfig) -> dict[str, Any]:
+    """The configuration as ``run.json`` stores it: a dict ``config_from_dict`` accepts."""
+    data = config.to_dict()
+    data.pop("source", None)
+    return data
+
+
+class SharedArena:
+    """An ``Allocator`` for ``Record.allocate`` carving aligned arrays out of one shm segment.
+
+    The arrays are views on a private mapping of the segment, so they stay valid for as long as
+    anything references them, after the segment's name is unlinked.
+    """
+
+    def __init__(self, size: int) -> None:
+        shm = shared_memory.SharedMemory(create=True, size=max(size, 1))
+        self._shm = shm
+        self.name = shm.name
+        self.size = shm.size
+        fd = os.open(f"/dev/shm/{shm.name}", os.O_RDWR)
+        try:
+            self._mm = mmap.mmap(fd, self.size)
+        finally:
+            os.close(fd)
+        shm.close()  # nothing exported from shm.buf: the arrays live on self._mm
+        self._used = 0
+        self.offsets: dict[int, tuple[int, tuple[int, ...], str]] = {}
+
+    def __call__(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        dt = np.dtype(dtype)
+        offset = -(-self._used // _ALIGN) * _ALIGN
+        count = int(np.prod(shape, dtype=np.int64))
+        if offset + count * dt.itemsize > self.size:
+            raise MemoryError("shared arena too small for the record")
+        array = np.ndarray(shape, dtype=dt, buffer=self._mm, offset=offset)
+        array.fill(0)  # touch every page now, not on the loop's first write to it
+        self._used = offset + count * dt.itemsize
+        self.offsets[id(array)] = (offset, tuple(shape), dt.str)
+        return array
+
+    def unlink(self) -> None:
+        """Remove the segment's name (the mappings stay valid until released)."""
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:
+            pass
+
+    @staticmethod
+    def size_for(plan: Plan, desired: DesiredPath) -> int:
+        """Bytes the record of ``plan`` needs, alignment included."""
+        sizes: list[int] = []
+
+        def measure(shape: tuple[int, ...], dtype: type) -> np.ndarray:
+            sizes.append(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize)
+            return np.empty(shape, dtype=dtype)
+
+        Record.allocate(plan, desired, allocator=measure)
+        return sum(-(-s // _ALIGN) * _ALIGN for s in sizes) + _ALIGN
+
+
+class RunLogger:
+    """The log of one run: ``run.json`` and one MCAP file per trial, written by another process.
+
+    Parameters
+    ----------
+    root
+        Folder for runs (``logs/`` by default in the CLI).
+    run_id
+        Name of the run's folder under ``root``.
+    config
+        The run's validated configuration, stored in ``run.json`` with malc's version.
+    joint_names
+        The arm's joint names, in joint order (``/joint_states`` names).
+    resume
+        Continue writing into an existing run folder (``malc run --resume``) instead of creating
+        a new one.
+
+    Use as ``record = begin_trial(...)``; the loop fills rows; ``end_trial(record, summary)``.
+    ``close()`` is idempotent and is to be called on every path (or use ``with``).
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        run_id: str,
+        config: RunConfig,
+        joint_names: list[str],
+        *,
+        resume: bool = False,
+    ) -> None:
+        self.run_dir = Path(root) / run_id
+        self.run_id = run_id
+        self.joint_names = list(joint_names)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._send: Connection | None = None
+        self._recv: Connection | None = None
+        self._active: tuple[int, Record, SharedArena] | None = None
+        self._closed = False
+        self._write_run_json(config, resume)
+        self._start_writer()
+
+    # -- run folder -------------------------------------------------------------------------
+
+    def _write_run_json(self, config: RunConfig, resume: bool) -> None:
+        path = self.run_dir / RUN_JSON
+        now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        if resume:
+            if not path.is_file():
+                raise LogFileError(f"{self.run_dir}: not a run folder (no {RUN_JSON})")
+            try:
+                document = orjson.loads(path.read_bytes())
+            except orjson.JSONDecodeError as exc:
+                raise LogFileError(f"{path}: not valid JSON: {exc}") from exc
+            document.setdefault("resumed", []).append({"time": now, "malc_version": __version__})
+        else:
+            try:
+                self.run_dir.mkdir(parents=True, exist_ok=False)
+            except FileExistsError as exc:
+                raise LogFileError(f"{self.run_dir}: run folder exists already") from exc
+            document = {
+                "run_id": self.run_id,
+                "malc_version": __version__,
+                "created": now,
+                "source": config.source,
+                "joint_names": self.joint_names,
+                "config": config_document(config),
+            }
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_bytes(orjson.dumps(document, option=orjson.OPT_INDENT_2))
+        os.replace(tmp, path)
+
+    # -- writer process ---------------------------------------------------------------------
+
+    def _start_writer(self) -> None:
+        to_child_r, to_child_w = os.pipe()
+        from_child_r, from_child_w = os.pipe()
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "runtime.logs._writer_process",
+                 str(to_child_r), str(from_child_w), str(os.getpid())],
+                pass_fds=(to_child_r, from_child_w),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                # Its own session: a terminal's Ctrl-C reaches the main process only, which then
+                # finishes the trial's log through the writer.
+                start_new_session=True,
+            )
+        finally:
+            os.close(to_child_r)
+            os.close(from_child_w)
+        self._send = Connection(to_child_w, readable=False)
+        self._recv = Connection(from_child_r, writable=False)
+        self._reply("start", _STARTUP_TIMEOUT_S, expect="ready")
+
+    @property
+    def writer_pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    def writer_cpu_seconds(self) -> float:
+        """User + system CPU time the writer process has used so far, s (Linux /proc)."""
+        if self._proc is None or self._proc.poll() is not None:
+            return float("nan")
+        fields = Path(f"/proc/{self._proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def _request(self, what: str, message: tuple, timeout: float) -> Any:
+        if self._closed or self._send is None:
+            raise LogWriterError(f"log writer: {what} after close()")
+        try:
+            self._send.send(message)
+        except (BrokenPipeError, OSError) as exc:
+            raise LogWriterError(self._death_reason(what)) from exc
+        return self._reply(what, timeout)
+
+    def _reply(self, what: str, timeout: float, expect: str = "ok") -> Any:
+        assert self._recv is not None and self._proc is not None
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if self._recv.poll(0.1):
+                    kind, value = self._recv.recv()
+                    break
+            except (EOFError, OSError) as exc:
+                raise LogWriterError(self._death_reason(what)) from exc
+            if self._proc.poll() is not None:
+                raise LogWriterError(self._death_reason(what))
+            if time.monotonic() > deadline:
+                raise LogWriterError(f"log writer: no answer to {what} within {timeout:.0f} s")
+        if kind == "error":
+            raise LogWriterError(f"log writer: {what} failed: {value}")
+        if kind != expect:
+            raise LogWriterError(f"log writer: unexpected reply {kind!r} to {what}")
+        return value
+
+    def _death_reason(self, what: str) -> str:
+        code = None if self._proc is None else self._proc.poll()
+        how = "is gone" if code is None else f"died (exit status {code})"
+        return f"log writer process {how} during {what}; the trial's log is incomplete"
+
+    # -- trials -----------------------------------------------------------------------------
+
+    def begin_trial(
+        self, trial: int, plan: Plan, desired: DesiredPath, metadata: dict[str, str]
+    ) -> Record:
+        """Allocate trial ``trial``'s Record in shared memory and start streaming its file.
+
+        ``metadata`` (the trial's learning parameters) becomes the file's ``malc.trial``
+        metadata record; non-string values are stored as JSON text.
+        """
+        if self._active is not None:
+            raise LogWriterError(f"begin_trial({trial}) while trial {self._active[0]} is open")
+        if plan.ticks != desired.ticks or plan.joints != len(self.joint_names):
+            raise ValueError(
+                f"plan ({plan.ticks} ticks, {plan.joints} joints) does not fit the desired path "
+                f"({desired.ticks} ticks) and the arm's {len(self.joint_names)} joints"
+            )
+        arena = SharedArena(SharedArena.size_for(plan, desired))
+        record = Record.allocate(plan, desired, allocator=arena)
+        layout = {name: arena.offsets[id(getattr(record, name))] for name in _RECORD_ARRAYS}
+        spec = {
+            "trial": trial,
+            "part_path": str(self.run_dir / ch.trial_filename(trial, ch.PART_SUFFIX)),
+            "final_path": str(self.run_dir / ch.trial_filename(trial)),
+            "shm_name": arena.name,
+            "shm_size": arena.size,
+            "layout": layout,
+            "ticks": plan.ticks,
+            "joint_names": self.joint_names,
+            "plan": {k: np.ascontiguousarray(getattr(plan, k))
+                     for k in ("t", "q_ref", "qd_ref", "tau_ff", "kp", "kd")},
+            "desired": {k: np.ascontiguousarray(getattr(desired, k))
+                        for k in ("t", "q", "qd", "qdd")},
+            "metadata": {
+                str(k): v if isinstance(v, str) else orjson.dumps(
+                    v, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+                for k, v in metadata.items()
+            },
+            "layout_metadata": {
+                "run_id": self.run_id,
+                "trial": str(trial),
+                "plan_trial": str(plan.trial),
+                "ticks": str(plan.ticks),
+                "joint_names": orjson.dumps(self.joint_names).decode(),
+                "malc_version": __version__,
+            },
+        }
+        try:
+            self._request(f"begin_trial({trial})", ("begin", spec), _REPLY_TIMEOUT_S)
+        finally:
+            # The writer has mapped the segment (or failed): the name is no longer needed, and
+            # unlinking now means a killed run leaves nothing behind in /dev/shm.
+            arena.unlink()
+        self._active = (trial, record, arena)
+        return record
+
+    def end_trial(self, record: Record, summary: dict) -> Path:
+        """Finish the open trial: remaining rows, the ``/malc/trial`` summary, the summary index,
+        rename from ``.part``. Blocks until the file is in place; returns its path."""
+        if self._active is None or self._active[1] is not record:
+            raise LogWriterError("end_trial() for a record that is not the open trial")
+        trial = self._active[0]
+        summary = dict(summary)
+        summary.setdefault("interrupted", bool(record.interrupted))
+        self._active = None
+        path = self._request(
+            f"end_trial({trial})", ("end", summary, record.ticks_done), _REPLY_TIMEOUT_S
+        )
+        return Path(path)
+
+    def close(self) -> None:
+        """Stop the writer process. An open trial is left as its ``.part`` file with every row
+        the loop completed. Idempotent; safe on error paths."""
+        if self._closed:
+            return
+        try:
+            if self._proc is not None and self._proc.poll() is None and self._send is not None:
+                try:
+                    if self._active is not None:
+                        self._request("close", ("abandon",), 30.0)
+                    self._request("close", ("stop",), 10.0)
+                except LogWriterError:
+                    pass
+            if self._proc is not None:
+                try:
+                    self._proc.wait(timeout=10.0)
+                except subprocess.TimeoutExpired:
+                    self._proc.kill()
+                    self._proc.wait()
+        finally:
+            self._closed = True
+            self._active = None
+            for conn in (self._send, self._recv):
+                if conn is not None:
+                    conn.close()
+
+    def __enter__(self) -> RunLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
