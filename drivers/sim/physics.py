@@ -129,8 +129,14 @@ def base_orientation(plane: str) -> tuple[float, float, float, float]:
     return (0.0, 0.0, 0.0, 1.0)
 
 
-def load_arm(client: int, urdf: Path, plane: str, joints: int, where: str) -> tuple[int, list[int]]:
-    """Load ``urdf`` fixed at the origin for ``plane``; return the body and its movable joints.
+def load_arm(
+    client: int,
+    urdf: Path,
+    joints: int,
+    where: str,
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0),
+) -> tuple[int, list[int]]:
+    """Load ``urdf`` with a fixed base at the origin; return the body and its movable joints.
 
     Damping is set to zero on every link (PyBullet's default of 0.04 would add a drag the
     equations don't have) and the default velocity motors are switched off, so that torque
@@ -140,7 +146,7 @@ def load_arm(client: int, urdf: Path, plane: str, joints: int, where: str) -> tu
         body = pybullet.loadURDF(
             str(urdf),
             basePosition=(0.0, 0.0, 0.0),
-            baseOrientation=base_orientation(plane),
+            baseOrientation=orientation,
             useFixedBase=True,
             flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
             physicsClientId=client,
@@ -233,7 +239,7 @@ class PyBulletArm:
             fixedTimeStep=self.physics_dt, numSubSteps=0, physicsClientId=c
         )
         self.body, self.joint_indices = load_arm(
-            c, urdf, self.plane, self.joints, "driver.sim.urdf"
+            c, urdf, self.joints, "driver.sim.urdf", base_orientation(self.plane)
         )
         if sim.payload_kg > 0:
             tip = find_link(c, self.body, TIP_LINK)
@@ -349,6 +355,11 @@ class PyBulletArm:
             q[:] = self._q
         qd[:] = self._qd
         tau[:] = self._tau
+
+    def release(self) -> None:
+        """Motors off: the reported torque is zero until the next ``step`` (which then holds)."""
+        self._tau[:] = 0.0
+        self._motor[:] = [0.0] * self.joints
 
     def close(self) -> None:
         """Disconnect the physics client. May be called twice."""
