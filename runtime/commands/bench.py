@@ -1,0 +1,75 @@
+"""``malc bench [--json] [--quick]``: measure the loop, logging, status and CAN paths side by side.
+
+Every comparison is measured in the same run, one right after the other, so the ratios hold on
+a shared machine where absolute numbers drift. ``--quick`` runs each part for a few seconds
+(a smoke check); the default runs the real-time loop for 60 s as the README's targets state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+
+import orjson
+
+from runtime import bench
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(args: argparse.Namespace) -> int:
+    config = bench.bench_config()
+    if args.quick:
+        loop_s, side_s, ticks, can_s = 3.0, 2.0, 3000, 2.0
+    else:
+        loop_s, side_s, ticks, can_s = 60.0, 20.0, 20000, 10.0
+    sections = {
+        "tick_cost": lambda: bench.bench_tick_cost(config, ticks),
+        "lockstep": lambda: bench.bench_lockstep(config, ticks),
+        "loop": lambda: bench.bench_loop(config, loop_s),
+        "logging": lambda: bench.bench_logging(config, side_s),
+        "status": lambda: bench.bench_status(config, side_s, free_port()),
+        "can": lambda: _can(can_s),
+    }
+    results: dict[str, object] = {"quick": bool(args.quick)}
+    for name, run in sections.items():
+        print(f"malc bench: {name} ...", file=sys.stderr, flush=True)
+        results[name] = run()
+        if not args.json:
+            print(format_section(name, results[name]), flush=True)
+    if args.json:
+        print(orjson.dumps(results).decode())
+    return 0
+
+
+def _can(seconds: float) -> dict:
+    from drivers.can.bench import bench_can
+
+    return {f"motors_{n}": bench_can(n, seconds) for n in (2, 6)}
+
+
+def format_section(name: str, data: object, indent: str = "  ") -> str:
+    lines = [f"{name}:"]
+
+    def walk(obj: object, prefix: str) -> None:
+        if isinstance(obj, dict):
+            for key, value in obj.items():
+                if isinstance(value, dict):
+                    lines.append(f"{prefix}{key}:")
+                    walk(value, prefix + indent)
+                else:
+                    lines.append(f"{prefix}{key:<32} {_fmt(value)}")
+
+    walk(data, indent)
+    return "\n".join(lines)
+
+
+def _fmt(value: object) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)

@@ -1,0 +1,181 @@
+"""The fixed-rate loop: clocks, lateness and overrun accounting, aborts, stop flag, safety."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from drivers.base import JointLimits
+from drivers.sim.driver import SimDriver
+from runtime.bench import NullDriver, bench_config, hold_trial
+from runtime.config import load_config
+from runtime.errors import DriverFault
+from runtime.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.safety import SafetyMonitor
+from runtime.trial import Record
+
+PERIOD = 1_000_000
+
+
+def limits(n: int = 2) -> JointLimits:
+    return JointLimits(np.full(n, -1.0), np.full(n, 1.0), np.full(n, 2.0), np.full(n, 10.0))
+
+
+class SlowDriver(NullDriver):
+    """Takes longer than a period on chosen ticks (an overrun the loop must count)."""
+
+    def __init__(self, *args, slow_every: int = 0, delay_s: float = 0.0025, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.slow_every, self.delay_s, self.ticks = slow_every, delay_s, 0
+
+    def _write(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:
+        self.ticks += 1
+        if self.slow_every and self.ticks % self.slow_every == 0:
+            time.sleep(self.delay_s)
+        super()._write(q_ref, qd_ref, kp, kd, tau_ff)
+
+
+class FaultyDriver(NullDriver):
+    def __init__(self, *args, fail_at: int, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.fail_at, self.ticks = fail_at, 0
+
+    def _read(self, q, qd, tau) -> None:
+        self.ticks += 1
+        if self.ticks > self.fail_at:
+            raise DriverFault("motor 2: over-current")
+        super()._read(q, qd, tau)
+
+
+def _record(seconds: float = 0.2) -> Record:
+    plan, desired = hold_trial(bench_config(), seconds)
+    return Record.allocate(plan, desired)
+
+
+def test_lockstep_clock_meets_every_deadline_exactly():
+    clock = LockstepClock(start_ns=1000)
+    assert clock.wait_until(5000) == 5000
+    assert clock.wait_until(4000) == 5000  # time never runs backwards
+
+
+def test_realtime_clock_wakes_at_or_after_the_deadline():
+    clock = RealTimeClock(spin_ns=200_000)
+    deadline = clock.now_ns() + 3_000_000
+    woke = clock.wait_until(deadline)
+    assert woke >= deadline
+    assert woke - deadline < 2_000_000  # within two periods even on a loaded machine
+
+
+def test_lockstep_loop_fills_every_row_with_zero_lateness():
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
+    with driver:
+        driver.enable()
+        record = Loop(driver, LockstepClock(start_ns=0), PERIOD).play(_record())
+    assert record.complete
+    assert record.ticks_done == record.plan.ticks
+    assert np.all(record.lateness_ns == 0)
+    assert np.all(np.diff(record.scheduled_ns) == PERIOD)
+    assert record.overruns() == 0
+
+
+def test_realtime_loop_keeps_the_period_and_counts_lateness_in_integer_ns():
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
+    with driver:
+        driver.enable()
+        record = Loop(driver, RealTimeClock(), PERIOD).play(_record(0.2))
+    assert record.complete
+    assert record.lateness_ns.dtype == np.int64
+    assert np.all(record.lateness_ns >= 0)
+    span = record.actual_ns[-1] - record.actual_ns[0]
+    expected = (record.plan.ticks - 1) * PERIOD
+    assert abs(span - expected) < 5 * PERIOD
+
+
+def test_overruns_are_counted_and_the_leaky_counter_aborts():
+    driver = SlowDriver(("a", "b"), limits(), 1e-3, slow_every=5)
+    with driver:
+        driver.enable()
+        loop = Loop(driver, RealTimeClock(), PERIOD, overrun_budget=3)
+        record = loop.play(_record(0.5))
+    assert record.aborted
+    assert "overrun budget" in record.abort_reason
+    assert record.overruns() >= 4
+    assert record.ticks_done < record.plan.ticks
+
+
+def test_isolated_overruns_leak_away_without_abort():
+    driver = SlowDriver(("a", "b"), limits(), 1e-3, slow_every=250)
+    with driver:
+        driver.enable()
+        record = Loop(driver, RealTimeClock(), PERIOD, overrun_budget=2).play(_record(0.8))
+    assert record.complete, record.abort_reason
+    assert record.overruns() >= 3  # counted, but 250 good ticks after each leak it away
+
+
+def test_driver_fault_ends_the_trial_with_its_reason():
+    driver = FaultyDriver(("a", "b"), limits(), 1e-3, fail_at=10)
+    with driver:
+        driver.enable()
+        record = Loop(driver, LockstepClock(), PERIOD).play(_record())
+    assert record.aborted and record.ticks_done == 10
+    assert record.abort_reason == "tick 10: motor 2: over-current"
+
+
+def test_stop_flag_interrupts_at_the_next_tick():
+    stop = StopFlag()
+    stop.set("stopped by SIGTERM", 15)
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
+    with driver:
+        driver.enable()
+        record = Loop(driver, LockstepClock(), PERIOD, stop=stop).play(_record())
+    assert record.interrupted and not record.complete
+    assert record.ticks_done == 0
+    assert "SIGTERM" in record.abort_reason
+
+
+def test_feedforward_is_clamped_to_the_torque_limit_on_the_arm():
+    config = load_config("default").replace(**{"arm.plane": "horizontal"})
+    plan, desired = hold_trial(config, 0.05)
+    plan.kp[:] = 0
+    plan.kd[:] = 0
+    plan.tau_ff[:] = 1000.0
+    with SimDriver.from_config(config) as driver:
+        driver.enable()
+        record = Loop(driver, LockstepClock(), PERIOD).play(Record.allocate(plan, desired))
+    assert np.allclose(record.tau[1:], config.arm.limits.torque, rtol=1e-6)
+
+
+def test_lockstep_sim_trials_are_deterministic():
+    config = load_config("default")
+    plan, desired = hold_trial(config, 0.3)
+    records = []
+    for _ in range(2):
+        with SimDriver.from_config(config) as driver:
+            driver.enable()
+            loop = Loop(driver, LockstepClock(start_ns=0), PERIOD)
+            records.append(loop.play(Record.allocate(plan, desired)))
+    assert np.array_equal(records[0].q, records[1].q)
+    assert np.array_equal(records[0].tau, records[1].tau)
+
+
+@pytest.mark.parametrize(
+    ("q", "qd", "tau", "ref", "expected"),
+    [
+        ([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], None),
+        ([1.5, 0.0], [0.0, 0.0], [0.0, 0.0], [1.5, 0.0], "a: position 1.5 outside [-1, 1] rad"),
+        ([0.0, 0.0], [0.0, -3.0], [0.0, 0.0], [0.0, 0.0], "b: velocity -3 outside +-2 rad/s"),
+        ([0.0, 0.0], [0.0, 0.0], [11.0, 0.0], [0.0, 0.0], "a: torque 11 outside +-10.01 N m"),
+        ([0.0, 0.2], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], "b: tracking error -0.2 outside"),
+        ([math.nan, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], "a: non-finite position"),
+    ],
+)
+def test_safety_monitor_names_the_joint_and_the_limit(q, qd, tau, ref, expected):
+    monitor = SafetyMonitor(limits(), envelope=math.radians(10), joint_names=("a", "b"))
+    reason = monitor.check(*(np.asarray(x, float) for x in (q, qd, tau, ref)))
+    if expected is None:
+        assert reason is None
+    else:
+        assert reason is not None and reason.startswith(expected)
