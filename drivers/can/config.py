@@ -1,10 +1,55 @@
-"""The ``[driver.mit_can]`` configuration section (no python-can import here)."""
+"""The ``[driver.mit_can]`` configuration section (no python-can import here).
+
+::
+
+    [driver.mit_can]            bus, motors, reply handling, the in-process emulator
+    [driver.mit_can.ranges]     per-joint overrides of the motor model table (PROTOCOL.md)
+    [driver.mit_can.faults]     fault injection by the emulator (tests, drills)
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
 
 from runtime.configschema import spec
+from runtime.errors import ConfigError
+
+if TYPE_CHECKING:
+    from drivers.can.mit import MotorRanges
+
+
+@dataclass(frozen=True)
+class MitCanRanges:
+    """Overrides of the model table, per joint; an empty list keeps the table's values.
+
+    Sources and firmware versions disagree and nothing on the bus reports the ranges, so driver
+    and emulator read the same table and these overrides. Ranges are symmetric (``+-x``) for
+    position, velocity and torque, and ``0..x`` for kp and kd.
+    """
+
+    position: list[float] = spec([], min=0.0, exclusive_min=True, help="rad")
+    velocity: list[float] = spec([], min=0.0, exclusive_min=True, help="rad/s")
+    torque: list[float] = spec([], min=0.0, exclusive_min=True, help="N m")
+    kp: list[float] = spec([], min=0.0, exclusive_min=True, help="N m/rad")
+    kd: list[float] = spec([], min=0.0, exclusive_min=True, help="N m s/rad")
+
+
+@dataclass(frozen=True)
+class EmulatorFaults:
+    """Faults the emulator injects. Fractions are per reply, drawn from a seeded RNG."""
+
+    drop: float = spec(0.0, min=0.0, max=1.0, help="fraction of replies never sent")
+    delay: float = spec(0.0, min=0.0, max=1.0, help="fraction of replies sent late")
+    delay_us: int = spec(
+        2000, min=0, max=1_000_000, help="real time: lateness of a delayed reply (lockstep: 1 tick)"
+    )
+    corrupt: float = spec(0.0, min=0.0, max=1.0, help="fraction of replies sent malformed")
+    silent: list[int] = spec([], min=1, max=0x7FF, help="motor ids that never answer")
+    error_motor: int = spec(0, min=0, max=0x7FF, help="motor id that reports error_code, 0 = none")
+    error_code: int = spec(2, min=1, max=255, help="AK error code (2 = over-current)")
+    error_after: int = spec(0, min=0, help="plant ticks before the error appears")
+    seed: int = spec(0, min=0)
 
 
 @dataclass(frozen=True)
@@ -12,7 +57,9 @@ class MitCanConfig:
     """Bus and motors, in python-can's usual terms (interface, channel, bitrate).
 
     ``emulator = true`` starts the in-process motor emulator on the same bus (python-can's
-    ``virtual`` interface), with the sim driver's physics behind it.
+    ``virtual`` interface), with the sim driver's physics behind it. ``emulator_mode``:
+    ``lockstep`` (the plant advances one period when every motor has its command: deterministic)
+    or ``realtime`` (the emulator's own clock).
     """
 
     interface: str = "virtual"
@@ -25,4 +72,60 @@ class MitCanConfig:
     reply_timeout_us: int = spec(600, min=50, max=100_000, help="deadline inside the tick")
     max_missed: int = spec(5, min=1, max=1000, help="consecutive missed replies that abort")
     emulator: bool = True
-    emulator_mode: str = "lockstep"
+    emulator_mode: Literal["lockstep", "realtime"] = "lockstep"
+    enable_timeout_ms: int = spec(
+        100, min=1, max=60_000, help="wait for the motors' answers when enabling and disabling"
+    )
+    lockstep_timeout_ms: int = spec(
+        5000, min=1, max=600_000, help="lockstep: longest wait for the emulator to answer a tick"
+    )
+    command_timeout_ms: int = spec(
+        100, min=0, max=60_000, help="emulated firmware: zero the command after this, 0 = never"
+    )
+    temperature_c: int = spec(30, min=0, max=255, help="emulated motor temperature")
+    ranges: MitCanRanges = field(default_factory=MitCanRanges)
+    faults: EmulatorFaults = field(default_factory=EmulatorFaults)
+
+    def motor_ranges(self) -> list[MotorRanges]:
+        """Each joint's ranges: its model's, with this section's overrides applied.
+
+        An unknown model, an override list of the wrong length or a reply length other than
+        6 or 8 is a ``ConfigError`` naming the key.
+        """
+        import dataclasses
+
+        from drivers.can.mit import MOTOR_MODELS
+
+        if self.reply_length not in (6, 8):
+            raise ConfigError(
+                f"driver.mit_can.reply_length: must be 6 or 8, got {self.reply_length}"
+            )
+        n = len(self.models)
+        result = []
+        for j, name in enumerate(self.models):
+            if name not in MOTOR_MODELS:
+                raise ConfigError(
+                    f"driver.mit_can.models[{j}]: unknown motor model {name!r} "
+                    f"(known: {', '.join(MOTOR_MODELS)})"
+                )
+            result.append(MOTOR_MODELS[name])
+        overrides = {
+            "position": ("p_min", "p_max"),
+            "velocity": ("v_min", "v_max"),
+            "torque": ("t_min", "t_max"),
+            "kp": ("kp_min", "kp_max"),
+            "kd": ("kd_min", "kd_max"),
+        }
+        for key, (lo_name, hi_name) in overrides.items():
+            values = getattr(self.ranges, key)
+            if not values:
+                continue
+            if len(values) != n:
+                raise ConfigError(
+                    f"driver.mit_can.ranges.{key}: needs one entry per joint ({n}), "
+                    f"got {len(values)}"
+                )
+            for j, x in enumerate(values):
+                lo = 0.0 if key in ("kp", "kd") else -float(x)
+                result[j] = dataclasses.replace(result[j], **{lo_name: lo, hi_name: float(x)})
+        return result

@@ -1,0 +1,411 @@
+"""The ``mit-can`` driver: MIT-protocol motors on a CAN bus through python-can.
+
+One motor per joint (``[driver.mit_can]``: ``motor_ids``, ``models``), on any python-can
+interface: ``socketcan`` on hardware, ``virtual`` with the in-process emulator.
+
+Per tick (``write``): stale frames already queued are taken in first (late replies update the
+state but do not count for this tick), every joint's command goes out, then replies are
+collected until every motor has answered or the deadline ``reply_timeout_us`` after sending.
+A motor that did not answer is a missed reply (``missed_replies``); its last state is kept.
+More than ``max_missed`` consecutive misses of one motor is a ``DriverFault`` (watchdog). A
+reply with an AK error code is a ``DriverFault`` naming the motor and the reason. Frames on the
+reply identifier that do not decode (wrong length, unknown motor) are ignored and counted
+(``malformed_frames``). Positions are unwrapped across the ends of the motor's position range;
+torques are the motors' own reports.
+
+With the in-process emulator in lockstep mode the deadline is not a clock: the driver waits
+(up to ``lockstep_timeout_ms``, generous for a loaded machine) until the emulator has dealt
+with every frame it sent, then takes what is queued. A reply the emulator dropped is therefore
+missed deterministically, and a slow machine never causes a spurious miss.
+
+Enable: a zero command (the motor remembers its last command and would apply it on entering
+motor mode), enter motor mode, a zero command again; every motor must have answered one of them,
+or the driver faults naming the silent motor. Disable: a zero command, then exit motor mode,
+also after any fault (the driver puts the motors safe before it raises).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import can
+import numpy as np
+
+from drivers.base import Driver, JointLimits
+from drivers.can.config import MitCanConfig
+from drivers.can.mit import (
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    CommandPacker,
+    MotorRanges,
+    ReplyUnpacker,
+    error_reason,
+    pack_command,
+)
+from runtime.errors import BadInput, ConfigError, DriverFault
+
+if TYPE_CHECKING:
+    from drivers.can.emulator import MotorEmulator
+    from runtime.config import RunConfig
+
+
+def open_bus(mc: MitCanConfig) -> can.BusABC:
+    """A python-can bus for ``mc``; a bad interface name is BadInput, a failure DriverFault."""
+    where = f"{mc.interface}:{mc.channel}"
+    try:
+        return can.Bus(interface=mc.interface, channel=mc.channel, bitrate=mc.bitrate)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BadInput(f"driver.mit_can.interface: cannot use {mc.interface!r}: {exc}") from exc
+    except (can.CanError, OSError, ValueError) as exc:
+        raise DriverFault(f"mit-can: cannot open CAN bus {where}: {exc}") from exc
+
+
+class MitCanDriver(Driver):
+    """MIT-protocol motors on one CAN bus. See the module docstring."""
+
+    name = "mit-can"
+
+    def __init__(
+        self,
+        joint_names: tuple[str, ...],
+        limits: JointLimits,
+        period_s: float,
+        settings: MitCanConfig,
+        ranges: list[MotorRanges],
+        *,
+        run_config: RunConfig | None = None,
+    ) -> None:
+        super().__init__(joint_names, limits, period_s)
+        n = self.joints
+        if len(settings.motor_ids) != n or len(ranges) != n:
+            raise ConfigError("driver.mit_can: one motor id and one model per joint")
+        self.settings = settings
+        self.ranges = list(ranges)
+        self.motor_ids = [int(m) for m in settings.motor_ids]
+        self._run_config = run_config
+        self._where = f"{settings.interface}:{settings.channel}"
+        self._packer = CommandPacker(self.ranges)
+        self._unpacker = ReplyUnpacker(self.motor_ids, self.ranges)
+        self._zero_frames = [pack_command(0.0, 0.0, 0.0, 0.0, 0.0, r) for r in self.ranges]
+        self._span = np.array([r.position_span for r in self.ranges])
+
+        self._bus: can.BusABC | None = None
+        self._emulator: MotorEmulator | None = None
+        self._messages: list[can.Message] = []
+        self._sent = 0  # frames sent to our motors (lockstep synchronisation)
+        self._lockstep = False
+
+        # Measured state (unwrapped position), and the unwrapping bookkeeping.
+        self._q = np.zeros(n)
+        self._qd = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._raw_p = np.zeros(n)
+        self._turns = np.zeros(n)  # position offset added to the reported position, rad
+        self._seen = [False] * n  # a first reply fixes the unwrapping's origin
+        self._got = [False] * n
+        self._error = [0] * n
+        self._consecutive = [0] * n
+        self._missed = 0
+        self._malformed = 0
+        self._foreign = 0
+        self._late = 0
+        self._fault: str | None = None
+
+    # -- construction -----------------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, config: RunConfig, *, gui: bool = False) -> MitCanDriver:
+        mc = config.driver.mit_can
+        ranges = mc.motor_ranges()
+        check_config(config, ranges)
+        arm = config.arm.limits
+        limits = JointLimits(
+            position_min=np.asarray(arm.position_min, float),
+            position_max=np.asarray(arm.position_max, float),
+            velocity=np.asarray(arm.velocity, float),
+            torque=np.asarray(arm.torque, float),
+        )
+        return cls(
+            tuple(config.arm.joints), limits, config.period, mc, ranges, run_config=config
+        )
+
+    # -- what the driver counted --------------------------------------------------------------
+
+    @property
+    def missed_replies(self) -> int:
+        return self._missed
+
+    @property
+    def malformed_frames(self) -> int:
+        """Frames on the reply identifier that did not decode (ignored)."""
+        return self._malformed
+
+    @property
+    def late_replies(self) -> int:
+        """Replies that came after their tick's deadline (used as state, counted as missed)."""
+        return self._late
+
+    @property
+    def emulator(self) -> MotorEmulator | None:
+        """The in-process emulator while the driver is open with ``emulator = true``."""
+        return self._emulator
+
+    # -- hooks ------------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        mc = self.settings
+        try:
+            if mc.emulator:
+                from drivers.can.emulator import emulator_for
+
+                if self._run_config is None:
+                    raise ConfigError("driver.mit_can.emulator: needs the run configuration")
+                emu_bus = open_bus(mc)
+                try:
+                    self._emulator = emulator_for(self._run_config, emu_bus)
+                except BaseException:
+                    emu_bus.shutdown()
+                    raise
+                self._emulator.start()
+                self._lockstep = self._emulator.mode == "lockstep"
+            self._bus = open_bus(mc)
+            self._bus.set_filters(
+                [{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}]
+            )
+        except BaseException:
+            self._close()
+            raise
+        self._messages = [
+            can.Message(arbitration_id=m, data=bytes(8), is_extended_id=False)
+            for m in self.motor_ids
+        ]
+        for msg, frame in zip(self._messages, self._packer.frames, strict=True):
+            msg.data = frame  # packed in place every tick, sent without a copy of ours
+
+    def _close(self) -> None:
+        bus, self._bus = self._bus, None
+        emulator, self._emulator = self._emulator, None
+        try:
+            if bus is not None:
+                bus.shutdown()
+        finally:
+            if emulator is not None:
+                emulator.stop()
+
+    def _enable(self) -> None:
+        self._fault = None
+        self._consecutive = [0] * self.joints
+        self._error = [0] * self.joints
+        timeout = self.settings.enable_timeout_ms / 1000.0
+        answered = self._exchange(self._zero_frames, timeout)
+        answered |= self._exchange([ENTER_MOTOR_MODE] * self.joints, timeout)
+        answered |= self._exchange(self._zero_frames, timeout)
+        silent = [self.motor_ids[j] for j in range(self.joints) if j not in answered]
+        if silent:
+            names = ", ".join(f"motor {m} (id 0x{m:03X})" for m in silent)
+            raise DriverFault(f"mit-can: {names} on {self._where} does not answer")
+        self._raise_motor_error()
+
+    def _disable(self) -> None:
+        if self._bus is None:
+            return
+        timeout = self.settings.enable_timeout_ms / 1000.0
+        problems = []
+        for frames in (self._zero_frames, [EXIT_MOTOR_MODE] * self.joints):
+            try:
+                self._exchange(frames, timeout)
+            except DriverFault as exc:
+                problems.append(str(exc))
+        if problems:
+            raise DriverFault(problems[0])
+
+    def _read(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        q[:] = self._q
+        qd[:] = self._qd
+        tau[:] = self._tau
+
+    def _write(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+    ) -> None:
+        if self._fault is not None:
+            raise DriverFault(self._fault)
+        try:
+            self._tick(q_ref, qd_ref, kp, kd, tau_ff)
+        except DriverFault as exc:
+            self._fail(str(exc))
+
+    def _tick(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+    ) -> None:
+        self._drain_late()
+        try:
+            self._packer.pack(q_ref, qd_ref, kp, kd, tau_ff)
+        except ValueError as exc:
+            raise DriverFault(f"mit-can: command not finite ({exc})") from None
+        got = self._got
+        for j, msg in enumerate(self._messages):
+            got[j] = False
+            self._send(msg)
+        self._collect(self.settings.reply_timeout_us * 1e-6)
+        consecutive = self._consecutive
+        for j in range(self.joints):
+            if got[j]:
+                consecutive[j] = 0
+                continue
+            self._missed += 1
+            consecutive[j] += 1
+            if consecutive[j] > self.settings.max_missed:
+                raise DriverFault(
+                    f"mit-can: motor {self.motor_ids[j]}: {consecutive[j]} consecutive replies "
+                    f"missed (watchdog, max_missed = {self.settings.max_missed})"
+                )
+        self._raise_motor_error()
+
+    # -- bus work ---------------------------------------------------------------------------
+
+    def _send(self, msg: can.Message) -> None:
+        assert self._bus is not None
+        try:
+            self._bus.send(msg, timeout=0.01)
+        except can.CanError as exc:
+            raise DriverFault(
+                f"mit-can: cannot send to motor {msg.arbitration_id} on {self._where}: {exc}"
+            ) from exc
+        self._sent += 1
+
+    def _exchange(self, frames: list[bytes], timeout: float) -> set[int]:
+        """Send one frame to each motor and collect replies; the joints that answered."""
+        got = self._got
+        for j, data in enumerate(frames):
+            got[j] = False
+            msg = can.Message(arbitration_id=self.motor_ids[j], data=data, is_extended_id=False)
+            self._send(msg)
+        self._collect(timeout)
+        return {j for j in range(self.joints) if got[j]}
+
+    def _collect(self, timeout: float) -> None:
+        """Take replies until every motor answered or the deadline (see the module docstring)."""
+        bus = self._bus
+        assert bus is not None
+        got = self._got
+        if self._lockstep and self._emulator is not None:
+            emulator = self._emulator
+            limit = self.settings.lockstep_timeout_ms / 1000.0
+            if not emulator.wait_handled(self._sent, limit):
+                if emulator.error is not None:
+                    raise DriverFault(f"mit-can: the emulator failed: {emulator.error!r}")
+                raise DriverFault(f"mit-can: the emulator did not answer within {limit:g} s")
+            while (msg := bus.recv(timeout=0.0)) is not None:
+                self._take(msg)
+            return
+        deadline = time.perf_counter() + timeout
+        while not all(got):
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return
+            msg = bus.recv(timeout=remaining)
+            if msg is None:
+                return
+            self._take(msg)
+
+    def _drain_late(self) -> None:
+        bus = self._bus
+        assert bus is not None
+        while (msg := bus.recv(timeout=0.0)) is not None:
+            if self._take(msg):
+                self._late += 1
+
+    def _take(self, msg: can.Message) -> bool:
+        """Use one received frame; True if it was one of our motors' replies."""
+        if msg.arbitration_id != self.settings.host_id or msg.is_extended_id or (
+            msg.is_error_frame or msg.is_remote_frame
+        ):
+            self._foreign += 1
+            return False
+        data = msg.data
+        reply = self._unpacker.unpack(data)
+        if reply is None:
+            self._malformed += 1
+            return False
+        j, p, v, t = reply
+        if self._seen[j]:
+            # Unwrap: a jump of more than half the range is the counter wrapping.
+            jump = p - self._raw_p[j]
+            half = 0.5 * self._span[j]
+            if jump > half:
+                self._turns[j] -= self._span[j]
+            elif jump < -half:
+                self._turns[j] += self._span[j]
+        else:
+            self._seen[j] = True
+        self._raw_p[j] = p
+        self._q[j] = p + self._turns[j]
+        self._qd[j] = v
+        self._tau[j] = t
+        self._got[j] = True
+        if len(data) == 8 and data[7]:
+            self._error[j] = data[7]
+        return True
+
+    def _raise_motor_error(self) -> None:
+        for j, code in enumerate(self._error):
+            if code:
+                raise DriverFault(f"mit-can: motor {self.motor_ids[j]}: {error_reason(code)}")
+
+    def _fail(self, reason: str) -> None:
+        """Put every motor safe (zero command, exit motor mode), remember why, raise.
+
+        Later writes raise the same fault, so a caller that tries to brake through the driver
+        learns at once that the motors are no longer in motor mode."""
+        self._fault = reason
+        if self._bus is not None:
+            saved = self._error[:]
+            try:
+                self._disable()
+            except DriverFault:
+                pass  # the first reason is the one that matters
+            self._error = saved
+        raise DriverFault(reason)
+
+
+def check_config(config: RunConfig, ranges: list[MotorRanges]) -> None:
+    """Checks the bus cannot make: ids, and gains and torques within the motors' ranges."""
+    mc = config.driver.mit_can
+    ids = list(mc.motor_ids)
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"driver.mit_can.motor_ids: must be unique, got {ids}")
+    if len({m & 0xFF for m in ids}) != len(ids):
+        raise ConfigError(
+            "driver.mit_can.motor_ids: replies carry the id's low byte only; these collide"
+        )
+    if mc.host_id in ids:
+        raise ConfigError(f"driver.mit_can.host_id: {mc.host_id} is also a motor id")
+    if len(ranges) != config.joints:
+        raise ConfigError(f"driver.mit_can.models: needs one entry per joint ({config.joints})")
+    for section in ("learning", "reset"):
+        gains = getattr(config, section)
+        for key, top in (("kp", "kp_max"), ("kd", "kd_max")):
+            for j, value in enumerate(getattr(gains, key)):
+                limit = getattr(ranges[j], top)
+                if value > limit:
+                    raise ConfigError(
+                        f"{section}.{key}[{j}]: {value:g} exceeds the range of motor "
+                        f"{mc.models[j]} (0..{limit:g}); the protocol cannot send it"
+                    )
+    for j, value in enumerate(config.arm.limits.torque):
+        if value > ranges[j].t_max:
+            raise ConfigError(
+                f"arm.limits.torque[{j}]: {value:g} N m exceeds the range of motor "
+                f"{mc.models[j]} (+-{ranges[j].t_max:g} N m)"
+            )
