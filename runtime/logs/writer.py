@@ -242,7 +242,12 @@ class RunLogger:
         return value
 
     def _death_reason(self, what: str) -> str:
-        code = None if self._proc is None else self._proc.poll()
+        code = None
+        if self._proc is not None:
+            try:  # a broken pipe may be seen just before the process can be reaped
+                code = self._proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
         how = "is gone" if code is None else f"died (exit status {code})"
         return f"log writer process {how} during {what}; the trial's log is incomplete"
 
