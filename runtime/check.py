@@ -208,8 +208,12 @@ def parse_linear_plant(data: dict | None, source: str = "<dict>") -> LinearPlant
 
 def _vector(table: dict, key: str, source: str, n: int) -> np.ndarray:
     raw = table[key]
-    if not isinstance(raw, list) or len(raw) != n or not all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in raw
+    if (
+        not isinstance(raw, list)
+        or len(raw) != n
+        or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in raw
+        )
     ):
         raise ConfigError(f"{source}: {TABLE}.{key}: must be a list of {n} finite numbers")
     return np.asarray(raw, dtype=np.float64)
@@ -278,9 +282,7 @@ def format_check(report: dict) -> str:
         if report["contracts"]
         else "not below 1: the error need not shrink every iteration"
     )
-    rate = (
-        "converges" if report["converges"] else "does NOT converge (asymptotic rate >= 1)"
-    )
+    rate = "converges" if report["converges"] else "does NOT converge (asymptotic rate >= 1)"
     s = ", ".join(f"{v:g}" for v in report["s"])
     return "\n".join(
         [

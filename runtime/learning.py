@@ -220,9 +220,7 @@ class Learner:
                 raise RecordNotLearnable(f"record.{name}: non-finite measurements")
 
 
-def make_learner(
-    config: RunConfig, desired: DesiredPath, model: ArmModel | None = None
-) -> Learner:
+def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None = None) -> Learner:
     """The learner ``config.learning.law`` asks for, on ``desired`` with ``make_model(config)``.
 
     ``model`` overrides the configured one (tests, or a model already built).

@@ -95,8 +95,6 @@ class ExampleResult:
         }
 
 
-
-
 def run_example_1(
     law: str = "mac", iterations: int = EXAMPLE1_ITERATIONS, progress: Progress | None = None
 ) -> ExampleResult:
