@@ -136,7 +136,7 @@ def test_part_file_is_flushed_while_the_trial_runs(logger):
     part = logger.run_dir / "trial-0000.mcap.part"
     ticks = []
     with open(part, "rb") as f, pytest.raises(EndOfFile):
-        for _, channel, message in NonSeekingReader(f).iter_messages():
+        for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
             if channel.topic == ch.TIMING:
                 ticks.append(message.sequence)
     assert ticks == list(range(300)), "every completed tick is on disk within 250 ms"
