@@ -139,8 +139,8 @@ def load_arm(
     """Load ``urdf`` with a fixed base at the origin; return the body and its movable joints.
 
     Damping is set to zero on every link (PyBullet's default of 0.04 would add a drag the
-    equations don't have) and the default velocity motors are switched off, so that torque
-    control acts alone.
+    equations don't have), sleeping is disabled, and the default velocity motors are switched
+    off, so that torque control acts alone.
     """
     try:
         body = pybullet.loadURDF(
@@ -167,6 +167,12 @@ def load_arm(
             body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
             physicsClientId=client,
         )
+    # Bullet puts slow bodies to sleep: a resting or slowly creeping arm would freeze and then
+    # ignore small torques (measured: an arm creeping at 1e-4 rad/s stopped after 2 s).
+    pybullet.changeDynamics(
+        body, -1, activationState=pybullet.ACTIVATION_STATE_DISABLE_SLEEPING,
+        physicsClientId=client,
+    )
     pybullet.setJointMotorControlArray(
         body, movable, pybullet.VELOCITY_CONTROL, forces=[0.0] * joints, physicsClientId=client
     )
