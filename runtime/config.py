@@ -113,6 +113,9 @@ class LearningConfig:
 @dataclass(frozen=True)
 class SafetyConfig:
     envelope_deg: float = spec(30.0, min=0.0, exclusive_min=True, help="max tracking error")
+    reset_envelope_deg: float = spec(
+        20.0, min=0.0, exclusive_min=True, help="max error from the reset move and settle hold"
+    )
     torque_margin: float = spec(1.0, min=1.0, help="abort when |tau| > margin * limit")
 
 

@@ -38,17 +38,31 @@ def desired_path(config: RunConfig) -> DesiredPath:
     )
 
 
-def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
-    """The torques the path needs by the full model with the modelled parameters, N m."""
+def full_model(config: RunConfig):
+    """The best model at hand: the configured one with every term (gravity, Coriolis) kept.
+
+    The learner may use an inertia-only model (the paper's eq. 25); checks and the hold torque
+    before the first trial should not leave out gravity.
+    """
     m = config.model
     if m.kind == "urdf":
         from runtime.urdf_model import UrdfArm
 
-        model = UrdfArm(config)
-    else:
-        gravity = GRAVITY if config.arm.plane == "vertical" else 0.0
-        model = TwoLinkArm(m.m1, m.m2, m.l, gravity=gravity, inertia_only=False)
-    return model.inverse_dynamics(desired.q, desired.qd, desired.qdd)
+        return UrdfArm(config)
+    gravity = GRAVITY if config.arm.plane == "vertical" else 0.0
+    return TwoLinkArm(m.m1, m.m2, m.l, gravity=gravity, inertia_only=False)
+
+
+def holding_torque(config: RunConfig, q: np.ndarray) -> np.ndarray:
+    """The modelled torque that holds the arm at rest at ``q`` (the settle's first guess), N m."""
+    q = np.asarray(q, float)[None, :]
+    zeros = np.zeros_like(q)
+    return full_model(config).inverse_dynamics(q, zeros, zeros)[0]
+
+
+def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
+    """The torques the path needs by the full model with the modelled parameters, N m."""
+    return full_model(config).inverse_dynamics(desired.q, desired.qd, desired.qdd)
 
 
 def check_task(config: RunConfig, desired: DesiredPath) -> dict:

@@ -38,6 +38,7 @@ from runtime.errors import (
 )
 from runtime.learning import Learner
 from runtime.loop import Loop, StopFlag, realtime_section
+from runtime.preflight import holding_torque
 from runtime.safety import SafetyMonitor
 from runtime.trial import DesiredPath, Plan, Record, trial_summary
 
@@ -94,8 +95,15 @@ class Sequencer:
             torque_margin=config.safety.torque_margin,
             joint_names=driver.joint_names,
         )
+        # Resets sag and overshoot more than a learned trial tracks: a wider envelope there.
+        self.reset_safety = SafetyMonitor(
+            limits,
+            envelope=math.radians(config.safety.reset_envelope_deg),
+            torque_margin=config.safety.torque_margin,
+            joint_names=driver.joint_names,
+        )
         self.state = JointState.zeros(driver.joints)
-        self.hold_bias = np.zeros(driver.joints)
+        self.hold_bias = holding_torque(config, desired.start)
         self._notice_given = False
 
     @property
@@ -110,7 +118,12 @@ class Sequencer:
 
     # -- playing through the loop ----------------------------------------------------------
 
-    def _play(self, record: Record, reference: np.ndarray | None = None, safe: bool = True):
+    def _play(
+        self,
+        record: Record,
+        reference: np.ndarray | None = None,
+        safety: SafetyMonitor | None = None,
+    ) -> Record:
         realtime = self.loop.clock.realtime
         section = (
             realtime_section(self.config.loop.realtime_priority, self.config.loop.cpu)
@@ -121,7 +134,7 @@ class Sequencer:
             if report is not None and report.notice and not self._notice_given:
                 self._notice_given = True
                 self.on_notice(report.notice)
-            return self.loop.play(record, self.safety if safe else None, reference)
+            return self.loop.play(record, safety, reference)
 
     def _plan_from_path(
         self, q: np.ndarray, qd: np.ndarray, kp: np.ndarray, kd: np.ndarray, bias: np.ndarray
@@ -152,7 +165,7 @@ class Sequencer:
         )
         kp, kd = np.asarray(cfg.kp, float), np.asarray(cfg.kd, float)
         plan, path = self._plan_from_path(q, qd, kp, kd, self.hold_bias)
-        record = self._play(Record.allocate(plan, path), reference=q)
+        record = self._play(Record.allocate(plan, path), reference=q, safety=self.reset_safety)
         if not record.complete:
             return f"reset move: {record.abort_reason}"
         return self._settle(start, kp)
@@ -168,7 +181,7 @@ class Sequencer:
             plan, path = self._plan_from_path(
                 q_hold, qd_hold, kp, np.asarray(cfg.kd, float), self.hold_bias
             )
-            record = self._play(Record.allocate(plan, path))
+            record = self._play(Record.allocate(plan, path), safety=self.reset_safety)
             if not record.complete:
                 return f"settle: {record.abort_reason}"
             elapsed += SETTLE_CHUNK_S
@@ -204,7 +217,7 @@ class Sequencer:
         reason, signum = stop.reason, stop.signal
         stop.reason = None
         try:
-            self._play(Record.allocate(plan, path), safe=False)
+            self._play(Record.allocate(plan, path))
         finally:
             stop.reason, stop.signal = reason, signum
 
@@ -240,7 +253,7 @@ class Sequencer:
         if self.status is not None:
             self.status.start_telemetry(record)
         try:
-            self._play(record)
+            self._play(record, safety=self.safety)
         finally:
             if self.status is not None:
                 self.status.stop_telemetry()
