@@ -185,8 +185,10 @@ class Sequencer:
             if not record.complete:
                 return f"settle: {record.abort_reason}"
             elapsed += SETTLE_CHUNK_S
-            error = start - record.q[-1]
-            speed = np.abs(record.qd[-1])
+            # Judge the end of the chunk by its mean, so sensor noise does not defeat settling.
+            tail = slice(-max(1, ticks // 5), None)
+            error = start - record.q[tail].mean(axis=0)
+            speed = np.abs(record.qd[tail].mean(axis=0))
             if np.all(np.abs(error) <= tolerance) and np.all(speed <= cfg.settle_velocity):
                 return None
             # Integral action on the static error: the extra torque the stiffness would need.
