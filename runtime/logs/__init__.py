@@ -6,6 +6,15 @@
 - ``runtime.logs.channels``: topics, schema names and the shipped JSON Schemas.
 """
 
+from runtime.logs.reader import RunLog, TrialLog, read_run, read_trial, resume_point
 from runtime.logs.writer import LogWriterError, RunLogger
 
-__all__ = ["LogWriterError", "RunLogger"]
+__all__ = [
+    "LogWriterError",
+    "RunLog",
+    "RunLogger",
+    "TrialLog",
+    "read_run",
+    "read_trial",
+    "resume_point",
+]
