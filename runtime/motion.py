@@ -39,6 +39,9 @@ from runtime.trial import DesiredPath
 
 ArrayLike = np.ndarray | Sequence[float] | float
 
+MAX_DURATION_S = 3600.0
+"""Longest motion computed: a longer one means limits far too low, and would fill the memory."""
+
 Motion = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """``(t, q, qd, qdd)``: times (K+1,) in s and joint arrays (K+1, n)."""
 
@@ -74,10 +77,16 @@ def _calculate(otg: Ruckig, inp: InputParameter, what: str) -> Trajectory:
     try:
         result = otg.calculate(inp, trajectory)
     except RuckigError as exc:
-        reason = str(exc).strip().splitlines()[0].removeprefix("[ruckig] ").strip()
-        raise BadInput(f"motion: ruckig cannot compute {what}: {reason}") from exc
+        reason = str(exc).strip().splitlines()[0].removeprefix("[ruckig] ")
+        reason = reason.strip().removesuffix(":").removesuffix(" input").replace("dof", "joint")
+        raise BadInput(f"motion: ruckig cannot compute {what} ({reason})") from exc
     if result not in (Result.Working, Result.Finished):
-        raise BadInput(f"motion: ruckig cannot compute {what}: {result.name}")
+        raise BadInput(f"motion: ruckig cannot compute {what} ({result.name})")
+    if not trajectory.duration <= MAX_DURATION_S:
+        raise BadInput(
+            f"motion: {what} would last {trajectory.duration:.3g} s (over {MAX_DURATION_S:g} s):"
+            " are the limits far too low?"
+        )
     return trajectory
 
 
