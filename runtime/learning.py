@@ -8,13 +8,15 @@ plant and the arm):
     u_{k+1}  = g(xL_{k+1}, d/dt xL_{k+1}; lambdaM)        (7)   mac_input
 
 ``d/dt xL`` is ``time_derivative``: second-order central differences inside the trial and
-second-order one-sided differences at its two ends (``np.gradient(..., edge_order=2)``). The
-ends matter because the paper's path starts and stops with a non-zero acceleration (eq. 23:
-``thetaddot(0) = 5``, ``thetaddot(T) = -5`` rad/s^2): a first-order end difference is wrong there
-by ``dt/2 * x'''``-sized amounts in every trial, which the law then "learns" as if the plant had
-caused them. The second-order rule is exact for the quadratic desired velocity of eq. (23) and
-``O(dt^2)`` for the measured part, so Example 2 reproduces the paper (18 iterations, within the
-paper's 17) and Example 1's MAC stays within tolerance after 4.
+second-order one-sided differences at its two ends (``np.gradient(..., edge_order=2)``). Why:
+the paper's path starts and stops with a non-zero acceleration (eq. 23: ``thetaddot(0) = 5``,
+``thetaddot(T) = -5`` rad/s^2, where the feedforward jumps), and ``xL``'s derivative feeds the
+model directly, so the ends need the same order of accuracy as the inside. The second-order rule
+is exact for eq. (23)'s quadratic desired velocity and ``O(dt^2)`` for the measured part, and it
+uses only the record (no closed form of ``xD`` inside the law, so any task works). Measured at
+1 kHz: Example 2 below 1 degree after 18 iterations (paper: 17), Example 1 within 0.005 after 4
+(paper: 5); first-order ends or a backward difference give the same counts at this rate (errors
+differ by under 1e-4), so the choice is about staying accurate at lower rates, not about tuning.
 
 On the arm, ``x = (q, qd)`` and the learned velocity ``qdL`` is learned from the *measured*
 velocity error as the paper's state error says (``S`` acts on both halves of ``e``), then
