@@ -1,4 +1,4 @@
-"""Models g: the two-link arm (eqs. 20, 22 as corrected, 25), the LTV inverse (eq. 9), make_model."""
+"""Models g: the two-link arm (eqs. 20, 22 corrected, 25), the LTV inverse (9), make_model."""
 
 import numpy as np
 import pytest
@@ -19,7 +19,10 @@ from runtime.tasks import sample_times
 TRUE = TwoLinkArm(m1=2.0, m2=2.0, l=0.5)
 
 
-@pytest.mark.parametrize("arm", [TRUE, TwoLinkArm(m1=1.5, m2=1.5, l=0.4), TwoLinkArm(3.0, 0.5, 1.2)])
+ARMS = [TRUE, TwoLinkArm(m1=1.5, m2=1.5, l=0.4), TwoLinkArm(3.0, 0.5, 1.2)]
+
+
+@pytest.mark.parametrize("arm", ARMS)
 def test_mass_matrix_is_symmetric_positive_definite(arm):
     q = np.random.default_rng(7).uniform(-np.pi, np.pi, size=(500, 2))
     d = arm.mass_matrix(q)
@@ -73,7 +76,7 @@ def test_arm_state_space_inverse_reads_the_velocity_half():
     np.testing.assert_allclose(u, arm.inverse_dynamics(q, qd, qdd))
 
 
-def test_polynomial_matrix_is_example_1s_A():
+def test_polynomial_matrix_evaluates_example_1s_a_of_t():
     A = PolynomialMatrix(np.array([[[0, 1], [-2, -3]], [[0, 0], [-5, -2]]], dtype=float))
     values = A(np.array([0.0, 0.5, 1.0]))
     assert values.shape == (3, 2, 2)
