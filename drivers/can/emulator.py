@@ -250,8 +250,6 @@ class MotorEmulator:
         self._silent: set[int] = set(faults.silent)
         self._error_code = [0] * n
         self._error_at: dict[int, tuple[int, int]] = {}
-        if faults.error_motor:
-            self.set_error(faults.error_motor, faults.error_code, after_ticks=faults.error_after)
         self._held: list[can.Message] = []  # lockstep: delayed replies for the next tick
         self._timed: list[tuple[float, int, can.Message]] = []  # real time: (due, seq, msg)
         self._seq = 0
@@ -261,6 +259,8 @@ class MotorEmulator:
         self.stats = EmulatorStats()
         self._handled = 0
         self._cond = threading.Condition()
+        if faults.error_motor:
+            self.set_error(faults.error_motor, faults.error_code, after_ticks=faults.error_after)
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
