@@ -31,8 +31,10 @@ Laws (``config.learning.law``):
   measured; ``arimoto-pd`` adds ``gamma_p e_k``. Reference ``(qD, qdD)``, same first plan as mac.
 
 An optional zero-phase low-pass filter (``learning.filter_hz``, 0 = off) smooths each update's
-increment (``S e`` or the Arimoto increment) along time before it is added; zero-phase so it
-delays nothing, which a learning update over a whole trial can afford.
+change along time before it is applied: the change of the reference ``xL_{k+1} - xL_k`` (for
+the open-loop trial 0 that includes ``x_0 - xD``, so measurement ripple in ``x_0`` is filtered
+too) or the Arimoto increment. Zero-phase (forwards and backwards) so it delays nothing, which
+an update computed between trials over the whole trial can afford.
 """
 
 from __future__ import annotations
@@ -165,13 +167,13 @@ class Learner:
         n = self.joints
         measured = np.hstack([record.q, record.qd])
         target = np.hstack([desired.q, desired.qd])
-        if plan.trial == 0 and self.pure_feedforward:
-            base = measured
-        else:
-            base = np.hstack([plan.q_ref, plan.qd_ref])
+        reference = np.hstack([plan.q_ref, plan.qd_ref])
         step = np.concatenate([self.s, self.s]) * state_error(target, measured)
-        step = self._filtered(step)
-        learned = base + step
+        if plan.trial == 0 and self.pure_feedforward:
+            # base = x_0, written as the played reference plus the change, so that the optional
+            # filter acts on the whole change of the reference (x_0's own ripple included).
+            step = (measured - reference) + step
+        learned = learned_state(reference, self._filtered(step), 1.0)
         tau_ff = mac_input(ArmStateSpace(self.model, n), learned, desired.period)
         return self._plan(plan.trial + 1, learned[:, :n], learned[:, n:], tau_ff)
 
