@@ -6,12 +6,12 @@ gravity for ``config.arm.plane`` as the ``sim`` driver applies it, and answers
 ``runtime.models.TwoLinkArm``).
 
 Which parameters: a URDF carries its own masses, inertias and lengths, and those are the model's.
-The one exception is the packaged two-link URDF (``model.urdf = "two_link"``, its file name or
+The one exception is the packaged two-link URDF (``model.urdf = "two_link"`` or its installed
 path): it is the *true* arm, so the model rebuilds it with ``config.model``'s ``m1``, ``m2`` and
 ``l`` (Table I's modelled values by default), keeping uniform links. For any other URDF
 ``m1, m2, l`` are ignored; write the modelled parameters into the file.
 
-PyBullet has no batch call, so samples are computed one by one in a Python loop (about 10 us
+PyBullet has no batch call, so samples are computed one by one in a Python loop (about 2 us
 each): this runs between trials, never on the tick path.
 """
 

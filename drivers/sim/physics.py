@@ -76,13 +76,20 @@ def packaged_urdf() -> Path:
 
 
 def is_packaged_urdf(name: str) -> bool:
-    """True for "" and for names of the packaged two-link URDF ("two_link", its file or path)."""
-    if name in ("", "two_link", PACKAGED_URDF_NAME):
+    """True for "" and "two_link" (names of the packaged two-link URDF) and for its path."""
+    if name in ("", "two_link"):
         return True
     try:
-        return Path(name).resolve() == packaged_urdf().resolve()
+        return Path(name).expanduser().resolve() == packaged_urdf().resolve()
     except OSError:
         return False
+
+
+def _set(root: ET.Element, path: str, attribute: str, value: float | str) -> None:
+    element = root.find(path)
+    if element is None:
+        raise RuntimeError(f"the packaged URDF has no {path}")  # a packaging bug, not input
+    element.set(attribute, value if isinstance(value, str) else repr(float(value)))
 
 
 def two_link_urdf_text(m1: float, m2: float, l: float) -> str:  # noqa: E741 - the paper's symbol
@@ -91,24 +98,17 @@ def two_link_urdf_text(m1: float, m2: float, l: float) -> str:  # noqa: E741 - t
     Used for models with *modelled* parameters (Table I's ``m1M, m2M, lM``): link i's centre of
     mass sits at l/2, its inertia about it is ``m l^2 / 12``, joint 2 and the tip at l.
     """
-    tree = ET.parse(packaged_urdf())
-    root = tree.getroot()
+    root = ET.parse(packaged_urdf()).getroot()
     for name, mass in (("link1", m1), ("link2", m2)):
-        inertial = root.find(f"./link[@name='{name}']/inertial")
-        assert inertial is not None, "packaged URDF lost its inertial block"
-        inertial.find("origin").set("xyz", f"{l / 2!r} 0 0")  # type: ignore[union-attr]
-        inertial.find("mass").set("value", repr(float(mass)))  # type: ignore[union-attr]
-        rod = mass * l**2 / 12
-        inertia = inertial.find("inertia")
-        assert inertia is not None
-        inertia.set("iyy", repr(rod))
-        inertia.set("izz", repr(rod))
-        visual = root.find(f"./link[@name='{name}']/visual")
-        if visual is not None:
-            visual.find("origin").set("xyz", f"{l / 2!r} 0 0")  # type: ignore[union-attr]
-            visual.find("geometry/cylinder").set("length", repr(l))  # type: ignore[union-attr]
+        link = f"./link[@name='{name}']"
+        _set(root, f"{link}/inertial/origin", "xyz", f"{l / 2!r} 0 0")
+        _set(root, f"{link}/inertial/mass", "value", mass)
+        _set(root, f"{link}/inertial/inertia", "iyy", mass * l**2 / 12)
+        _set(root, f"{link}/inertial/inertia", "izz", mass * l**2 / 12)
+        _set(root, f"{link}/visual/origin", "xyz", f"{l / 2!r} 0 0")
+        _set(root, f"{link}/visual/geometry/cylinder", "length", l)
     for joint in ("elbow", "tip_joint"):
-        root.find(f"./joint[@name='{joint}']/origin").set("xyz", f"{l!r} 0 0")  # type: ignore[union-attr]
+        _set(root, f"./joint[@name='{joint}']/origin", "xyz", f"{l!r} 0 0")
     return ET.tostring(root, encoding="unicode")
 
 
@@ -125,7 +125,8 @@ def resolve_urdf(name: str, where: str) -> Path:
 def base_orientation(plane: str) -> tuple[float, float, float, float]:
     """Base quaternion: vertical turns base +y to world +z (up), horizontal keeps z up."""
     if plane == "vertical":
-        return tuple(pybullet.getQuaternionFromEuler((math.pi / 2, 0.0, 0.0)))  # type: ignore[return-value]
+        x, y, z, w = pybullet.getQuaternionFromEuler((math.pi / 2, 0.0, 0.0))
+        return (x, y, z, w)
     return (0.0, 0.0, 0.0, 1.0)
 
 
