@@ -95,6 +95,8 @@ class MitCanDriver(Driver):
         self._messages: list[can.Message] = []
         self._sent = 0  # frames sent to our motors (lockstep synchronisation)
         self._lockstep = False
+        # python-can's virtual bus puts a frame in every receiver's queue inside send().
+        self._synchronous_delivery = settings.interface == "virtual"
 
         # Measured state (unwrapped position), and the unwrapping bookkeeping.
         self._q = np.zeros(n)
@@ -126,9 +128,7 @@ class MitCanDriver(Driver):
             velocity=np.asarray(arm.velocity, float),
             torque=np.asarray(arm.torque, float),
         )
-        return cls(
-            tuple(config.arm.joints), limits, config.period, mc, ranges, run_config=config
-        )
+        return cls(tuple(config.arm.joints), limits, config.period, mc, ranges, run_config=config)
 
     # -- what the driver counted --------------------------------------------------------------
 
@@ -170,9 +170,7 @@ class MitCanDriver(Driver):
                 self._emulator.start()
                 self._lockstep = self._emulator.mode == "lockstep"
             self._bus = open_bus(mc)
-            self._bus.set_filters(
-                [{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}]
-            )
+            self._bus.set_filters([{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}])
         except BaseException:
             self._close()
             raise
@@ -308,7 +306,9 @@ class MitCanDriver(Driver):
                 raise DriverFault(f"mit-can: the emulator did not answer within {limit:g} s")
             while (msg := bus.recv(timeout=0.0)) is not None:
                 self._take(msg)
-            return
+            if self._synchronous_delivery or all(got):
+                return
+            # A kernel bus (vcan) delivers the emulator's replies a little after it sent them.
         deadline = time.perf_counter() + timeout
         while not all(got):
             remaining = deadline - time.perf_counter()
@@ -328,8 +328,10 @@ class MitCanDriver(Driver):
 
     def _take(self, msg: can.Message) -> bool:
         """Use one received frame; True if it was one of our motors' replies."""
-        if msg.arbitration_id != self.settings.host_id or msg.is_extended_id or (
-            msg.is_error_frame or msg.is_remote_frame
+        if (
+            msg.arbitration_id != self.settings.host_id
+            or msg.is_extended_id
+            or (msg.is_error_frame or msg.is_remote_frame)
         ):
             self._foreign += 1
             return False

@@ -511,8 +511,13 @@ class MotorEmulator:
         p = (self._q[j] - self._zero_offset[j] - r.p_min) % r.position_span + r.p_min
         if self.reply_length == 8:
             data = pack_reply(
-                motor_id, p, self._qd[j], self._tau[j], r,
-                temperature=self.temperature_c, error=self._error_code[j],
+                motor_id,
+                p,
+                self._qd[j],
+                self._tau[j],
+                r,
+                temperature=self.temperature_c,
+                error=self._error_code[j],
             )
         else:
             data = pack_reply(motor_id, p, self._qd[j], self._tau[j], r)

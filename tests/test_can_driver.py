@@ -1,0 +1,237 @@
+"""Hardware in the loop: the mit-can driver against the motor emulator on python-can's virtual bus.
+
+Every test uses its own channel name, so buses of different tests never meet.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from drivers import get_driver
+from drivers.base import JointCommand, JointState
+from drivers.can.driver import MitCanDriver
+from drivers.can.mit import MOTOR_MODELS, pack_reply
+from runtime.config import RunConfig, load_config
+from runtime.errors import EXIT_SAFETY, ConfigError, DriverFault
+
+
+def config(**changes: object) -> RunConfig:
+    base = load_config("can-emulated")
+    return base.replace(**{"driver.mit_can.channel": f"test-drv-{uuid.uuid4().hex}", **changes})
+
+
+def hold(kp: tuple[float, float] = (100.0, 40.0), tau: tuple[float, float] = (0.0, 0.0)):
+    return JointCommand(np.zeros(2), np.zeros(2), np.array(kp), np.array([5.0, 2.0]), np.array(tau))
+
+
+def swing(ticks: int) -> list[JointCommand]:
+    """A smooth 1 Hz swing of both joints with stiff-ish gains (a tick's commands)."""
+    t = np.arange(ticks) * 1e-3
+    out = []
+    for ti in t:
+        q = 0.3 * np.sin(2 * np.pi * ti) * np.ones(2)
+        qd = 0.6 * np.pi * np.cos(2 * np.pi * ti) * np.ones(2)
+        out.append(
+            JointCommand(
+                q, qd, np.array([150.0, 60.0]), np.array([5.0, 2.0]), np.array([20.0, 5.0])
+            )
+        )
+    return out
+
+
+def play(driver: MitCanDriver, commands: list[JointCommand]) -> tuple[np.ndarray, list[int]]:
+    """Read then write each tick, as the loop does; the positions read and misses per tick."""
+    state = JointState.zeros(driver.joints)
+    q = np.zeros((len(commands), driver.joints))
+    missed = []
+    for i, cmd in enumerate(commands):
+        driver.read(state)
+        q[i] = state.q
+        before = driver.missed_replies
+        driver.write(cmd)
+        missed.append(driver.missed_replies - before)
+    return q, missed
+
+
+def test_registered_and_rejects_what_the_protocol_cannot_send() -> None:
+    assert get_driver("mit-can") is MitCanDriver
+    with pytest.raises(ConfigError, match=r"learning\.kd\[0\]: 30 exceeds .* AK10-9 \(0\.\.5\)"):
+        MitCanDriver.from_config(load_config("default").replace(**{"driver.name": "mit-can"}))
+    with pytest.raises(ConfigError, match="unknown motor model"):
+        MitCanDriver.from_config(config(**{"driver.mit_can.models": ["AK10-9", "AK99"]}))
+    with pytest.raises(ConfigError, match="must be unique"):
+        MitCanDriver.from_config(config(**{"driver.mit_can.motor_ids": [3, 3]}))
+    with pytest.raises(ConfigError, match=r"arm\.limits\.torque\[1\]"):
+        MitCanDriver.from_config(config(**{"arm.limits.torque": [60.0, 20.0]}))
+
+
+def test_enable_holds_and_disable_leaves_every_motor_safe() -> None:
+    driver = MitCanDriver.from_config(config())
+    with driver:
+        emulator = driver.emulator
+        assert emulator is not None and emulator.alive
+        driver.enable()
+        assert all(emulator.in_motor_mode(m) for m in (1, 2))
+        q, missed = play(driver, [hold(tau=(19.6, 4.9))] * 300)
+        state = driver.read(JointState.zeros(2))
+    assert not emulator.alive  # close stops the in-process emulator
+    for m in (1, 2):
+        assert not emulator.in_motor_mode(m)
+        assert emulator.command_of(m) == (0.0, 0.0, 0.0, 0.0, 0.0)
+        assert emulator.last_frame[m] == bytes.fromhex("FFFFFFFFFFFFFFFD")
+    assert sum(missed) == 0 and driver.missed_replies == 0
+    # Gravity fed forward (level arm): the hold stays within a few mrad of 0 ...
+    assert np.abs(q[-50:]).max() < 0.02
+    # ... and the reported torque is the motor's (about the gravity torque at rest).
+    assert state.tau[0] == pytest.approx(19.6, abs=1.5)
+
+
+def test_dropped_replies_are_counted_and_tracking_holds() -> None:
+    commands = swing(1500)
+    runs = {}
+    for drop in (0.0, 0.05):
+        driver = MitCanDriver.from_config(config(**{"driver.mit_can.faults.drop": drop}))
+        with driver:
+            driver.enable()
+            runs[drop] = play(driver, commands), driver.missed_replies
+    (q_ok, _), missed_ok = runs[0.0]
+    (q_drop, per_tick), missed = runs[0.05]
+    assert missed_ok == 0
+    # Two motors, 1500 ticks, 5 %: about 150 missed replies (seeded, so exactly reproducible).
+    assert 100 <= missed <= 200 and sum(per_tick) == missed
+    # The motors close their loop themselves: the arm moves the same; a missed reply only
+    # leaves the previous tick's reading in place, so the readings differ by one tick's motion.
+    step = np.abs(np.diff(q_ok, axis=0)).max()
+    assert np.abs(q_drop - q_ok).max() <= 6 * step
+    hits = np.isclose(q_drop, q_ok, atol=2 * MOTOR_MODELS["AK10-9"].position_step()).all(axis=1)
+    assert hits.mean() > 0.85
+    again = MitCanDriver.from_config(config(**{"driver.mit_can.faults.drop": 0.05}))
+    with again:
+        again.enable()
+        q_again, _ = play(again, commands)
+    np.testing.assert_array_equal(q_again, q_drop)  # lockstep: deterministic
+
+
+def test_silent_motor_at_enable_names_it_and_leaves_the_arm_safe() -> None:
+    driver = MitCanDriver.from_config(config(**{"driver.mit_can.faults.silent": [2]}))
+    with driver:
+        emulator = driver.emulator
+        with pytest.raises(DriverFault, match=r"motor 2 \(id 0x002\) .* does not answer") as err:
+            driver.enable()
+        assert err.value.exit_code == EXIT_SAFETY
+        for m in (1, 2):
+            assert not emulator.in_motor_mode(m)
+            assert emulator.last_frame[m] == bytes.fromhex("FFFFFFFFFFFFFFFD")
+            assert emulator.command_of(m) == (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_error_code_aborts_with_its_reason() -> None:
+    changes = {"driver.mit_can.faults.error_motor": 2, "driver.mit_can.faults.error_after": 40}
+    driver = MitCanDriver.from_config(config(**changes))
+    with driver:
+        emulator = driver.emulator
+        driver.enable()
+        with pytest.raises(DriverFault, match="motor 2: over-current"):
+            play(driver, [hold()] * 100)
+        with pytest.raises(DriverFault, match="motor 2: over-current"):
+            driver.write(hold())  # stays faulted: nothing more goes to the motors
+        assert emulator.stats.ticks < 50
+        assert not emulator.in_motor_mode(1) and not emulator.in_motor_mode(2)
+
+
+def test_watchdog_on_consecutive_missed_replies() -> None:
+    driver = MitCanDriver.from_config(config(**{"driver.mit_can.max_missed": 3}))
+    with driver:
+        emulator = driver.emulator
+        driver.enable()
+        play(driver, [hold()] * 20)
+        emulator.set_silent(1)
+        for _ in range(3):
+            driver.write(hold())
+        assert driver.missed_replies == 3
+        with pytest.raises(DriverFault, match="motor 1: 4 consecutive replies missed"):
+            driver.write(hold())
+        assert not emulator.in_motor_mode(1) and not emulator.in_motor_mode(2)
+
+
+def test_malformed_frames_are_ignored_and_counted() -> None:
+    cfg = config()
+    driver = MitCanDriver.from_config(cfg)
+    injector = can.Bus(interface="virtual", channel=cfg.driver.mit_can.channel)
+    try:
+        with driver:
+            driver.enable()
+            play(driver, [hold()] * 10)
+            state = driver.read(JointState.zeros(2)).q.copy()
+            bad = [b"\x01\x02\x03", b"\x01" * 7, pack_reply(9, 5.0, 0, 0, "AK80-9")]
+            for data in bad:
+                injector.send(can.Message(arbitration_id=0, data=data, is_extended_id=False))
+            # Another node's traffic on another identifier is not ours to count.
+            injector.send(can.Message(arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False))
+            play(driver, [hold()] * 10)
+            assert driver.malformed_frames == 3
+            assert driver.missed_replies == 0
+            assert np.abs(driver.read(JointState.zeros(2)).q - state).max() < 0.01
+    finally:
+        injector.shutdown()
+
+
+def test_position_is_unwrapped_across_the_range_ends() -> None:
+    driver = MitCanDriver.from_config(config(**{"arm.plane": "horizontal"}))
+    with driver:
+        emulator = driver.emulator
+        emulator.set_state([12.2, 0.0])
+        driver.enable()
+        spin = JointCommand(
+            np.zeros(2), np.array([4.0, 0.0]), np.zeros(2), np.array([5.0, 2.0]), np.zeros(2)
+        )
+        q, _ = play(driver, [spin] * 600)
+        plant_q = emulator.plant_state()[0]
+    assert plant_q[0] > 12.9  # past the +12.5 rad end of the position range
+    assert np.all(np.diff(q[:, 0]) > -1e-3)  # no jump of -25 rad
+    assert q[-1, 0] == pytest.approx(plant_q[0], abs=0.01)
+
+
+def test_realtime_emulator_at_1khz() -> None:
+    driver = MitCanDriver.from_config(
+        config(
+            **{"driver.mit_can.emulator_mode": "realtime", "driver.mit_can.reply_timeout_us": 800}
+        )
+    )
+    with driver:
+        driver.enable()
+        state = JointState.zeros(2)
+        period = 0.001
+        start = time.perf_counter()
+        for i in range(500):
+            # Sleep, not spin: a spinning loop would hold the GIL the emulator thread needs.
+            remaining = start + i * period - time.perf_counter()
+            if remaining > 0:
+                time.sleep(remaining)
+            driver.read(state)
+            driver.write(hold(tau=(19.6, 4.9)))
+        emulator = driver.emulator
+        assert emulator.stats.ticks > 400
+        # A shared CI machine drops the odd deadline; the bus path itself loses nothing.
+        assert driver.missed_replies < 50
+        assert np.abs(state.q).max() < 0.05
+
+
+def test_socketcan_vcan_when_available() -> None:
+    try:
+        probe = can.Bus(interface="socketcan", channel="vcan0")
+    except (OSError, can.CanError, ImportError):
+        pytest.skip("no socketcan vcan0 on this host")
+    probe.shutdown()
+    driver = MitCanDriver.from_config(
+        config(**{"driver.mit_can.interface": "socketcan", "driver.mit_can.channel": "vcan0"})
+    )
+    with driver:
+        driver.enable()
+        play(driver, [hold()] * 50)
+        assert driver.missed_replies == 0
