@@ -13,7 +13,7 @@ from drivers.base import DriverState, JointCommand, JointState
 from drivers.sim.driver import SimDriver
 from drivers.sim.physics import PyBulletArm
 from runtime.config import RunConfig
-from runtime.errors import ConfigError, DriverFault
+from runtime.errors import BadInput, ConfigError, DriverFault
 from runtime.models import GRAVITY, TwoLinkArm
 
 KP = np.array([200.0, 60.0])
@@ -249,6 +249,13 @@ def test_bad_urdf_and_joint_count_are_config_errors(tmp_path):
     )
     with pytest.raises(ConfigError, match="movable joints"):
         PyBulletArm(three)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="X11 displays are Linux's")
+def test_gui_without_a_display_is_bad_input_not_a_dead_process(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(BadInput, match="display"):
+        PyBulletArm(config(), gui=True)
 
 
 # -- the driver -----------------------------------------------------------------------------

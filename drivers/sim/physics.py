@@ -20,12 +20,14 @@ Importing this module imports PyBullet with its build banner kept off stdout and
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 import os
 import sys
 import weakref
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 from types import ModuleType
@@ -65,6 +67,20 @@ def _import_pybullet_quietly() -> ModuleType:
 
 
 pybullet = _import_pybullet_quietly()
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Send what C code prints on fd 1 to fd 2 (the GUI's start-up chatter), then restore."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
 
 PACKAGED_URDF_NAME = "two_link.urdf"
 TIP_LINK = "tip"
@@ -214,7 +230,14 @@ class PyBulletArm:
         self.plane: str = arm.plane
         urdf = resolve_urdf(sim.urdf, "driver.sim.urdf")
 
-        self._client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
+        if gui and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+            # PyBullet would print to stdout and exit the whole process without an X server.
+            raise BadInput("--gui needs a display: DISPLAY is not set")
+        if gui:
+            with _stdout_to_stderr():
+                self._client = pybullet.connect(pybullet.GUI)
+        else:
+            self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise BadInput("PyBullet: cannot open a physics client" + (" (GUI)" if gui else ""))
         self._finalizer = weakref.finalize(self, _disconnect, self._client)
