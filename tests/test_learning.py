@@ -88,9 +88,7 @@ def test_mac_base_is_the_measured_trajectory_only_for_open_loop_trial_0():
     stiff = make_learner(load_config("default"), DESIRED)
     plan0 = stiff.first_plan()
     record = play(plan0, TRUE_VERTICAL)
-    np.testing.assert_allclose(
-        stiff.update(record).q_ref, plan0.q_ref + s * (DESIRED.q - record.q)
-    )
+    np.testing.assert_allclose(stiff.update(record).q_ref, plan0.q_ref + s * (DESIRED.q - record.q))
 
 
 def test_mac_tau_ff_is_the_model_of_the_learned_reference():

@@ -33,9 +33,7 @@ def test_paper_path_scaled_in_time_keeps_its_derivatives_exact(duration):
     dt = path.period
     bound = dt**2 * 10 / duration**3
     np.testing.assert_allclose(np.gradient(path.q, dt, axis=0, edge_order=2), path.qd, atol=bound)
-    np.testing.assert_allclose(
-        np.gradient(path.qd, dt, axis=0, edge_order=2), path.qdd, atol=1e-9
-    )
+    np.testing.assert_allclose(np.gradient(path.qd, dt, axis=0, edge_order=2), path.qdd, atol=1e-9)
     # Peak velocity of p(t/T) is p'(1/2) / T = 1.25 / T.
     assert path.qd.max() == pytest.approx(1.25 / duration, rel=1e-6)
 

@@ -48,6 +48,10 @@ def format_result(result: ExampleResult) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.figures:
+        from runtime.paper.figures import prepare_folder
+
+        prepare_folder(args.figures)  # a bad folder fails at once, not after the runs
     results = run_examples(args.example, progress=None if args.json else _progress)
     if args.figures:
         from runtime.paper.figures import write_figures

@@ -32,13 +32,19 @@ def _pyplot():  # noqa: ANN202 - matplotlib's module
     return plt
 
 
-def write_figures(results: list[ExampleResult], folder: str | Path) -> list[Path]:
-    """Write the figures of ``results`` into ``folder`` (created); returns the paths written."""
+def prepare_folder(folder: str | Path) -> Path:
+    """Create the figures folder (``BadInput`` if impossible), before any work is done."""
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BadInput(f"--figures: cannot create {folder}: {exc.strerror}") from exc
+    return folder
+
+
+def write_figures(results: list[ExampleResult], folder: str | Path) -> list[Path]:
+    """Write the figures of ``results`` into ``folder`` (created); returns the paths written."""
+    folder = prepare_folder(folder)
     plt = _pyplot()
     written = []
     for result in results:
