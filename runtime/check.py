@@ -140,8 +140,9 @@ def _matrix(table: dict, key: str, source: str, shape: tuple[int | None, int | N
         )
     for axis, want in enumerate(shape, start=1):
         if want is not None and coefficients.shape[axis] != want:
+            rows, cols = ("any" if size is None else size for size in shape)
             raise ConfigError(
-                f"{source}: {TABLE}.{key}: matrices must be {shape[0]} x {shape[1]}, "
+                f"{source}: {TABLE}.{key}: matrices must be {rows} x {cols}, "
                 f"got {coefficients.shape[1]} x {coefficients.shape[2]}"
             )
     try:
