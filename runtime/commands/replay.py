@@ -152,14 +152,16 @@ def verify(trials: list[TrialLog], config: RunConfig) -> Verification:
         elif all(i in present for i in range(k)):
             expected, source = learner.first_plan(), "the learner's first plan"
         else:
+            expected, source = None, ""
             result.skipped[k] = "earlier trials are not in the log"
-            continue
-        ticks = log.record.ticks_done
-        difference = _played(log.record.plan, ticks).first_difference(_played(expected, ticks))
-        result.checked.append(k)
-        if difference is not None:
-            result.mismatch = Mismatch(k, difference[0], difference[1], source)
-            return result
+        if expected is not None:
+            ticks = log.record.ticks_done
+            difference = _played(log.record.plan, ticks).first_difference(
+                _played(expected, ticks))
+            result.checked.append(k)
+            if difference is not None:
+                result.mismatch = Mismatch(k, difference[0], difference[1], source)
+                return result
         if log.record.complete:
             try:
                 update = learner.update(log.record), f"the update of trial {k}"
