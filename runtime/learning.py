@@ -108,7 +108,7 @@ def zero_phase_lowpass(signal: np.ndarray, cutoff_hz: float, rate_hz: float) -> 
 # --- learners on Plan / Record arrays ----------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Learner:
     """A learning law bound to a run's configuration and desired path.
 
@@ -174,7 +174,9 @@ class Learner:
             # filter acts on the whole change of the reference (x_0's own ripple included).
             step = (measured - reference) + step
         learned = learned_state(reference, self._filtered(step), 1.0)
-        tau_ff = mac_input(ArmStateSpace(self.model, n), learned, desired.period)
+        # The period comes from the configured path: a record rebuilt from a log carries times
+        # in integer ns, whose difference need not round to the same float.
+        tau_ff = mac_input(ArmStateSpace(self.model, n), learned, self.desired.period)
         return self._plan(plan.trial + 1, learned[:, :n], learned[:, n:], tau_ff)
 
     def _arimoto_update(self, record: Record) -> Plan:
