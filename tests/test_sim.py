@@ -183,6 +183,16 @@ def test_torque_is_clamped_to_the_limit_at_every_step(make_arm):
     np.testing.assert_array_equal(state(arm).tau, [-5.0, 2.0])
 
 
+def test_a_nan_command_is_refused_before_it_reaches_the_physics(make_arm):
+    arm = make_arm(config("vertical"))
+    arm.reset_state(np.array([0.1, 0.2]), ZERO)
+    with pytest.raises(DriverFault, match="non-finite"):
+        arm.step(np.array([np.nan, 0.0]), ZERO, KP, KD, ZERO)
+    np.testing.assert_array_equal(state(arm).q, [0.1, 0.2])  # the state is untouched
+    arm.step(np.array([0.1, 0.2]), ZERO, KP, KD, ZERO)
+    assert np.all(np.isfinite(state(arm).q))
+
+
 # -- plant differences ----------------------------------------------------------------------
 
 

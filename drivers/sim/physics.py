@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.errors import BadInput, ConfigError
+from runtime.errors import BadInput, ConfigError, DriverFault
 from runtime.models import GRAVITY
 
 if TYPE_CHECKING:
@@ -357,7 +357,14 @@ class PyBulletArm:
             for j in range(n):
                 q, qd = states[j][0], states[j][1]
                 tau = kp_[j] * (q_ref_[j] - q) + kd_[j] * (qd_ref_[j] - qd) + tau_ff_[j]
-                tau = hi[j] if tau > hi[j] else lo[j] if tau < lo[j] else tau
+                if tau > hi[j]:
+                    tau = hi[j]
+                elif tau < lo[j]:
+                    tau = lo[j]
+                elif tau != tau:
+                    # NaN would poison the simulation state for good: refuse it like a motor
+                    # refusing a corrupt frame (the loop ends the trial with this reason).
+                    raise DriverFault(f"non-finite torque command on joint {j}")
                 motor[j] = tau
                 forces[j] = tau - viscous[j] * qd
             # TORQUE_CONTROL holds for one physics step only: set it before each step.
