@@ -248,3 +248,111 @@ def test_pybullet_arm_behind_the_motors_falls_without_torque() -> None:
     q, qd, _ = emu.plant_state()
     assert state[0][1] == pytest.approx(q[0], abs=MOTOR_MODELS["AK10-9"].position_step())
     assert np.all(np.isfinite(qd))
+
+
+def test_emulate_serves_a_driver_until_stopped() -> None:
+    import threading
+
+    from drivers.base import JointCommand, JointState
+    from drivers.can.driver import MitCanDriver
+    from runtime.commands.emulate import bus_of, serve
+
+    config = load_config("can-emulated").replace(
+        **{"driver.mit_can.channel": channel(), "driver.mit_can.max_missed": 1000}
+    )
+    assert bus_of(config, None, None) == ("socketcan", "vcan0")  # virtual does not cross processes
+    assert bus_of(config, "virtual", "x") == ("virtual", "x")
+    stop, ready = threading.Event(), threading.Event()
+    result: dict = {}
+    server = threading.Thread(
+        target=lambda: result.update(
+            serve(
+                config,
+                "virtual",
+                config.driver.mit_can.channel,
+                stop,
+                on_ready=lambda _: ready.set(),
+            )
+        )
+    )
+    server.start()
+    try:
+        assert ready.wait(30)
+        driver = MitCanDriver.from_config(config.replace(**{"driver.mit_can.emulator": False}))
+        with driver:
+            assert driver.emulator is None
+            driver.enable()
+            state = JointState.zeros(2)
+            hold = JointCommand(
+                np.zeros(2),
+                np.zeros(2),
+                np.array([100.0, 40.0]),
+                np.array([5.0, 2.0]),
+                np.array([19.6, 4.9]),
+            )
+            for _ in range(100):
+                time.sleep(0.001)
+                driver.read(state)
+                driver.write(hold)
+            assert driver.missed_replies < 50
+    finally:
+        stop.set()
+        server.join(10)
+    assert not server.is_alive()
+    assert result["frames"] >= 2 * 100 and result["ticks"] > 50
+
+
+def test_emulate_command_exits_2_on_a_bus_it_cannot_open() -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "runtime",
+            "emulate",
+            "--interface",
+            "socketcan",
+            "--channel",
+            "nosuchcan9",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot open CAN bus socketcan:nosuchcan9" in lines[0]
+    assert "Traceback" not in done.stderr
+
+
+def test_emulate_command_stops_cleanly_on_sigterm() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "runtime",
+            "emulate",
+            "--interface",
+            "virtual",
+            "--channel",
+            channel(),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        first = proc.stderr.readline()
+        assert "malc emulate: motors 1 (AK10-9), 2 (AK80-9) on virtual:" in first
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+    assert "stopped after" in rest

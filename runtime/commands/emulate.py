@@ -1,0 +1,101 @@
+"""``malc emulate [CONFIG] [--interface NAME --channel NAME]``: the arm's motors on a CAN bus.
+
+Runs the motor emulator (``drivers.can.emulator``) in real time as its own process, the arm's
+PyBullet physics behind it, until SIGINT or SIGTERM; a ``malc run`` with the ``mit-can`` driver
+and ``emulator = false`` then drives it as it would drive real motors. The bus is
+``--interface``/``--channel``, else the config's when it names a real interface, else
+``socketcan`` on ``vcan0`` (python-can's ``virtual`` bus does not cross processes). Setting up
+vcan on Linux::
+
+    sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
+
+A bus that cannot be opened is a one-line error, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import Any
+
+from runtime.config import RunConfig, load_config
+from runtime.errors import EXIT_OK, BadInput
+
+DEFAULT_INTERFACE = "socketcan"
+DEFAULT_CHANNEL = "vcan0"
+
+
+def bus_of(config: RunConfig, interface: str | None, channel: str | None) -> tuple[str, str]:
+    """The interface and channel to emulate on (see the module docstring)."""
+    mc = config.driver.mit_can
+    if mc.interface != "virtual":
+        return interface or mc.interface, channel or mc.channel
+    return interface or DEFAULT_INTERFACE, channel or DEFAULT_CHANNEL
+
+
+def serve(
+    config: RunConfig,
+    interface: str,
+    channel: str,
+    stop: threading.Event,
+    *,
+    on_ready: Any = None,
+) -> dict[str, int]:
+    """Emulate the config's motors on ``interface:channel`` in real time until ``stop`` is set.
+
+    Returns the emulator's counters. ``on_ready(emulator)`` is called once it answers.
+    """
+    import can
+
+    from drivers.can.emulator import emulator_for
+
+    mc = config.driver.mit_can
+    mc.motor_ranges()  # model names and overrides checked before the bus is touched
+    try:
+        bus = can.Bus(interface=interface, channel=channel, bitrate=mc.bitrate)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BadInput(f"emulate: cannot open CAN bus {interface}:{channel}: {exc}") from exc
+    try:
+        emulator = emulator_for(config, bus, mode="realtime")
+    except BaseException:
+        bus.shutdown()
+        raise
+    with emulator:
+        if on_ready is not None:
+            on_ready(emulator)
+        while not stop.wait(0.2):
+            if not emulator.alive:
+                raise BadInput(f"emulate: the emulator stopped: {emulator.error!r}")
+    return dict(vars(emulator.stats))
+
+
+def main(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    interface, channel = bus_of(config, args.interface, args.channel)
+    stop = threading.Event()
+
+    def _stop(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    mc = config.driver.mit_can
+    motors = ", ".join(f"{m} ({model})" for m, model in zip(mc.motor_ids, mc.models, strict=True))
+
+    def ready(emulator: object) -> None:
+        print(
+            f"malc emulate: motors {motors} on {interface}:{channel}, replies on "
+            f"0x{mc.host_id:03X}, real time at {config.loop.rate_hz:g} Hz; Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    stats = serve(config, interface, channel, stop, on_ready=ready)
+    print(
+        f"malc emulate: stopped after {stats['ticks']} ticks, {stats['frames']} frames, "
+        f"{stats['replies']} replies",
+        file=sys.stderr,
+    )
+    return EXIT_OK
