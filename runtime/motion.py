@@ -12,10 +12,12 @@ joint quantities are ``(K+1, n)``: rad, rad/s, rad/s^2.
 
 Waypoints: the community edition of ruckig computes trajectories through intermediate waypoints
 only through its cloud API (it prints a notice and needs the network), which a controller must
-not depend on. ``waypoint_path`` therefore joins rest-to-rest segments, each time-optimal and
-jerk-limited, with its duration rounded up to whole ticks (ruckig's discrete durations), so the
-arm stops exactly at every waypoint, on a tick. The path is slower than a pass-through one but
-every waypoint is reached exactly and every segment respects the limits.
+not depend on. ``waypoint_path`` therefore joins one local ruckig segment per pair of
+waypoints, each time-optimal and jerk-limited for its boundary states, with its duration rounded
+up to whole ticks (ruckig's discrete durations), so every waypoint is reached exactly, on a tick,
+and every segment respects the limits. By default the arm stops at every waypoint
+(rest-to-rest); ``pass_through=True`` crosses them in motion with heuristic crossing velocities
+(see ``waypoint_path``), faster but not the globally time-optimal pass-through path.
 """
 
 from __future__ import annotations
@@ -198,13 +200,23 @@ def waypoint_path(
     acceleration: ArrayLike,
     jerk: ArrayLike,
     rate_hz: float,
+    *,
+    pass_through: bool = False,
 ) -> DesiredPath:
     """Joint waypoints turned into a jerk-limited desired path ``xD`` (with ``qdd``).
 
-    The path starts at rest at the first point and ends at rest at the last; it stops at every
-    intermediate point (rest-to-rest segments, see the module docstring), each segment
-    time-optimal within the per-joint limits and lasting a whole number of ticks, so every
-    waypoint is a sample of the path.
+    The path starts at rest at the first point and ends at rest at the last. Between them it
+    joins one ruckig segment per pair of waypoints, each time-optimal within the per-joint limits
+    for its boundary states and lasting a whole number of ticks, so every waypoint is a sample of
+    the path. Repeated waypoints are skipped.
+
+    By default the path stops at every intermediate waypoint (rest-to-rest segments, see the
+    module docstring). With ``pass_through=True`` it passes through them without stopping: a
+    joint that keeps its direction at a waypoint crosses it at the mean of its two neighbouring
+    segments' rest-to-rest average speeds (never above its velocity limit), a joint that
+    reverses there stops; accelerations are zero at the waypoints, so position, velocity and
+    acceleration stay continuous. That is a common heuristic, not ruckig's own pass-through
+    optimisation (cloud-only in the community edition), but it is usually much faster.
 
     Parameters
     ----------
@@ -214,6 +226,8 @@ def waypoint_path(
         Per-joint limits (rad/s, rad/s^2, rad/s^3), shape (n,) or scalars.
     rate_hz:
         Sampling rate of the path (the loop rate).
+    pass_through:
+        Cross intermediate waypoints in motion instead of stopping at each.
     """
     try:
         waypoints = np.asarray(points, dtype=float)
@@ -227,34 +241,77 @@ def waypoint_path(
         raise BadInput("motion: waypoints must be finite")
     n = waypoints.shape[1]
     rate = _rate(rate_hz)
-    v_max = _limit(velocity, "velocity", n).tolist()
-    a_max = _limit(acceleration, "acceleration", n).tolist()
-    j_max = _limit(jerk, "jerk", n).tolist()
+    limits = (
+        _limit(velocity, "velocity", n).tolist(),
+        _limit(acceleration, "acceleration", n).tolist(),
+        _limit(jerk, "jerk", n).tolist(),
+    )
+    moves = np.any(np.diff(waypoints, axis=0) != 0, axis=1)
+    if not np.any(moves):
+        raise BadInput("motion: the waypoints are all the same point: there is no path")
+    waypoints = waypoints[np.concatenate([[True], moves])]
+    crossing = np.zeros_like(waypoints)  # velocity at each waypoint, rad/s
+    if pass_through and waypoints.shape[0] > 2:
+        crossing[1:-1] = _crossing_velocities(waypoints, limits)
     # Discrete durations: every segment lasts a whole number of ticks, so it ends on a sample.
     otg = Ruckig(n, 1.0 / rate)
     qs, qds, qdds = [], [], []
     for i in range(waypoints.shape[0] - 1):
-        inp = _input(n, waypoints[i], np.zeros(n), None)
-        inp.target_position = waypoints[i + 1].tolist()
-        inp.target_velocity = [0.0] * n
-        inp.target_acceleration = [0.0] * n
-        inp.max_velocity, inp.max_acceleration, inp.max_jerk = v_max, a_max, j_max
-        inp.duration_discretization = DurationDiscretization.Discrete
-        trajectory = _calculate(otg, inp, f"the segment from waypoint {i} to {i + 1}")
-        segment_ticks = round(trajectory.duration * rate)
-        if segment_ticks == 0:
-            continue  # a repeated waypoint: nothing to move
-        # Rows 0 .. segment_ticks - 1; the segment's end is the next segment's first row.
-        _, q, qd, qdd = _sample(trajectory, rate, n, ticks=segment_ticks)
+        trajectory = _segment(
+            otg, waypoints[i], crossing[i], waypoints[i + 1], crossing[i + 1], limits,
+            DurationDiscretization.Discrete, f"the segment from waypoint {i} to {i + 1}",
+        )
+        # Rows 0 .. ticks - 1; the segment's end is the next segment's first row.
+        _, q, qd, qdd = _sample(trajectory, rate, n, ticks=round(trajectory.duration * rate))
         qs.append(q)
         qds.append(qd)
         qdds.append(qdd)
-    if not qs:
-        raise BadInput("motion: the waypoints are all the same point: there is no path")
-    end = waypoints[-1][None, :]
-    qs.append(end)
+    qs.append(waypoints[-1][None, :])
     qds.append(np.zeros((1, n)))
     qdds.append(np.zeros((1, n)))
     q_path = np.concatenate(qs)
     t = np.arange(q_path.shape[0]) / rate
     return DesiredPath(t=t, q=q_path, qd=np.concatenate(qds), qdd=np.concatenate(qdds))
+
+
+Limits = tuple[list[float], list[float], list[float]]
+
+
+def _segment(
+    otg: Ruckig,
+    q0: np.ndarray,
+    v0: np.ndarray,
+    q1: np.ndarray,
+    v1: np.ndarray,
+    limits: Limits,
+    discretization: DurationDiscretization,
+    what: str,
+) -> Trajectory:
+    n = q0.shape[0]
+    inp = _input(n, q0, v0, None)
+    inp.target_position = q1.tolist()
+    inp.target_velocity = v1.tolist()
+    inp.target_acceleration = [0.0] * n
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = limits
+    inp.duration_discretization = discretization
+    return _calculate(otg, inp, what)
+
+
+def _crossing_velocities(waypoints: np.ndarray, limits: Limits) -> np.ndarray:
+    """Velocities at the intermediate waypoints, (P-2, n): see ``waypoint_path``."""
+    n = waypoints.shape[1]
+    otg = Ruckig(n)
+    rest = np.zeros(n)
+    durations = np.array(
+        [
+            _segment(
+                otg, a, rest, b, rest, limits, DurationDiscretization.Continuous,
+                f"the segment ending at waypoint {i + 1}",
+            ).duration
+            for i, (a, b) in enumerate(zip(waypoints[:-1], waypoints[1:], strict=True))
+        ]
+    )
+    mean_speed = np.diff(waypoints, axis=0) / durations[:, None]  # (P-1, n), within limits
+    incoming, outgoing = mean_speed[:-1], mean_speed[1:]
+    keeps_direction = incoming * outgoing > 0
+    return np.where(keeps_direction, (incoming + outgoing) / 2, 0.0)

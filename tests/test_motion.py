@@ -126,6 +126,29 @@ def test_waypoint_path_segments_are_time_optimal_and_whole_ticks():
     assert path.t[-1] >= sum(durations) - 1e-12
 
 
+ONWARD = np.array([[0.0, 0.0], [0.5, 0.2], [1.0, 0.6], [1.5, 0.3], [0.0, 0.0]])
+
+
+def test_pass_through_path_crosses_waypoints_in_motion_within_limits():
+    stop = waypoint_path(ONWARD, V, A, J, RATE)
+    path = waypoint_path(ONWARD, V, A, J, RATE, pass_through=True)
+    np.testing.assert_allclose(path.q[[0, -1]], ONWARD[[0, -1]], atol=0)
+    np.testing.assert_allclose(path.qd[[0, -1]], 0.0, atol=0)
+    crossings = []
+    for point in ONWARD[1:-1]:
+        hits = np.flatnonzero(np.abs(path.q - point).max(axis=1) < 1e-9)
+        assert hits.size == 1, f"the path misses {point}"
+        crossings.append(path.qd[hits[0]])
+    crossings = np.array(crossings)
+    # Shoulder keeps rising through waypoints 1 and 2: it crosses them moving, at positive speed.
+    assert np.all(crossings[:2, 0] > 0.1)
+    # Elbow reverses at waypoint 2 (0.6 is its peak): it stops there.
+    assert abs(crossings[1, 1]) < 1e-9
+    assert_within_limits(path.qd, path.qdd, velocity=V)
+    assert_consistent(path.t, path.q, path.qd, path.qdd)  # no velocity jumps at the joins
+    assert path.t[-1] < stop.t[-1]  # not stopping is faster
+
+
 def test_waypoint_path_skips_repeated_points():
     twice = np.array([[0.0, 0.0], [0.5, 0.5], [0.5, 0.5], [0.0, 0.0]])
     once = np.array([[0.0, 0.0], [0.5, 0.5], [0.0, 0.0]])
