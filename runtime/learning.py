@@ -16,7 +16,7 @@ is exact for eq. (23)'s quadratic desired velocity and ``O(dt^2)`` for the measu
 uses only the record (no closed form of ``xD`` inside the law, so any task works). Measured at
 1 kHz: Example 2 below 1 degree after 18 iterations (paper: 17), Example 1 within 0.005 after 4
 (paper: 5); first-order ends or a backward difference give the same counts at this rate (errors
-differ by under 1e-4), so the choice is about staying accurate at lower rates, not about tuning.
+differ by 1e-4 rad at most), so the choice is about staying accurate at lower rates, not tuning.
 
 On the arm, ``x = (q, qd)`` and the learned velocity ``qdL`` is learned from the *measured*
 velocity error as the paper's state error says (``S`` acts on both halves of ``e``), then
