@@ -73,6 +73,7 @@ def write_figures(results: list[ExampleResult], folder: str | Path) -> list[Path
             ax.semilogy(errors[:, c], marker="o", ms=3, label=label)
     for tolerance in sorted({r.tolerance for r in results}):
         ax.axhline(tolerance, color="grey", ls=":", lw=1)
+    ax.xaxis.get_major_locator().set_params(integer=True)  # iterations are whole numbers
     ax.set_xlabel("iteration k")
     ax.set_ylabel("max |e_k(t)|")
     ax.set_title("Maximum absolute error per iteration (dotted: tolerances)")
