@@ -214,6 +214,7 @@ def plots(trials: list[TrialLog], joint_names: list[str], tolerance: float | Non
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -245,6 +246,7 @@ def plots(trials: list[TrialLog], joint_names: list[str], tolerance: float | Non
         ax.semilogy(index, errors[:, j], "o-", label=f"max |e| {joint_names[j]}")
     if tolerance is not None:
         ax.axhline(math.degrees(tolerance), color="k", ls=":", label="tolerance")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel("max |qD - q| (deg)")
     ax.grid(alpha=0.3, which="both")

@@ -235,10 +235,29 @@ def serve(conn_in: Connection, conn_out: Connection, parent_pid: int) -> None:
                 failure = f"writing trial {trial.trial} failed: {type(exc).__name__}: {exc}"
 
 
+def keep_off_the_loop(loop_cpu: int) -> None:
+    """Run on the CPUs the real-time loop does not use, a little below normal priority.
+
+    Compressing a chunk takes milliseconds; on the loop's CPU it would compete with the loop
+    whenever the loop cannot get SCHED_FIFO.
+    """
+    try:
+        cpus = os.sched_getaffinity(0) - {loop_cpu}
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(5)
+    except OSError:
+        pass
+
+
 def main(argv: list[str]) -> int:
     # Ctrl-C goes to the main process, which stops the trial and finishes its log through us.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    fd_in, fd_out, parent_pid = (int(x) for x in argv[1:4])
+    fd_in, fd_out, parent_pid, loop_cpu = (int(x) for x in argv[1:5])
+    keep_off_the_loop(loop_cpu)
     conn_in = Connection(fd_in, writable=False)
     conn_out = Connection(fd_out, readable=False)
     try:

@@ -54,6 +54,17 @@ def config_document(config: RunConfig) -> dict[str, Any]:
     return data
 
 
+def _loop_cpu(cpu: int) -> int | None:
+    """The CPU the real-time loop pins itself to (``runtime.loop.realtime_section``'s rule)."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    if cpu >= 0:
+        return cpu
+    return cpus[-1] if len(cpus) > 1 else None
+
+
 class SharedArena:
     """An ``Allocator`` for ``Record.allocate`` carving aligned arrays out of one shm segment.
 
@@ -146,7 +157,7 @@ class RunLogger:
         self._active: tuple[int, Record, SharedArena] | None = None
         self._closed = False
         self._write_run_json(config, resume)
-        self._start_writer()
+        self._start_writer(_loop_cpu(config.loop.cpu))
 
     # -- run folder -------------------------------------------------------------------------
 
@@ -180,13 +191,14 @@ class RunLogger:
 
     # -- writer process ---------------------------------------------------------------------
 
-    def _start_writer(self) -> None:
+    def _start_writer(self, loop_cpu: int | None) -> None:
         to_child_r, to_child_w = os.pipe()
         from_child_r, from_child_w = os.pipe()
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "runtime.logs._writer_process",
-                 str(to_child_r), str(from_child_w), str(os.getpid())],
+                 str(to_child_r), str(from_child_w), str(os.getpid()),
+                 str(-1 if loop_cpu is None else loop_cpu)],
                 pass_fds=(to_child_r, from_child_w),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
