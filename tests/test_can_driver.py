@@ -241,3 +241,27 @@ def test_socketcan_vcan_when_available() -> None:
         driver.enable()
         play(driver, [hold()] * 50)
         assert driver.missed_replies == 0
+
+
+def test_bus_budget_matches_protocol() -> None:
+    from drivers.can.bench import bus_load, max_rate_hz
+
+    # PROTOCOL.md: one motor 222-270 us per tick; at 1 kHz three motors are 81 % worst case.
+    assert bus_load(1, 1000.0) == pytest.approx((0.222, 0.270))
+    assert bus_load(3, 1000.0)[1] == pytest.approx(0.81)
+    assert [round(max_rate_hz(n), -1) for n in (1, 2, 3)] == [3700.0, 1850.0, 1230.0]
+
+
+def test_bench_can_reports_the_real_time_path() -> None:
+    from drivers.can.bench import bench_can
+
+    result = bench_can(2, 0.3)
+    assert result["ticks"] == 300 and result["motors"] == 2
+    assert 0 < result["round_trip_us"]["p50"] <= result["round_trip_us"]["max"]
+    assert (
+        result["missed_replies"] <= 2 * 300 and result["late_replies"] <= result["missed_replies"]
+    )
+    assert result["bus_load_1mbit"] == {"min": 0.444, "max": 0.54}
+    assert result["fits_one_bus"] and result["buses_needed"] == 1
+    six = bench_can(6, 0.1)
+    assert not six["fits_one_bus"] and six["buses_needed"] == 2

@@ -1,0 +1,150 @@
+"""The CAN path's benchmark: a fixed-rate loop through the virtual bus to a real-time emulator.
+
+``bench_can(motors, seconds)`` runs the ``mit-can`` driver at 1 kHz (the runtime's real-time
+clock: sleep, then spin to the deadline; garbage collection frozen) against the motor emulator
+in real-time mode in the same process, on python-can's ``virtual`` bus, one motor per joint and
+an independent rotor behind each (``RotorPlant``: the bus path is measured, not the physics).
+
+It reports per tick the round trip (all commands sent, every reply received, ns), the loop's
+lateness, the missed and late replies, and the load the same traffic would put on a real
+1 Mbit/s bus (PROTOCOL.md: an 8-byte standard frame is 111 bits without stuffing, 135 worst
+case; a motor costs a command and a reply per tick).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+import uuid
+
+import can
+import numpy as np
+
+from drivers.base import JointLimits
+from drivers.can.config import MitCanConfig
+from drivers.can.driver import MitCanDriver
+from drivers.can.emulator import MotorEmulator, RotorPlant
+from drivers.can.mit import MOTOR_MODELS
+
+FRAME_BITS_MIN = 111
+FRAME_BITS_MAX = 135
+FRAMES_PER_MOTOR = 2
+
+
+def bus_load(motors: int, rate_hz: float, bitrate: float = 1e6) -> tuple[float, float]:
+    """Fraction of a bus the traffic takes: (without stuffing, worst-case stuffing)."""
+    frames = motors * FRAMES_PER_MOTOR * rate_hz
+    return frames * FRAME_BITS_MIN / bitrate, frames * FRAME_BITS_MAX / bitrate
+
+
+def max_rate_hz(motors: int, bitrate: float = 1e6) -> float:
+    """The tick rate at which ``motors`` fill the bus at worst-case stuffing (100 % load)."""
+    return bitrate / (motors * FRAMES_PER_MOTOR * FRAME_BITS_MAX)
+
+
+def _percentiles_us(values_ns: np.ndarray) -> dict[str, float]:
+    if values_ns.size == 0:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    p50, p99 = np.percentile(values_ns, [50, 99])
+    return {
+        "p50": round(float(p50) / 1e3, 2),
+        "p99": round(float(p99) / 1e3, 2),
+        "max": round(float(values_ns.max()) / 1e3, 2),
+    }
+
+
+def bench_can(motors: int, seconds: float, *, rate_hz: float = 1000.0) -> dict:
+    """Run ``motors`` motors at ``rate_hz`` for ``seconds`` in real time; the measurements.
+
+    Keys: ``motors``, ``rate_hz``, ``ticks``, ``round_trip_us`` and ``lateness_us`` (p50, p99,
+    max), ``missed_replies``, ``missed_fraction``, ``late_replies``, ``bus_load_1mbit``
+    (``min`` without stuffing, ``max`` worst case, fractions of the bus),
+    ``fits_one_bus`` (worst case at most 100 %), ``buses_needed``, ``max_rate_hz_one_bus``.
+    """
+    from runtime.loop import RealTimeClock
+
+    if motors < 1 or seconds <= 0:
+        raise ValueError("bench_can: needs at least one motor and a positive duration")
+    channel = f"malc-bench-{uuid.uuid4().hex}"
+    ids = list(range(1, motors + 1))
+    models = ["AK80-9"] * motors
+    period = 1.0 / rate_hz
+    settings = MitCanConfig(
+        interface="virtual",
+        channel=channel,
+        motor_ids=ids,
+        models=models,
+        emulator=False,
+        reply_timeout_us=int(0.6 * period * 1e6),
+        max_missed=1_000_000,  # measure misses, do not abort on them
+    )
+    ranges = [MOTOR_MODELS[m] for m in models]
+    limits = JointLimits(
+        position_min=np.full(motors, -3.0),
+        position_max=np.full(motors, 3.0),
+        velocity=np.full(motors, 10.0),
+        torque=np.full(motors, 18.0),
+    )
+    emulator = MotorEmulator(
+        can.Bus(interface="virtual", channel=channel),
+        ids,
+        models,
+        RotorPlant(motors, period, inertia=0.01, torque_limit=18.0),
+        mode="realtime",
+        command_timeout_s=0.1,
+    )
+    driver = MitCanDriver(
+        tuple(f"joint{j + 1}" for j in range(motors)), limits, period, settings, ranges
+    )
+    ticks = max(1, int(seconds * rate_hz))
+    round_trip = np.zeros(ticks, dtype=np.int64)
+    lateness = np.zeros(ticks, dtype=np.int64)
+    q = np.zeros(motors)
+    qd = np.zeros(motors)
+    tau = np.zeros(motors)
+    q_ref = np.zeros(motors)
+    qd_ref = np.zeros(motors)
+    kp = np.full(motors, 20.0)
+    kd = np.full(motors, 0.5)
+    tau_ff = np.zeros(motors)
+    clock = RealTimeClock(200_000)
+    period_ns = round(1e9 / rate_hz)
+    with emulator, driver:
+        driver.enable()
+        missed_before = driver.missed_replies
+        late_before = driver.late_replies
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            start = clock.now_ns() + period_ns
+            for i in range(ticks):
+                deadline = start + i * period_ns
+                now = clock.wait_until(deadline)
+                lateness[i] = now - deadline
+                driver.read_into(q, qd, tau)
+                q_ref[:] = 0.2 * math.sin(2 * math.pi * i * period)
+                t0 = time.perf_counter_ns()
+                driver.write_unchecked(q_ref, qd_ref, kp, kd, tau_ff)
+                round_trip[i] = time.perf_counter_ns() - t0
+        finally:
+            gc.enable()
+            gc.unfreeze()
+        missed = driver.missed_replies - missed_before
+        late = driver.late_replies - late_before
+    load_min, load_max = bus_load(motors, rate_hz)
+    return {
+        "motors": motors,
+        "rate_hz": rate_hz,
+        "ticks": ticks,
+        "round_trip_us": _percentiles_us(round_trip),
+        "lateness_us": _percentiles_us(lateness),
+        "missed_replies": int(missed),
+        "missed_fraction": round(missed / (ticks * motors), 5),
+        "late_replies": int(late),
+        "bus_load_1mbit": {"min": round(load_min, 3), "max": round(load_max, 3)},
+        "fits_one_bus": load_max <= 1.0,
+        "buses_needed": math.ceil(load_max - 1e-9),
+        "max_rate_hz_one_bus": round(max_rate_hz(motors), 1),
+    }
