@@ -229,6 +229,8 @@ def test_sigkill_leaves_finished_trials_intact_and_a_recoverable_part(tmp_path):
 
     # Resuming writes into the same folder from trial 1.
     with RunLogger(tmp_path, "run", load_config(), JOINTS, resume=True) as logger:
+        with pytest.raises(LogFileError, match="never overwritten"):
+            logger.begin_trial(0, plan, desired, {})
         plan.trial = 1
         record = logger.begin_trial(1, plan, desired, {})
         fill_rows(record, 0, plan.ticks)

@@ -328,6 +328,9 @@ def main(args: argparse.Namespace) -> int:
         for r in recovered:
             print(f"note: {Path(r['file']).name} was never finished (killed run); "
                   f"recovered {r['ticks']} ticks from its complete chunks")
+        for kept in run.interrupted if run is not None else []:
+            print(f"note: {kept.path.name} holds the {kept.record.ticks_done} ticks of trial "
+                  f"{kept.trial} recovered after a kill; the run resumed and re-ran it")
         print(format_table(rows, joint_names))
         if verification is not None:
             if verification.ok:

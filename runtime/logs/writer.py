@@ -280,13 +280,16 @@ class RunLogger:
                 f"plan ({plan.ticks} ticks, {plan.joints} joints) does not fit the desired path "
                 f"({desired.ticks} ticks) and the arm's {len(self.joint_names)} joints"
             )
+        final = self.run_dir / ch.trial_filename(trial)
+        if final.exists():
+            raise LogFileError(f"{final}: exists already; a finished trial is never overwritten")
         arena = SharedArena(SharedArena.size_for(plan, desired))
         record = Record.allocate(plan, desired, allocator=arena)
         layout = {name: arena.offsets[id(getattr(record, name))] for name in _RECORD_ARRAYS}
         spec = {
             "trial": trial,
             "part_path": str(self.run_dir / ch.trial_filename(trial, ch.PART_SUFFIX)),
-            "final_path": str(self.run_dir / ch.trial_filename(trial)),
+            "final_path": str(final),
             "shm_name": arena.name,
             "shm_size": arena.size,
             "layout": layout,
