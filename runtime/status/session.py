@@ -1,0 +1,98 @@
+"""Zenoh sessions for malc status: built from ``StatusConfig``, loopback only unless configured.
+
+Every session malc opens is a *peer* with multicast and gossip scouting off, so it talks only to
+the endpoints named in its configuration, and with ``listen/endpoints`` always set (a zenoh peer
+otherwise listens on every interface). The lease ``transport/link/tx/lease`` is
+``StatusConfig.lease_ms`` (1000 ms by default) on the daemon and the monitor alike, so a hung
+daemon's liveliness token goes within about a second; a killed one's goes within milliseconds
+when its TCP link drops.
+
+Topology: one listen port per arm. A daemon listens on exactly its ``status.listen`` endpoints
+(default ``tcp/127.0.0.1:7447``) and a taken port is a one-line ``BadInput``, never a silent
+fallback. Two arms on one host therefore take consecutive ports: the first keeps the default,
+the second sets ``status.listen = ["tcp/127.0.0.1:7448"]``, and so on. ``malc monitor`` connects
+by default to every port of ``LOCAL_PORTS`` (7447 to 7456 on 127.0.0.1) and retries the ones not
+up yet, so up to ten arms on one host are seen with no monitor options, each independently of the
+others' lifetimes (a daemon that joined another one's port would vanish with it).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import zenoh
+
+from runtime.config import StatusConfig
+from runtime.errors import BadInput
+
+DEFAULT_PORT = 7447
+LOCAL_PORTS = range(DEFAULT_PORT, DEFAULT_PORT + 10)
+LOCAL_ENDPOINTS = [f"tcp/127.0.0.1:{port}" for port in LOCAL_PORTS]
+
+# <protocol>/<address>[?<metadata>][#<config>]: zenoh's endpoint syntax, checked before zenoh sees
+# it so the user gets a message naming the endpoint instead of a Rust source location.
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/[^/\s]+$")
+
+
+def check_endpoint(endpoint: str, key: str) -> str:
+    """``endpoint`` if it looks like a zenoh endpoint, else ``BadInput`` naming ``key``."""
+    base = endpoint.split("?", 1)[0].split("#", 1)[0]
+    if not _ENDPOINT.match(base):
+        raise BadInput(f"{key}: {endpoint!r} is not a zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
+    return endpoint
+
+
+def build_config(
+    listen: list[str], connect: list[str], *, lease_ms: int = 1000
+) -> zenoh.Config:
+    """A peer-mode zenoh configuration on exactly these endpoints, scouting off.
+
+    ``listen = []`` opens no listening socket at all (the monitor's case).
+    """
+    for endpoint in listen:
+        check_endpoint(endpoint, "status.listen")
+    for endpoint in connect:
+        check_endpoint(endpoint, "status.connect")
+    config = zenoh.Config()
+    settings = {
+        "mode": "peer",
+        "listen/endpoints": list(listen),
+        "connect/endpoints": list(connect),
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": False,
+        # No scouting, so nothing to wait for: open at once (the default delay is 500 ms).
+        "scouting/delay": 0,
+        "transport/link/tx/lease": int(lease_ms),
+    }
+    for key, value in settings.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def daemon_config(config: StatusConfig) -> zenoh.Config:
+    """The daemon's session: listens on ``config.listen``, connects to ``config.connect``."""
+    return build_config(config.listen, config.connect, lease_ms=config.lease_ms)
+
+
+def monitor_config(connect: list[str] | None, *, lease_ms: int = 1000) -> zenoh.Config:
+    """The monitor's session: listens nowhere, connects to ``connect`` (default LOCAL_ENDPOINTS)."""
+    return build_config([], list(connect) if connect else LOCAL_ENDPOINTS, lease_ms=lease_ms)
+
+
+def open_session(config: zenoh.Config, what: str) -> zenoh.Session:
+    """Open a zenoh session, turning zenoh's failure into one line of ``BadInput``."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise BadInput(f"{what}: cannot open the zenoh session: {_reason(str(exc))}") from exc
+
+
+def _reason(message: str) -> str:
+    """zenoh's error text without its Rust source locations, on one line."""
+    message = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", message)
+    inner = re.search(r"\[([^\[\]]*(?:in use|refused|invalid)[^\[\]]*)\]", message)
+    text = inner.group(1) if inner else message
+    if "Address already in use" in text:
+        text += " (another malc daemon? give this arm its own status.listen port)"
+    return " ".join(text.split())
