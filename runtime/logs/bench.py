@@ -113,6 +113,9 @@ def logging_overhead_probe(
         "off": off,
         "on": on,
         "p99_delta_us": on["lateness_p99_us"] - off["lateness_p99_us"],
+        # Per trial, so that one disturbed trial (another process on the CPU) is visible as such.
+        "trial_p99_us": {mode: [float(np.percentile(x, 99) / 1e3) for x in runs]
+                         for mode, runs in lateness.items()},
         "file_bytes_per_trial": float(np.mean(sizes)),
         "file_bytes_per_s": float(np.mean(sizes)) / seconds,
         "writer_cpu_fraction": cpu / (seconds * repeats),

@@ -54,6 +54,17 @@ def config_document(config: RunConfig) -> dict[str, Any]:
     return data
 
 
+def _child_env() -> dict[str, str]:
+    """This process's environment, with the folder ``runtime`` was imported from on the path
+    (so the writer finds the same code in a source checkout as in an installed package)."""
+    import runtime
+
+    source = str(Path(runtime.__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (source, env.get("PYTHONPATH")) if p)
+    return env
+
+
 def _loop_cpu(cpu: int) -> int | None:
     """The CPU the real-time loop pins itself to (``runtime.loop.realtime_section``'s rule)."""
     try:
@@ -200,6 +211,7 @@ class RunLogger:
                  str(to_child_r), str(from_child_w), str(os.getpid()),
                  str(-1 if loop_cpu is None else loop_cpu)],
                 pass_fds=(to_child_r, from_child_w),
+                env=_child_env(),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 # Its own session: a terminal's Ctrl-C reaches the main process only, which then
