@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -24,18 +23,17 @@ def limits(n: int = 2) -> JointLimits:
     return JointLimits(np.full(n, -1.0), np.full(n, 1.0), np.full(n, 2.0), np.full(n, 10.0))
 
 
-class SlowDriver(NullDriver):
-    """Takes longer than a period on chosen ticks (an overrun the loop must count)."""
+class LateClock(LockstepClock):
+    """Simulated time that wakes late by ``late_ns`` on every ``every``-th tick (deterministic)."""
 
-    def __init__(self, *args, slow_every: int = 0, delay_s: float = 0.0025, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.slow_every, self.delay_s, self.ticks = slow_every, delay_s, 0
+    def __init__(self, every: int, late_ns: int) -> None:
+        super().__init__(start_ns=0)
+        self.every, self.late_ns, self.ticks = every, late_ns, 0
 
-    def _write(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:
+    def wait_until(self, deadline_ns: int) -> int:
         self.ticks += 1
-        if self.slow_every and self.ticks % self.slow_every == 0:
-            time.sleep(self.delay_s)
-        super()._write(q_ref, qd_ref, kp, kd, tau_ff)
+        woke = super().wait_until(deadline_ns)
+        return woke + (self.late_ns if self.ticks % self.every == 0 else 0)
 
 
 class FaultyDriver(NullDriver):
@@ -95,24 +93,36 @@ def test_realtime_loop_keeps_the_period_and_counts_lateness_in_integer_ns():
 
 
 def test_overruns_are_counted_and_the_leaky_counter_aborts():
-    driver = SlowDriver(("a", "b"), limits(), 1e-3, slow_every=5)
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
     with driver:
         driver.enable()
-        loop = Loop(driver, RealTimeClock(), PERIOD, overrun_budget=3)
+        loop = Loop(driver, LateClock(every=5, late_ns=2 * PERIOD), PERIOD, overrun_budget=3)
         record = loop.play(_record(0.5))
     assert record.aborted
-    assert "overrun budget" in record.abort_reason
-    assert record.overruns() >= 4
-    assert record.ticks_done < record.plan.ticks
+    assert record.abort_reason == "tick 19: overrun budget exceeded (4)"
+    assert record.overruns() == 4
+    assert record.ticks_done == 20
+    assert record.lateness_ns[4] == 2 * PERIOD and record.overrun[4]
 
 
 def test_isolated_overruns_leak_away_without_abort():
-    driver = SlowDriver(("a", "b"), limits(), 1e-3, slow_every=250)
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
     with driver:
         driver.enable()
-        record = Loop(driver, RealTimeClock(), PERIOD, overrun_budget=2).play(_record(0.8))
+        loop = Loop(driver, LateClock(every=150, late_ns=3 * PERIOD), PERIOD, overrun_budget=1)
+        record = loop.play(_record(0.8))
     assert record.complete, record.abort_reason
-    assert record.overruns() >= 3  # counted, but 250 good ticks after each leak it away
+    assert record.overruns() == 5  # counted, but 100 good ticks after each leak it away
+
+
+def test_a_late_tick_within_the_period_is_not_an_overrun():
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
+    with driver:
+        driver.enable()
+        loop = Loop(driver, LateClock(every=2, late_ns=PERIOD), PERIOD, overrun_budget=1)
+        record = loop.play(_record(0.1))
+    assert record.complete and record.overruns() == 0
+    assert record.lateness_ns.max() == PERIOD
 
 
 def test_driver_fault_ends_the_trial_with_its_reason():
