@@ -66,18 +66,12 @@ class TrialFile:
         }
         self.ticks: int = spec["ticks"]
         self.names: list[str] = list(spec["joint_names"])
-        plan, desired = spec["plan"], spec["desired"]
-        # Plan and desired path never change during a trial: convert once, index per row.
-        self.plan_t = plan["t"].tolist()
-        self.q_ref = plan["q_ref"].tolist()
-        self.qd_ref = plan["qd_ref"].tolist()
-        self.tau_ff = plan["tau_ff"].tolist()
-        self.kp = plan["kp"].tolist()
-        self.kd = plan["kd"].tolist()
-        self.desired_t = desired["t"].tolist()
-        self.desired_q = desired["q"].tolist()
-        self.desired_qd = desired["qd"].tolist()
-        self.desired_qdd = desired["qdd"].tolist()
+        # Plan and desired path never change during a trial; converted to lists per batch of
+        # rows (not once for the trial, which would cost ~50 bytes per float for long trials).
+        self.plan: dict[str, np.ndarray] = spec["plan"]
+        self.desired: dict[str, np.ndarray] = spec["desired"]
+        self.kp = self.plan["kp"].tolist()
+        self.kd = self.plan["kd"].tolist()
         self.written = 0
         self.last_time_ns = 0
         self.unflushed = False
@@ -111,6 +105,11 @@ class TrialFile:
         lateness = r["lateness_ns"][a:b].tolist()
         overrun = r["overrun"][a:b].tolist()
         q, qd, tau = r["q"][a:b].tolist(), r["qd"][a:b].tolist(), r["tau"][a:b].tolist()
+        p, d = self.plan, self.desired
+        plan_t, q_ref = p["t"][a:b].tolist(), p["q_ref"][a:b].tolist()
+        qd_ref, tau_ff = p["qd_ref"][a:b].tolist(), p["tau_ff"][a:b].tolist()
+        desired_t, desired_q = d["t"][a:b].tolist(), d["q"][a:b].tolist()
+        desired_qd, desired_qdd = d["qd"][a:b].tolist(), d["qdd"][a:b].tolist()
         add = self._writer.add_message
         js_id, cmd_id = self.channel[ch.JOINT_STATES], self.channel[ch.COMMAND]
         des_id, tim_id = self.channel[ch.DESIRED], self.channel[ch.TIMING]
@@ -124,12 +123,12 @@ class TrialFile:
                 "position": q[k], "velocity": qd[k], "effort": tau[k],
             }), t_ns, i)
             add(cmd_id, t_ns, _dumps({
-                "tick": i, "time_ns": t_ns, "t": self.plan_t[i], "q_ref": self.q_ref[i],
-                "qd_ref": self.qd_ref[i], "kp": kp, "kd": kd, "tau_ff": self.tau_ff[i],
+                "tick": i, "time_ns": t_ns, "t": plan_t[k], "q_ref": q_ref[k],
+                "qd_ref": qd_ref[k], "kp": kp, "kd": kd, "tau_ff": tau_ff[k],
             }), t_ns, i)
             add(des_id, t_ns, _dumps({
-                "tick": i, "time_ns": t_ns, "t": self.desired_t[i], "q": self.desired_q[i],
-                "qd": self.desired_qd[i], "qdd": self.desired_qdd[i],
+                "tick": i, "time_ns": t_ns, "t": desired_t[k], "q": desired_q[k],
+                "qd": desired_qd[k], "qdd": desired_qdd[k],
             }), t_ns, i)
             add(tim_id, t_ns, _dumps({
                 "tick": i, "scheduled_ns": scheduled[k], "actual_ns": t_ns,
