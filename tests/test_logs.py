@@ -309,3 +309,49 @@ def test_bad_files_are_one_line_log_file_errors(tmp_path):
     (empty / "run.json").write_bytes((tmp_path / "run" / "run.json").read_bytes())
     with pytest.raises(LogFileError, match="no trial files"):
         read_run(empty)
+
+
+_JSON_TYPES = {"object": dict, "array": list, "string": str, "boolean": bool,
+               "null": type(None), "number": (int, float), "integer": int}
+
+
+def conforms(value, schema: dict) -> bool:
+    """The subset of JSON Schema our schemas use: type, properties, required, items."""
+    kinds = schema.get("type")
+    if kinds is not None:
+        kinds = [kinds] if isinstance(kinds, str) else kinds
+        ok = any(isinstance(value, _JSON_TYPES[k]) and not (
+            k in ("number", "integer") and isinstance(value, bool)) for k in kinds)
+        if not ok:
+            return False
+    if isinstance(value, dict):
+        if any(key not in value for key in schema.get("required", [])):
+            return False
+        props = schema.get("properties", {})
+        return all(conforms(v, props[k]) for k, v in value.items() if k in props)
+    if isinstance(value, list) and "items" in schema:
+        return all(conforms(v, schema["items"]) for v in value)
+    return True
+
+
+def test_every_message_conforms_to_its_shipped_schema(logger):
+    plan, desired = make_path(ticks=200)
+    record = logger.begin_trial(0, plan, desired, {})
+    fill_rows(record, 0, plan.ticks)
+    path = logger.end_trial(record, summary_of(record, 0))
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            document = orjson.loads(schema.data)
+            assert schema.data == ch.schema_text(schema.name)
+            assert conforms(orjson.loads(message.data), document), (channel.topic, message.data)
+    assert not conforms({"tick": 1}, orjson.loads(ch.schema_text("malc.LoopTiming")))
+
+
+def test_logging_probe_measures_both_modes_and_the_writer_keeps_up():
+    from runtime.logs.bench import logging_overhead_probe
+
+    result = logging_overhead_probe(seconds=0.2, repeats=1)
+    assert result["off"]["ticks"] == result["on"]["ticks"] == 201
+    assert result["file_bytes_per_trial"] > 0
+    # 1 kHz x 4 per-tick channels with a wide margin for a loaded machine.
+    assert result["throughput_messages_per_s"] > 3 * 4 * 1000
