@@ -1,0 +1,25 @@
+"""``malc monitor [--once] [--json] [--connect ENDPOINT]... [--timeout S]``: watch the arms.
+
+Without ``--connect`` the monitor connects to 127.0.0.1 ports 7447 to 7456, one per arm on this
+host (``runtime.status.session``). ``--once`` prints the current picture and exits 0, or 1 when no
+arm answered within ``--timeout`` seconds. The live view runs until Ctrl-C or SIGTERM (exit 130).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from runtime.errors import EXIT_INTERRUPTED, BadInput
+from runtime.status.monitor import main_monitor
+from runtime.status.session import check_endpoint
+
+
+def main(args: argparse.Namespace) -> int:
+    connect = [check_endpoint(e, "--connect") for e in (args.connect or [])]
+    if not args.timeout > 0:
+        raise BadInput(f"--timeout: must be positive, got {args.timeout}")
+    try:
+        return main_monitor(connect or None, once=args.once, as_json=args.json,
+                            timeout=args.timeout)
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED

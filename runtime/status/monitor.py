@@ -1,0 +1,372 @@
+"""``malc monitor``: every arm's status, from the daemons' Zenoh keys.
+
+The monitor is a zenoh peer that listens nowhere and connects to the given endpoints, by
+default to every port of ``runtime.status.session.LOCAL_PORTS`` on 127.0.0.1 (one port per arm
+on this host, see ``runtime.status.session``); ports not up yet are retried, so arms started
+later appear. It never listens, so it can never take a daemon's port.
+
+What it shows per arm (``ArmView.row``): state, the last ended trial's index, maximum error per
+joint in degrees, converged, lateness p99 and overruns; alive or gone from the liveliness token
+(a killed daemon is gone within milliseconds, a hung one within the 1 s lease); and the age of
+the last message. While a trial runs, telemetry adds its progress and the running maximum error.
+
+- ``snapshot``: the current picture, from ``get`` on ``<prefix>/*/status`` (the queryables) and
+  on the liveliness tokens ``<prefix>/*/alive``.
+- ``watch``: subscribers on status, telemetry and liveliness, the table redrawn in place about
+  5 times a second on a terminal (ANSI), or one line per change otherwise; ``json=True`` prints
+  each changed row as one JSON object per line.
+
+Ages are measured on this machine's wall clock: from the moment a message was received, or for
+a status obtained by ``get`` from its ``time_ns`` (the sender's clock).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import zenoh
+
+from runtime.status.session import monitor_config, open_session
+
+REDRAW_S = 0.2
+COLUMNS = (
+    ("ARM", 10), ("STATE", 14), ("TRIAL", 5), ("MAX ERR deg", 16), ("CONV", 4),
+    ("P99 us", 8), ("OVERRUNS", 8), ("ALIVE", 5), ("AGE s", 6),
+)
+
+
+@dataclass
+class ArmView:
+    """What the monitor knows of one arm: its last status, last telemetry and liveliness."""
+
+    arm: str
+    status: dict[str, Any] = field(default_factory=dict)
+    telemetry: dict[str, Any] = field(default_factory=dict)
+    alive: bool = False
+    last_ns: int = 0
+
+    def heard(self, at_ns: int) -> None:
+        self.last_ns = max(self.last_ns, at_ns)
+
+    def row(self, now_ns: int) -> dict[str, Any]:
+        """The arm's row: the fields of ``--json``, ``None`` where nothing is known yet."""
+        s = self.status
+        state = s.get("state")
+        row: dict[str, Any] = {
+            "arm": self.arm,
+            "alive": self.alive,
+            "state": state,
+            "trial": s.get("trial"),
+            "run_id": s.get("run_id"),
+            "law": s.get("law"),
+            "max_error_deg": _degrees(s.get("max_error")),
+            "converged": s.get("converged"),
+            "abort_reason": s.get("abort_reason"),
+            "lateness_p99_us": _micro(s.get("lateness_p99_ns")),
+            "overruns": s.get("overruns"),
+            "age_s": round((now_ns - self.last_ns) / 1e9, 1) if self.last_ns else None,
+            "replay": bool(s.get("replay", False)),
+        }
+        t = self.telemetry
+        if state == "running" and t and t.get("trial") != s.get("trial"):
+            row["running"] = {
+                "trial": t.get("trial"),
+                "tick": t.get("tick"),
+                "ticks": t.get("ticks"),
+                "max_error_deg": _degrees(t.get("max_error")),
+            }
+        return row
+
+
+def _degrees(radians: list[float] | None) -> list[float] | None:
+    return None if radians is None else [round(math.degrees(x), 3) for x in radians]
+
+
+def _micro(ns: int | None) -> float | None:
+    return None if ns is None else round(ns / 1000.0, 1)
+
+
+class Picture:
+    """Every arm seen, fed from zenoh's callback threads (hence the lock)."""
+
+    def __init__(self, prefix: str = "malc") -> None:
+        self.prefix = prefix
+        self.arms: dict[str, ArmView] = {}
+        self._asked: set[str] = set()
+        self._lock = threading.Lock()
+
+    def _arm_of(self, key: str) -> str | None:
+        parts = key.split("/")
+        head = self.prefix.split("/")
+        if len(parts) != len(head) + 2 or parts[: len(head)] != head:
+            return None
+        return parts[len(head)]
+
+    def _view(self, arm: str) -> ArmView:
+        view = self.arms.get(arm)
+        if view is None:
+            view = self.arms[arm] = ArmView(arm)
+        return view
+
+    def on_status(self, key: str, payload: bytes, received_ns: int | None = None) -> None:
+        """A status message; ``received_ns`` None means an answer to ``get`` (age from its time)."""
+        arm = self._arm_of(key)
+        message = _json(payload)
+        if arm is None or message is None:
+            return
+        with self._lock:
+            view = self._view(arm)
+            sent = int(message.get("time_ns") or 0)
+            if sent < int(view.status.get("time_ns") or 0):
+                return  # a get reply older than what a subscriber already delivered
+            view.status = message
+            view.heard(received_ns if received_ns is not None else sent)
+
+    def on_telemetry(self, key: str, payload: bytes, received_ns: int) -> None:
+        arm = self._arm_of(key)
+        message = _json(payload)
+        if arm is None or message is None:
+            return
+        with self._lock:
+            view = self._view(arm)
+            view.telemetry = message
+            view.heard(received_ns)
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        arm = self._arm_of(key)
+        if arm is None:
+            return
+        with self._lock:
+            self._view(arm).alive = alive
+            if alive:
+                self._asked.discard(arm)
+
+    def take_silent(self) -> list[str]:
+        """Alive arms with no status yet and not asked since they (re)appeared."""
+        with self._lock:
+            silent = [
+                arm for arm, view in self.arms.items()
+                if view.alive and not view.status and arm not in self._asked
+            ]
+            self._asked.update(silent)
+            return silent
+
+    def rows(self, now_ns: int | None = None) -> list[dict[str, Any]]:
+        now = time.time_ns() if now_ns is None else now_ns
+        with self._lock:
+            return [self.arms[arm].row(now) for arm in sorted(self.arms)]
+
+
+def _json(payload: bytes) -> dict[str, Any] | None:
+    try:
+        message = json.loads(payload)
+    except ValueError:
+        return None
+    return message if isinstance(message, dict) else None
+
+
+@contextmanager
+def monitor_session(connect: list[str] | None, lease_ms: int = 1000) -> Iterator[zenoh.Session]:
+    """The monitor's session (listens nowhere), closed on exit."""
+    endpoints = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
+    session = open_session(monitor_config(connect, lease_ms=lease_ms), f"monitor ({endpoints})")
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def wait_for_peers(session: zenoh.Session, timeout: float, settle: float = 0.1) -> int:
+    """Wait until the session's peers stop changing for ``settle`` s (or ``timeout``); count."""
+    deadline = time.monotonic() + timeout
+    count, since = 0, time.monotonic()
+    while time.monotonic() < deadline:
+        now_count = len(list(session.info.peers_zid()))
+        if now_count != count:
+            count, since = now_count, time.monotonic()
+        elif count and time.monotonic() - since >= settle:
+            break
+        time.sleep(0.005)
+    return count
+
+
+def snapshot(session: zenoh.Session, prefix: str = "malc", timeout: float = 1.0) -> Picture:
+    """The current picture from the queryables and the liveliness tokens.
+
+    Waits for the connections to settle (at most ``timeout``), then asks; each ``get`` returns
+    when every connected daemon has answered or after the time left.
+    """
+    start = time.monotonic()
+    wait_for_peers(session, timeout)
+    left = max(0.1, timeout - (time.monotonic() - start))
+    picture = Picture(prefix)
+    for reply in session.liveliness().get(f"{prefix}/*/alive", timeout=left):
+        if reply.ok is not None:
+            picture.on_alive(str(reply.ok.key_expr), True)
+    for reply in session.get(f"{prefix}/*/status", timeout=left):
+        if reply.ok is not None:
+            picture.on_status(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+    return picture
+
+
+def subscribe(session: zenoh.Session, picture: Picture) -> list[Any]:
+    """Feed ``picture`` from status, telemetry and liveliness; returns what to undeclare."""
+    prefix = picture.prefix
+
+    def status(sample: zenoh.Sample) -> None:
+        picture.on_status(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+
+    def telemetry(sample: zenoh.Sample) -> None:
+        picture.on_telemetry(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+
+    def alive(sample: zenoh.Sample) -> None:
+        picture.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    return [
+        session.declare_subscriber(f"{prefix}/*/status", status),
+        session.declare_subscriber(f"{prefix}/*/telemetry", telemetry),
+        session.liveliness().declare_subscriber(f"{prefix}/*/alive", alive, history=True),
+    ]
+
+
+def ask_silent_arms(session: zenoh.Session, picture: Picture) -> None:
+    """Ask the queryable of every alive arm with no status yet (idle since before we connected).
+
+    Called from the redraw loop rather than the liveliness callback: a daemon's token arrives as
+    soon as its link is up, which is when its queryable can first be reached.
+    """
+
+    def answer(reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            picture.on_status(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+
+    for arm in picture.take_silent():
+        session.get(f"{picture.prefix}/{arm}/status", answer, timeout=2.0)
+
+
+def format_header() -> str:
+    return "  ".join(name.ljust(width) for name, width in COLUMNS).rstrip()
+
+
+def format_row(row: dict[str, Any]) -> str:
+    """One table line of ``row``; ``-`` where nothing is known yet."""
+    state = row["state"] or "-"
+    max_error = row["max_error_deg"]
+    running = row.get("running")
+    if running and running.get("ticks"):
+        state = f"running {100 * (running['tick'] + 1) // running['ticks']}%"
+    if row["replay"]:
+        state += " (replay)"
+    cells = [
+        row["arm"],
+        state,
+        _cell(row["trial"]),
+        "-" if max_error is None else " ".join(f"{x:.3f}" for x in max_error),
+        {True: "yes", False: "no", None: "-"}[row["converged"]],
+        _cell(row["lateness_p99_us"]),
+        _cell(row["overruns"]),
+        "alive" if row["alive"] else "gone",
+        _cell(row["age_s"]),
+    ]
+    return "  ".join(c.ljust(width) for c, (_, width) in zip(cells, COLUMNS, strict=True)).rstrip()
+
+
+def _cell(value: Any) -> str:
+    return "-" if value is None else str(value)
+
+
+def print_picture(picture: Picture, out: TextIO, *, as_json: bool) -> int:
+    """Print every arm once (table or JSON lines); returns the number of arms."""
+    rows = picture.rows()
+    if as_json:
+        for row in rows:
+            out.write(json.dumps(row) + "\n")
+    elif rows:
+        out.write(format_header() + "\n")
+        for row in rows:
+            out.write(format_row(row) + "\n")
+    out.flush()
+    return len(rows)
+
+
+def watch(
+    session: zenoh.Session,
+    picture: Picture,
+    out: TextIO,
+    *,
+    as_json: bool,
+    until: Callable[[], bool] = lambda: False,
+) -> None:
+    """Show ``picture`` live until ``until()`` or Ctrl-C / SIGTERM.
+
+    On a terminal (and without ``as_json``) the table is redrawn in place; otherwise each row
+    is printed when it changes (its age excepted).
+    """
+    subscribers = subscribe(session, picture)
+    in_place = out.isatty() and not as_json
+    previous: dict[str, dict[str, Any]] = {}
+    drawn = 0
+    restore = _sigterm_as_interrupt()
+    try:
+        if not in_place and not as_json:
+            out.write(format_header() + "\n")
+        while not until():
+            ask_silent_arms(session, picture)
+            rows = picture.rows()
+            if in_place:
+                lines = [format_header()] + [format_row(r) for r in rows]
+                if not rows:
+                    lines.append("(no arm seen yet)")
+                # Back to the first line drawn, rewrite each line, clear what is left below.
+                up = f"\x1b[{drawn}F" if drawn else ""
+                out.write(up + "".join(f"{line}\x1b[K\n" for line in lines) + "\x1b[J")
+                drawn = len(lines)
+            else:
+                for row in rows:
+                    key = {k: v for k, v in row.items() if k != "age_s"}
+                    if previous.get(row["arm"]) != key:
+                        previous[row["arm"]] = key
+                        out.write((json.dumps(row) if as_json else format_row(row)) + "\n")
+            out.flush()
+            time.sleep(REDRAW_S)
+    finally:
+        restore()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+
+
+def _sigterm_as_interrupt() -> Callable[[], None]:
+    """SIGTERM stops the monitor like Ctrl-C; returns the function restoring the old handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
+def main_monitor(
+    connect: list[str] | None, *, once: bool, as_json: bool, timeout: float,
+    out: TextIO = sys.stdout, prefix: str = "malc",
+) -> int:
+    """``malc monitor``: 0 when done (``--once``: at least one arm seen, else 1)."""
+    with monitor_session(connect) as session:
+        if once:
+            seen = print_picture(snapshot(session, prefix, timeout), out, as_json=as_json)
+            if not seen:
+                where = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
+                print(f"malc monitor: no arm seen on {where}", file=sys.stderr)
+            return 0 if seen else 1
+        watch(session, Picture(prefix), out, as_json=as_json)
+        return 0
