@@ -94,7 +94,7 @@ def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_
     alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17)
     result = run_malc("replay", str(altered), "--verify")
     assert result.returncode == 1
-    assert "verify: FAILED: trial 1:" in result.stdout
+    assert "verify: FAILED: trial 1 (trial-0001.mcap):" in result.stdout
     assert "tau_ff at tick 17" in result.stdout
     final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
     assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17

@@ -42,10 +42,11 @@ class Mismatch:
     field: str
     tick: int
     source: str  # what the plan was recomputed from
+    file: str
 
     def __str__(self) -> str:
         where = "gains" if self.tick < 0 else f"tick {self.tick}"
-        return (f"trial {self.trial}: logged plan differs from {self.source} "
+        return (f"trial {self.trial} ({self.file}): logged plan differs from {self.source} "
                 f"in {self.field} at {where}")
 
 
@@ -133,8 +134,13 @@ def _played(plan: Plan, ticks: int) -> Plan:
                 plan.tau_ff[:ticks], plan.kp, plan.kd)
 
 
-def verify(trials: list[TrialLog], config: RunConfig) -> Verification:
-    """Recompute every trial's plan from the logs and compare it bit for bit (played ticks)."""
+def verify(trials: list[TrialLog], config: RunConfig,
+           interrupted: list[TrialLog] | None = None) -> Verification:
+    """Recompute every trial's plan from the logs and compare it bit for bit (played ticks).
+
+    ``interrupted`` (trials kept after a kill and re-run under the same number) must have played
+    the same plan as their re-run, up to where they stopped.
+    """
     from runtime.learning import RecordNotLearnable, make_learner
 
     result = Verification()
@@ -155,13 +161,15 @@ def verify(trials: list[TrialLog], config: RunConfig) -> Verification:
             expected, source = None, ""
             result.skipped[k] = "earlier trials are not in the log"
         if expected is not None:
-            ticks = log.record.ticks_done
-            difference = _played(log.record.plan, ticks).first_difference(
-                _played(expected, ticks))
             result.checked.append(k)
-            if difference is not None:
-                result.mismatch = Mismatch(k, difference[0], difference[1], source)
-                return result
+            for played in [log] + [t for t in interrupted or [] if t.trial == k]:
+                ticks = played.record.ticks_done
+                difference = _played(played.record.plan, ticks).first_difference(
+                    _played(expected, ticks))
+                if difference is not None:
+                    result.mismatch = Mismatch(k, difference[0], difference[1], source,
+                                               played.path.name)
+                    return result
         if log.record.complete:
             try:
                 update = learner.update(log.record), f"the update of trial {k}"
@@ -296,7 +304,8 @@ def main(args: argparse.Namespace) -> int:
 
     verification = None
     if args.verify:
-        verification = verify(trials, _needs_config(config, "--verify", path))
+        verification = verify(trials, _needs_config(config, "--verify", path),
+                              run.interrupted if run is not None else None)
     if args.drive:
         deviation = drive(trials, _needs_config(config, "--drive", path), args.drive)
         for row in rows:
@@ -318,7 +327,8 @@ def main(args: argparse.Namespace) -> int:
             final["verified_trials"] = verification.checked
             final["mismatch"] = None if verification.mismatch is None else {
                 "trial": verification.mismatch.trial, "field": verification.mismatch.field,
-                "tick": verification.mismatch.tick, "message": str(verification.mismatch)}
+                "tick": verification.mismatch.tick, "file": verification.mismatch.file,
+                "message": str(verification.mismatch)}
         if figures:
             final["plots"] = [str(p) for p in figures]
         final["exit_code"] = exit_code
