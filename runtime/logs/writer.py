@@ -168,7 +168,11 @@ class RunLogger:
         self._active: tuple[int, Record, SharedArena] | None = None
         self._closed = False
         self._write_run_json(config, resume)
-        self._start_writer(_loop_cpu(config.loop.cpu))
+        try:
+            self._start_writer(_loop_cpu(config.loop.cpu))
+        except BaseException:
+            self.close()  # the caller never gets the object, so it cannot close it
+            raise
 
     # -- run folder -------------------------------------------------------------------------
 
