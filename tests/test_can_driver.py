@@ -175,6 +175,7 @@ def test_malformed_frames_are_ignored_and_counted() -> None:
             injector.send(can.Message(arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False))
             play(driver, [hold()] * 10)
             assert driver.malformed_frames == 3
+            assert driver.foreign_frames == 1
             assert driver.missed_replies == 0
             assert np.abs(driver.read(JointState.zeros(2)).q - state).max() < 0.01
     finally:

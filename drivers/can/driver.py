@@ -142,6 +142,11 @@ class MitCanDriver(Driver):
         return self._malformed
 
     @property
+    def foreign_frames(self) -> int:
+        """Frames on other identifiers (other nodes' traffic, where the bus does not filter)."""
+        return self._foreign
+
+    @property
     def late_replies(self) -> int:
         """Replies that came after their tick's deadline (used as state, counted as missed)."""
         return self._late
@@ -170,7 +175,13 @@ class MitCanDriver(Driver):
                 self._emulator.start()
                 self._lockstep = self._emulator.mode == "lockstep"
             self._bus = open_bus(mc)
-            self._bus.set_filters([{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}])
+            if not self._synchronous_delivery:
+                # Kernel-side filtering (socketcan) spares the loop other nodes' traffic. On the
+                # virtual bus filtering is done in recv(), whose timeout=0 call returns None at
+                # a filtered frame even with replies queued behind it, so _take sorts there.
+                self._bus.set_filters(
+                    [{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}]
+                )
         except BaseException:
             self._close()
             raise
