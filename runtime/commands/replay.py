@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import orjson
 
-from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, LogFileError
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput, LogFileError
 from runtime.logs.reader import RunLog, TrialLog, read_run, read_run_json, read_trial
 from runtime.trial import Plan, trial_summary
 
@@ -353,8 +353,10 @@ def main(args: argparse.Namespace) -> int:
             print(f"plot: {figure}")
 
     if args.publish:
-        from runtime.status.replay import publish_run
-
+        try:
+            from runtime.status.replay import publish_run
+        except ImportError as exc:
+            raise BadInput(f"--publish: Zenoh status is not available ({exc})") from exc
         if run is None:
             raise LogFileError(f"{path}: --publish needs the run folder's run.json")
         published = publish_run(run, args)
