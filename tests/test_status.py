@@ -1,0 +1,289 @@
+"""Status over Zenoh, checked from the outside with plain zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import zenoh
+from zenoh_helpers import (
+    LOOPBACK_HEX,
+    daemon,
+    free_port,
+    listening_sockets,
+    loopback,
+    plain_session,
+    wait_for,
+)
+
+from runtime.config import StatusConfig
+from runtime.errors import BadInput
+from runtime.status.publisher import STATES, NullStatus, StatusPublisher, open_status
+from runtime.status.session import LOCAL_ENDPOINTS, daemon_config, monitor_config, open_session
+from runtime.trial import DesiredPath, Plan, Record, trial_summary
+
+SUMMARY_FIELDS = {
+    "run_id", "arm", "trial", "law", "ticks", "max_error", "rms_error", "converged", "aborted",
+    "abort_reason", "overruns", "lateness_p50_ns", "lateness_p99_ns", "lateness_max_ns",
+    "missed_replies",
+}
+
+
+def make_record(ticks: int = 1001, trial: int = 0) -> Record:
+    t = np.linspace(0.0, (ticks - 1) * 1e-3, ticks)
+    q = np.c_[np.sin(2 * t), np.cos(3 * t)]
+    plan = Plan(trial, t, q.copy(), np.zeros_like(q), np.zeros_like(q), np.zeros(2), np.zeros(2))
+    return Record.allocate(plan, DesiredPath(t, q, np.zeros_like(q), np.zeros_like(q)))
+
+
+def play(record: Record, error: np.ndarray, rate_hz: float = 1000.0) -> None:
+    """Fill the record row by row at ``rate_hz`` like the loop does, advancing progress last."""
+    start = time.perf_counter()
+    for i in range(record.plan.ticks):
+        record.q[i] = record.desired.q[i] - error[i]
+        record.lateness_ns[i] = 1000 + i
+        record.progress[0] = i + 1
+        while time.perf_counter() < start + (i + 1) / rate_hz:
+            time.sleep(0.0002)
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def publisher(port: int):
+    with StatusPublisher(StatusConfig(listen=[loopback(port)]), "arm1") as pub:
+        yield pub
+
+
+@pytest.fixture
+def watcher(publisher, port: int):
+    """A plain zenoh session connected to the publisher's port (opened after it listens)."""
+    session = plain_session([loopback(port)])
+    yield session
+    session.close()
+
+
+@contextmanager
+def watching(port: int) -> Iterator[zenoh.Session]:
+    session = plain_session([loopback(port)])
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def collect(session: zenoh.Session, key: str) -> tuple[list[tuple[str, dict]], object]:
+    got: list[tuple[str, dict]] = []
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            got.append((str(sample.key_expr), json.loads(sample.payload.to_bytes())))
+
+    return got, session.declare_subscriber(key, on_sample)
+
+
+def test_status_reaches_a_plain_zenoh_subscriber_with_the_documented_fields(publisher, watcher):
+    got, sub = collect(watcher, "malc/**")
+    time.sleep(0.2)  # the subscriber's declaration reaches the daemon
+    record = make_record(101)
+    record.q[:] = record.desired.q - 0.01
+    record.progress[0] = 101
+    summary = trial_summary(record, run_id="r1", arm="arm1", trial=0, law="mac", tolerance=0.1)
+    publisher.publish_state("running")
+    publisher.publish_state("learning", summary)
+    publisher.publish_state("resetting")
+    wait_for(lambda: len(got) >= 3)
+    sub.undeclare()
+    assert [key for key, _ in got] == ["malc/arm1/status"] * 3
+    running, learning, resetting = (message for _, message in got)
+    assert running["arm"] == "arm1" and running["state"] == "running"
+    assert abs(running["time_ns"] - time.time_ns()) < 5e9
+    assert SUMMARY_FIELDS <= learning.keys()
+    assert learning["state"] == "learning" and learning["trial"] == 0
+    assert learning["max_error"] == pytest.approx([0.01, 0.01])
+    assert learning["converged"] is True
+    # The last trial's fields stay in every later status until the next trial ends.
+    assert resetting["state"] == "resetting"
+    assert {k: resetting[k] for k in SUMMARY_FIELDS} == {k: learning[k] for k in SUMMARY_FIELDS}
+    assert resetting["time_ns"] >= learning["time_ns"] >= running["time_ns"]
+
+
+def test_the_queryable_answers_the_latest_status(publisher, watcher):
+    def ask() -> list[dict]:
+        return [json.loads(r.ok.payload.to_bytes()) for r in watcher.get("malc/*/status",
+                                                                        timeout=2.0)]
+
+    assert [m["state"] for m in ask()] == ["idle"]  # before anything was published
+    publisher.publish_state("converged", {"trial": 7, "max_error": [0.001, 0.002]})
+    publisher.publish_state("stopped")
+    (latest,) = ask()
+    assert latest["arm"] == "arm1" and latest["state"] == "stopped" and latest["trial"] == 7
+
+
+def test_telemetry_is_decimated_and_tracks_the_trial(port):
+    config = StatusConfig(listen=[loopback(port)], telemetry_hz=50.0)
+    with StatusPublisher(config, "arm1") as publisher, watching(port) as watcher:
+        got, sub = collect(watcher, "malc/arm1/telemetry")
+        time.sleep(0.2)
+        record = make_record(1001, trial=4)
+        error = np.c_[np.linspace(0, 0.03, 1001), np.full(1001, -0.002)]
+        error[500, 1] = 0.05  # one spike: the running maximum must catch it
+        publisher.start_telemetry(record)
+        play(record, error)
+        publisher.stop_telemetry()
+        wait_for(lambda: got and got[-1][1]["tick"] == 1000)
+        sub.undeclare()
+    samples = [message for _, message in got]
+    # 1 s at 50 Hz; a loaded machine may wake late, never more often.
+    assert 25 <= len(samples) <= 52
+    ticks = [s["tick"] for s in samples]
+    assert ticks == sorted(set(ticks))
+    last = samples[-1]
+    assert last["trial"] == 4 and last["ticks"] == 1001 and last["t"] == pytest.approx(1.0)
+    assert last["max_error"] == pytest.approx([0.03, 0.05])
+    assert last["error"] == pytest.approx(error[1000])
+    assert last["q_desired"] == pytest.approx(record.desired.q[1000])
+    assert last["lateness_max_ns"] == 2000
+    assert {"q", "qd", "tau", "time_ns", "overruns", "arm"} <= last.keys()
+    assert len(json.dumps(last)) < 1000
+
+
+def kind(sample: zenoh.Sample) -> str:
+    return "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
+
+
+def test_the_token_goes_when_the_daemon_process_is_killed(port):
+    events: list[tuple[str, str]] = []
+    with daemon("arm9", port) as process, watching(port) as watcher:
+        sub = watcher.liveliness().declare_subscriber(
+            "malc/*/alive", lambda s: events.append((str(s.key_expr), kind(s))), history=True)
+        wait_for(lambda: ("malc/arm9/alive", "PUT") in events)
+        process.send_signal(signal.SIGKILL)
+        seconds = wait_for(lambda: ("malc/arm9/alive", "DELETE") in events, timeout=3.0)
+        sub.undeclare()
+    assert seconds < 1.0
+
+
+def test_a_hung_daemon_is_gone_after_the_lease(port):
+    events: list[str] = []
+    with daemon("arm8", port) as process, watching(port) as watcher:
+        sub = watcher.liveliness().declare_subscriber(
+            "malc/*/alive", lambda s: events.append(kind(s)), history=True)
+        wait_for(lambda: "PUT" in events)
+        process.send_signal(signal.SIGSTOP)  # alive but silent: only the 1 s lease can tell
+        seconds = wait_for(lambda: "DELETE" in events, timeout=5.0)
+        process.send_signal(signal.SIGKILL)
+        sub.undeclare()
+    assert 0.5 < seconds < 3.0
+
+
+def test_close_withdraws_the_token_and_can_be_called_twice(port):
+    publisher = StatusPublisher(StatusConfig(listen=[loopback(port)]), "arm2")
+    watcher = plain_session([loopback(port)])
+
+    def tokens() -> list[str]:
+        return [str(r.ok.key_expr) for r in watcher.liveliness().get("malc/*/alive", timeout=1.0)]
+
+    try:
+        assert tokens() == ["malc/arm2/alive"]
+        publisher.close()
+        publisher.close()
+        publisher.publish_state("stopped")  # after close: remembered, not sent, no error
+        wait_for(lambda: tokens() == [])
+    finally:
+        publisher.close()
+        watcher.close()
+
+
+def test_key_prefix_is_configurable(port):
+    config = StatusConfig(listen=[loopback(port)], key_prefix="cell7/malc")
+    with StatusPublisher(config, "arm1") as publisher, watching(port) as watcher:
+        publisher.publish_state("idle")
+        replies = list(watcher.get("cell7/malc/arm1/status", timeout=2.0))
+    assert [json.loads(r.ok.payload.to_bytes())["state"] for r in replies] == ["idle"]
+
+
+def test_a_taken_port_is_one_line_of_bad_input(port, capsys):
+    with socket.socket() as holder:  # something that is not zenoh holds the port
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        config = StatusConfig(listen=[loopback(port)])
+        with pytest.raises(BadInput, match="in use") as raised:
+            StatusPublisher(config, "arm1")
+        assert "\n" not in str(raised.value) and ".rs" not in str(raised.value)
+        with pytest.raises(BadInput):
+            open_status(config, "arm1", required=True)
+        status = open_status(config, "arm1", required=False)
+        assert isinstance(status, NullStatus)
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "without status" in err
+
+
+def test_a_second_daemon_on_the_same_port_is_refused(publisher, port):
+    with pytest.raises(BadInput, match="own status.listen port"):
+        StatusPublisher(StatusConfig(listen=[loopback(port)]), "arm2")
+
+
+@pytest.mark.parametrize("endpoint", ["127.0.0.1:7447", "tcp/not an address", "tcp/1.2.3.4:99999"])
+def test_a_bad_endpoint_is_bad_input(endpoint):
+    with pytest.raises(BadInput):
+        StatusPublisher(StatusConfig(listen=[endpoint]), "arm1")
+
+
+@pytest.mark.parametrize("arm", ["a/b*", "arm?", "a#1"])
+def test_an_arm_name_that_is_no_key_is_bad_input(arm, port):
+    with pytest.raises(BadInput, match="arm.name"):
+        StatusPublisher(StatusConfig(listen=[loopback(port)]), arm)
+
+
+def test_null_status_does_nothing_but_checks_states():
+    status = open_status(StatusConfig(enabled=False), "arm1", required=True)
+    assert isinstance(status, NullStatus)
+    record = make_record(11)
+    for state in STATES:
+        status.publish_state(state, {"trial": 0})
+    status.start_telemetry(record)
+    status.stop_telemetry()
+    status.close()
+    status.close()
+    with pytest.raises(ValueError):
+        status.publish_state("flying")
+    assert listening_sockets() == [] or all(
+        address in LOOPBACK_HEX for _, address, _ in listening_sockets())
+
+
+def test_sessions_open_no_socket_beyond_loopback(port):
+    before = set(listening_sockets())
+    with StatusPublisher(StatusConfig(listen=[loopback(port)]), "arm1"):
+        opened = set(listening_sockets()) - before
+        assert {(p, n) for p, _, n in opened} == {("tcp", port)}
+        assert all(address in LOOPBACK_HEX for _, address, _ in opened)
+    monitor = open_session(monitor_config([loopback(port)]), "monitor")
+    try:
+        assert set(listening_sockets()) - before == set()  # the monitor listens nowhere
+    finally:
+        monitor.close()
+
+
+def test_the_defaults_are_loopback_with_scouting_off():
+    config = daemon_config(StatusConfig())
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(config.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(config.get_json("mode")) == "peer"
+    monitor = monitor_config(None)
+    assert json.loads(monitor.get_json("listen/endpoints")) == []
+    connect = json.loads(monitor.get_json("connect/endpoints"))
+    assert connect == LOCAL_ENDPOINTS and all(e.startswith("tcp/127.0.0.1:") for e in connect)
