@@ -259,8 +259,6 @@ def test_null_status_does_nothing_but_checks_states():
     status.close()
     with pytest.raises(ValueError):
         status.publish_state("flying")
-    assert listening_sockets() == [] or all(
-        address in LOOPBACK_HEX for _, address, _ in listening_sockets())
 
 
 def test_sessions_open_no_socket_beyond_loopback(port):

@@ -1,0 +1,175 @@
+"""``malc monitor``: the picture of several arms, live and once, from real daemon processes."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from conftest import run_malc
+from test_status import make_record
+from zenoh_helpers import SUMMARY, daemon, free_port, loopback, wait_for
+
+from runtime.config import StatusConfig
+from runtime.status.monitor import (
+    Picture,
+    format_row,
+    main_monitor,
+    monitor_session,
+    watch,
+)
+from runtime.status.publisher import StatusPublisher
+
+
+def test_once_json_sees_two_arms_at_once():
+    ports = free_port(), free_port()
+    with daemon("left", ports[0]), daemon("right", ports[1], {**SUMMARY, "converged": True}):
+        result = run_malc("monitor", "--once", "--json", "--connect", loopback(ports[0]),
+                          "--connect", loopback(ports[1]), "--timeout", "3", timeout=30)
+    assert result.returncode == 0, result.stderr
+    rows = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [r["arm"] for r in rows] == ["left", "right"]
+    for row in rows:
+        assert row["alive"] is True and row["state"] == "learning" and row["trial"] == 3
+        assert row["max_error_deg"] == pytest.approx([0.573, 1.146], abs=1e-3)
+        assert row["lateness_p99_us"] == 2.5 and row["overruns"] == 2
+        assert 0 <= row["age_s"] < 30
+    assert [r["converged"] for r in rows] == [False, True]
+
+
+def test_once_prints_a_table_for_people():
+    port = free_port()
+    with daemon("arm1", port):
+        result = run_malc("monitor", "--once", "--connect", loopback(port), timeout=30)
+    assert result.returncode == 0, result.stderr
+    header, row = result.stdout.splitlines()
+    assert header.split()[:3] == ["ARM", "STATE", "TRIAL"]
+    assert row.split()[:6] == ["arm1", "learning", "3", "0.573", "1.146", "no"]
+    assert "alive" in row
+
+
+def test_once_with_nothing_there_exits_1_in_one_line():
+    result = run_malc("monitor", "--once", "--connect", loopback(free_port()),
+                      "--timeout", "0.3", timeout=30)
+    assert result.returncode == 1
+    assert result.stdout == "" and result.stderr.count("\n") == 1 and "no arm" in result.stderr
+
+
+@pytest.mark.parametrize("args", [["--connect", "localhost:7447"], ["--timeout", "0"]])
+def test_bad_arguments_exit_2_in_one_line(args):
+    result = run_malc("monitor", "--once", *args, timeout=30)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+
+
+class JsonLines:
+    """The JSON lines a process prints, read by a thread (a buffered pipe defeats select)."""
+
+    def __init__(self, process: subprocess.Popen) -> None:
+        self.lines: queue.Queue[dict] = queue.Queue()
+        self.thread = threading.Thread(target=self._read, args=(process.stdout,), daemon=True)
+        self.thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            self.lines.put(json.loads(line))
+
+    def until(self, condition, timeout: float = 10.0) -> list[dict]:
+        """Lines until ``condition(lines)`` holds (AssertionError after ``timeout``)."""
+        got: list[dict] = []
+        deadline = time.monotonic() + timeout
+        while not condition(got):
+            try:
+                got.append(self.lines.get(timeout=max(deadline - time.monotonic(), 0.001)))
+            except queue.Empty:
+                raise AssertionError(f"monitor said only {got}") from None
+        return got
+
+
+def test_live_monitor_shows_a_killed_daemon_gone_within_a_second():
+    ports = free_port(), free_port()
+    with daemon("arm1", ports[0]) as first, daemon("arm2", ports[1]):
+        monitor = subprocess.Popen(
+            [sys.executable, "-m", "runtime", "monitor", "--json",
+             "--connect", loopback(ports[0]), "--connect", loopback(ports[1])],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        )
+        try:
+            def seen(lines, arm, alive):
+                return any(r["arm"] == arm and r["alive"] is alive and r["state"] for r in lines)
+
+            output = JsonLines(monitor)
+            output.until(lambda ls: seen(ls, "arm1", True) and seen(ls, "arm2", True))
+            first.send_signal(signal.SIGKILL)
+            killed = time.monotonic()
+            lines = output.until(lambda ls: seen(ls, "arm1", False))
+            assert time.monotonic() - killed < 1.5
+            assert not seen(lines, "arm2", False)  # the other arm is unaffected
+            monitor.send_signal(signal.SIGTERM)
+            assert monitor.wait(timeout=10) == 130
+        finally:
+            if monitor.poll() is None:
+                monitor.kill()
+            monitor.wait(timeout=10)
+            monitor.stdout.close()
+            monitor.stderr.close()
+
+
+def test_watch_follows_states_and_telemetry_of_a_running_trial():
+    port = free_port()
+    config = StatusConfig(listen=[loopback(port)], telemetry_hz=100.0)
+    out = io.StringIO()
+    stop = threading.Event()
+    with StatusPublisher(config, "arm1") as publisher, monitor_session([loopback(port)]) as s:
+        picture = Picture()
+        thread = threading.Thread(
+            target=watch, args=(s, picture, out), kwargs={"as_json": True, "until": stop.is_set})
+        thread.start()
+        try:
+            wait_for(lambda: "arm1" in picture.arms and picture.arms["arm1"].alive)
+            record = make_record(1001, trial=5)
+            record.q[:] = record.desired.q - 0.01
+            publisher.publish_state("running", {"trial": 4, "max_error": [0.1, 0.2]})
+            publisher.start_telemetry(record)
+            record.progress[0] = 500
+            wait_for(lambda: '"tick": 499' in out.getvalue())  # printed at the next redraw
+            publisher.stop_telemetry()
+        finally:
+            stop.set()
+            thread.join(timeout=5)
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    running = [r for r in rows if r["state"] == "running"]
+    assert running and running[-1]["trial"] == 4
+    assert running[-1]["max_error_deg"] == pytest.approx([5.730, 11.459], abs=1e-3)
+    live = running[-1]["running"]
+    assert live["trial"] == 5 and live["tick"] == 499 and live["ticks"] == 1001
+    assert live["max_error_deg"] == pytest.approx([0.573, 0.573], abs=1e-3)
+    assert "running 49%" in format_row(running[-1])
+
+
+def test_rows_say_gone_replay_and_unknowns():
+    picture = Picture()
+    now = time.time_ns()
+    message = {"arm": "a", "state": "stopped", "time_ns": now - 2_000_000_000, "replay": True}
+    picture.on_status("malc/a/status", json.dumps(message).encode())
+    picture.on_status("other/a/status", b"{}")  # not under the prefix: ignored
+    picture.on_status("malc/b/status", b"not json")  # ignored, no crash
+    (row,) = picture.rows(now)
+    assert row["alive"] is False and row["age_s"] == 2.0 and row["trial"] is None
+    cells = format_row(row).split()
+    assert cells[:3] == ["a", "stopped", "(replay)"] and "gone" in cells and "-" in cells
+
+
+def test_main_monitor_once_in_process_counts_arms():
+    port = free_port()
+    with daemon("solo", port):
+        out = io.StringIO()
+        assert main_monitor([loopback(port)], once=True, as_json=True, timeout=3.0, out=out) == 0
+    assert [json.loads(line)["arm"] for line in out.getvalue().splitlines()] == ["solo"]
