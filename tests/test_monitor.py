@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import os
@@ -12,12 +13,15 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
+import zenoh
 from conftest import run_malc
 from test_status import make_record
 from zenoh_helpers import SUMMARY, daemon, free_port, loopback, wait_for
 
-from runtime.config import StatusConfig
+from runtime.config import StatusConfig, load_config
+from runtime.logs.reader import RunLog, TrialLog
 from runtime.status.monitor import (
     Picture,
     format_row,
@@ -26,6 +30,8 @@ from runtime.status.monitor import (
     watch,
 )
 from runtime.status.publisher import StatusPublisher
+from runtime.status.replay import publish_run
+from runtime.trial import trial_summary
 
 
 def test_once_json_sees_two_arms_at_once():
@@ -173,3 +179,61 @@ def test_main_monitor_once_in_process_counts_arms():
         out = io.StringIO()
         assert main_monitor([loopback(port)], once=True, as_json=True, timeout=3.0, out=out) == 0
     assert [json.loads(line)["arm"] for line in out.getvalue().splitlines()] == ["solo"]
+
+
+def test_replay_publish_republishes_a_logged_run_at_its_real_pace(tmp_path):
+    """A hand-built RunLog of two 0.3 s trials 0.4 s apart, the second never finished."""
+    listen, replay_port = free_port(), free_port()
+    config = load_config("default").replace(**{
+        "arm.name": "arm7",
+        "status.listen": [loopback(replay_port)],
+        "status.connect": [loopback(listen)],  # the replay connects to the watcher below
+        "status.telemetry_hz": 50.0,
+    })
+    trials = []
+    start_ns = 1_000_000_000_000
+    for index in range(2):
+        record = make_record(301, trial=index)
+        record.q[:] = record.desired.q - 0.01 * (index + 1)
+        record.actual_ns[:] = start_ns + np.arange(301) * 1_000_000
+        record.progress[0] = 301 if index == 0 else 200  # trial 1 was cut short
+        start_ns = int(record.actual_ns[-1]) + 400_000_000
+        summary = trial_summary(record, run_id="r7", arm="arm7", trial=index, law="mac",
+                                tolerance=0.1) if index == 0 else None
+        trials.append(TrialLog(path=tmp_path / f"trial-{index:04d}.mcap", trial=index,
+                               summary=summary, metadata={}, record=record,
+                               recovered=summary is None))
+    run = RunLog(run_dir=tmp_path, run_json={"run_id": "r7"}, config=config, trials=trials)
+
+    got: list[tuple[float, str, dict]] = []
+    watcher_config = zenoh.Config()
+    watcher_config.insert_json5("mode", '"peer"')
+    watcher_config.insert_json5("listen/endpoints", json.dumps([loopback(listen)]))
+    watcher_config.insert_json5("scouting/multicast/enabled", "false")
+    watcher_config.insert_json5("scouting/gossip/enabled", "false")
+    watcher = zenoh.open(watcher_config)
+    try:
+        sub = watcher.declare_subscriber("malc/arm7/*", lambda s: got.append(
+            (time.monotonic(), str(s.key_expr), json.loads(s.payload.to_bytes()))))
+        began = time.monotonic()
+        assert publish_run(run, argparse.Namespace(json=False)) == 0
+        took = time.monotonic() - began
+        wait_for(lambda: got and got[-1][2].get("state") == "stopped")
+        sub.undeclare()
+    finally:
+        watcher.close()
+    status = [(t, m) for t, key, m in got if key.endswith("/status")]
+    telemetry = [m for _, key, m in got if key.endswith("/telemetry")]
+    assert [m["state"] for _, m in status] == [
+        "idle", "resetting", "running", "converged", "resetting", "running", "stopped", "stopped"]
+    assert all(m["replay"] is True and m["arm"] == "arm7" for _, m in status)
+    assert status[3][1]["trial"] == 0 and status[3][1]["max_error"] == pytest.approx([0.01] * 2)
+    assert status[6][1]["trial"] == 1 and status[6][1]["ticks"] == 200
+    # Real pace: 0.2 s lead reset, 0.3 s trial, 0.4 s logged gap, 0.2 s of the cut trial.
+    assert 1.0 < took < 3.5
+    assert status[5][0] - status[4][0] == pytest.approx(0.4, abs=0.15)  # the logged gap
+    assert status[3][0] - status[2][0] == pytest.approx(0.3, abs=0.15)  # trial 0 at its pace
+    # 0.5 s of trials at 50 Hz, each trial's samples ending on its last logged row.
+    assert 15 <= len(telemetry) <= 30
+    ends = {m["trial"]: m["tick"] for m in telemetry}
+    assert ends == {0: 300, 1: 199}

@@ -121,6 +121,16 @@ class StatusPublisher:
     def _answer(self, query: zenoh.Query) -> None:
         query.reply(self.keys["status"], self._latest, encoding=zenoh.Encoding.APPLICATION_JSON)
 
+    def wait_for_peer(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a first connected peer (and its declarations); connected?"""
+        deadline = time.monotonic() + timeout
+        while not self._closed and time.monotonic() < deadline:
+            if list(self._session.info.peers_zid()):
+                time.sleep(0.1)  # the peer's subscriber declarations follow its link
+                return True
+            time.sleep(0.01)
+        return False
+
     def publish_state(self, state: str, summary: dict | None = None) -> None:
         """Publish ``state``; ``summary`` (a trial's ``trial_summary``) when a trial has ended.
 

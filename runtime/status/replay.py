@@ -12,7 +12,9 @@ monitor that watched the arm live sees the replay the same way; every status mes
   ``learning``; a trial never finished (a recovered file) ends ``stopped`` with a summary
   computed from its rows.
 
-Then ``stopped`` with the last summary, and the liveliness token goes.
+Then ``stopped`` with the last summary, and the liveliness token goes. Before the first state
+the replay waits up to ``LEAD_IN_S`` for a first peer (a monitor) to connect, so a monitor
+started just before or after it sees the run from its beginning.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from runtime.status.publisher import StatusPublisher
 from runtime.trial import Record, trial_summary
 
 MAX_GAP_S = 5.0
+LEAD_IN_S = 2.0  # at most this long for a first monitor to connect before the run starts
 FIRST_RESET_S = 0.2
 STEP_S = 0.005  # how often the replayed progress advances; well above the telemetry rate
 
@@ -106,6 +109,7 @@ def publish_run(run_log: RunLike, args: argparse.Namespace | None = None) -> int
         print(f"replay: publishing run {run_id} as {config.status.key_prefix}/"
               f"{config.arm.name} on {endpoints}, {len(trials)} trial(s), about {total:.1f} s",
               file=sys.stderr)
+        publisher.wait_for_peer(LEAD_IN_S)
         last: dict | None = None
         try:
             publisher.publish_state("idle")
