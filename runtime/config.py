@@ -130,7 +130,7 @@ class ResetConfig:
     kd: list[float] = spec([30.0, 10.0], min=0.0)
     settle_deg: float = spec(0.05, min=0.0, exclusive_min=True)
     settle_velocity: float = spec(0.01, min=0.0, exclusive_min=True, help="rad/s")
-    settle_timeout: float = spec(5.0, min=0.0, exclusive_min=True, help="s")
+    settle_timeout: float = spec(10.0, min=0.0, exclusive_min=True, help="s")
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,20 @@ def holding_torque(config: RunConfig, q: np.ndarray) -> np.ndarray:
     return full_model(config).inverse_dynamics(q, zeros, zeros)[0]
 
 
+def joint_inertia(config: RunConfig, q: np.ndarray) -> np.ndarray:
+    """The diagonal of the modelled mass matrix at ``q``, kg m^2: the inertia each joint feels.
+
+    Found by inverse dynamics with a unit acceleration on one joint at a time, so it works for
+    every model with ``inverse_dynamics``.
+    """
+    model = full_model(config)
+    n = len(q)
+    states = np.broadcast_to(np.asarray(q, float), (n + 1, n)).copy()
+    qdd = np.vstack([np.zeros(n), np.eye(n)])
+    tau = model.inverse_dynamics(states, np.zeros_like(states), qdd)
+    return np.diag(tau[1:] - tau[0])
+
+
 def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
     """The torques the path needs by the full model with the modelled parameters, N m."""
     return full_model(config).inverse_dynamics(desired.q, desired.qd, desired.qdd)

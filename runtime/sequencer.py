@@ -9,8 +9,16 @@ One trial::
 
 The settle hold is what makes ILC's first assumption (the same initial state every trial) true
 on a real arm: the arm holds xi0 with the reset gains while a static-error integrator adjusts
-the hold torque (``bias += kp e`` every ``SETTLE_CHUNK_S``), so gravity and friction are taken
-up without an exact model, until the start error and speed are under the configured thresholds.
+the hold torque every ``SETTLE_CHUNK_S``, so gravity and friction are taken up without an exact
+model, until the start error and speed are under the configured thresholds.
+
+The integrator's gain comes from the hold's stability margin. A joint of inertia ``I`` held by
+``kp, kd`` with an integral gain ``ki`` is ``I s^3 + kd s^2 + kp s + ki``, stable only while
+``ki < kd kp / I`` (Routh). The integrator runs at a quarter of that bound (with the modelled
+inertia, which Table I's model underestimates by half): per chunk of ``T`` seconds,
+``bias += g kp e`` with ``g = kd T / (4 I)``, capped at 1. Chunks are short (20 ms) so that
+the sampled integrator adds little phase lag. A lightly damped hold (MIT motors allow only
+kd <= 5) thus integrates slowly instead of winding up on its own oscillation.
 
 A safety abort ends the run: the arm is braked to rest (a jerk-limited ruckig stop), held, the
 trial is logged with its reason and the run exits 3. A signal stops the trial in progress the
@@ -38,11 +46,12 @@ from runtime.errors import (
 )
 from runtime.learning import Learner
 from runtime.loop import Loop, StopFlag, realtime_section
-from runtime.preflight import holding_torque
+from runtime.preflight import holding_torque, joint_inertia
 from runtime.safety import SafetyMonitor
 from runtime.trial import DesiredPath, Plan, Record, trial_summary
 
-SETTLE_CHUNK_S = 0.1
+SETTLE_CHUNK_S = 0.02
+SETTLE_MARGIN = 8.0
 
 
 @dataclass
@@ -104,6 +113,9 @@ class Sequencer:
         )
         self.state = JointState.zeros(driver.joints)
         self.hold_bias = holding_torque(config, desired.start)
+        inertia = joint_inertia(config, desired.start)
+        kd = np.asarray(config.reset.kd, float)
+        self.settle_gain = np.minimum(1.0, kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
         self._notice_given = False
 
     @property
@@ -118,19 +130,19 @@ class Sequencer:
 
     # -- playing through the loop ----------------------------------------------------------
 
+    def _section(self) -> contextlib.AbstractContextManager:
+        """The real-time section for the configured clock (nothing to ask for in lockstep)."""
+        if not self.loop.clock.realtime:
+            return contextlib.nullcontext(None)
+        return realtime_section(self.config.loop.realtime_priority, self.config.loop.cpu)
+
     def _play(
         self,
         record: Record,
         reference: np.ndarray | None = None,
         safety: SafetyMonitor | None = None,
     ) -> Record:
-        realtime = self.loop.clock.realtime
-        section = (
-            realtime_section(self.config.loop.realtime_priority, self.config.loop.cpu)
-            if realtime
-            else contextlib.nullcontext(None)
-        )
-        with section as report:
+        with self._section() as report:
             if report is not None and report.notice and not self._notice_given:
                 self._notice_given = True
                 self.on_notice(report.notice)
@@ -175,24 +187,26 @@ class Sequencer:
         ticks = max(2, round(SETTLE_CHUNK_S * self.config.loop.rate_hz))
         q_hold = np.broadcast_to(start, (ticks, start.shape[0])).copy()
         qd_hold = np.zeros_like(q_hold)
+        kd = np.asarray(cfg.kd, float)
         tolerance = math.radians(cfg.settle_deg)
-        elapsed = 0.0
-        while elapsed < cfg.settle_timeout:
-            plan, path = self._plan_from_path(
-                q_hold, qd_hold, kp, np.asarray(cfg.kd, float), self.hold_bias
-            )
-            record = self._play(Record.allocate(plan, path), safety=self.reset_safety)
-            if not record.complete:
-                return f"settle: {record.abort_reason}"
-            elapsed += SETTLE_CHUNK_S
-            # Judge the end of the chunk by its mean, so sensor noise does not defeat settling.
-            tail = slice(-max(1, ticks // 5), None)
-            error = start - record.q[tail].mean(axis=0)
-            speed = np.abs(record.qd[tail].mean(axis=0))
-            if np.all(np.abs(error) <= tolerance) and np.all(speed <= cfg.settle_velocity):
-                return None
-            # Integral action on the static error: the extra torque the stiffness would need.
-            self.hold_bias = self.hold_bias + kp * error
+        tail = slice(-max(1, ticks // 4), None)
+        chunks = math.ceil(cfg.settle_timeout / SETTLE_CHUNK_S)
+        # One real-time section for the whole hold: chunks follow each other without a gap.
+        with self._section():
+            for _ in range(chunks):
+                plan, path = self._plan_from_path(q_hold, qd_hold, kp, kd, self.hold_bias)
+                record = Record.allocate(plan, path)
+                self.loop.play(record, self.reset_safety)
+                if not record.complete:
+                    return f"settle: {record.abort_reason}"
+                # Judge the end of the chunk by its mean, so sensor noise cannot defeat it.
+                error = start - record.q[tail].mean(axis=0)
+                speed = np.abs(record.qd[tail].mean(axis=0))
+                if np.all(np.abs(error) <= tolerance) and np.all(speed <= cfg.settle_velocity):
+                    return None
+                # Integral action on the static error, at a gain the hold takes without
+                # winding up (module docstring).
+                self.hold_bias = self.hold_bias + self.settle_gain * kp * error
         worst = float(np.degrees(np.abs(start - self._current_state().q).max()))
         return (
             f"did not settle at the start state within {cfg.settle_timeout:g} s "
