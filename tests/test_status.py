@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import threading
@@ -25,6 +26,7 @@ from zenoh_helpers import (
 
 from runtime.config import StatusConfig
 from runtime.errors import BadInput
+from runtime.loop import realtime_section
 from runtime.status.publisher import STATES, NullStatus, StatusPublisher, open_status
 from runtime.status.session import LOCAL_ENDPOINTS, daemon_config, monitor_config, open_session
 from runtime.trial import DesiredPath, Plan, Record, trial_summary
@@ -285,3 +287,21 @@ def test_the_defaults_are_loopback_with_scouting_off():
     assert json.loads(monitor.get_json("listen/endpoints")) == []
     connect = json.loads(monitor.get_json("connect/endpoints"))
     assert connect == LOCAL_ENDPOINTS and all(e.startswith("tcp/127.0.0.1:") for e in connect)
+
+
+def test_telemetry_runs_with_normal_scheduling_even_if_started_in_the_realtime_section(port):
+    with StatusPublisher(StatusConfig(listen=[loopback(port)]), "arm1") as publisher:
+        cpus = os.sched_getaffinity(0)
+        with realtime_section(priority=10, cpu=-1) as report:
+            record = make_record(1001)
+            publisher.start_telemetry(record)
+            (thread,) = [t for t in threading.enumerate() if t.name == "malc-telemetry-arm1"]
+
+            def settled() -> bool:
+                return (os.sched_getscheduler(thread.native_id) == os.SCHED_OTHER
+                        and os.sched_getaffinity(thread.native_id) == cpus)
+
+            wait_for(settled, timeout=2.0)
+            publisher.stop_telemetry()
+        if not report.fifo and report.cpu is None:
+            pytest.skip("neither SCHED_FIFO nor CPU affinity permitted here: nothing to undo")

@@ -27,6 +27,8 @@ Topology (one listen port per arm, ``malc monitor`` connects to 7447 to 7456 on 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import os
 import re
 import sys
 import threading
@@ -90,6 +92,9 @@ class StatusPublisher:
         self._telemetry: threading.Thread | None = None
         self._telemetry_stop = threading.Event()
         self._closed = False
+        # CPUs of the opening thread: the telemetry thread goes back to them even when started
+        # from inside the loop's realtime_section (pinned, SCHED_FIFO), which threads inherit.
+        self._cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         endpoints = ", ".join(config.listen + config.connect) or "no endpoint"
         self._session = open_session(daemon_config(config), f"status ({endpoints})")
         try:
@@ -168,6 +173,7 @@ class StatusPublisher:
             thread.join(timeout=2.0)
 
     def _telemetry_loop(self, record: Record, stop: threading.Event, period: float) -> None:
+        _normal_scheduling(self._cpus)
         sampler = TelemetrySampler(record, self.arm)
         deadline = time.monotonic()
         while True:
@@ -189,6 +195,16 @@ class StatusPublisher:
         for entity in (self._token, self._queryable, self._telemetry_pub, self._status_pub):
             entity.undeclare()
         self._session.close()
+
+
+def _normal_scheduling(cpus: set[int] | None) -> None:
+    """Run the calling thread with normal priority on ``cpus`` (no-op where unsupported)."""
+    with contextlib.suppress(OSError, AttributeError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    if cpus:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, cpus)
 
 
 class TelemetrySampler:
