@@ -36,6 +36,8 @@ import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 POSITION_BITS = 16
 FIELD_BITS = 12
 _P_MAX_COUNT = (1 << POSITION_BITS) - 1
@@ -280,19 +282,21 @@ class CommandPacker:
     """Packs one tick's commands for n motors into preallocated 8-byte buffers.
 
     ``frames[j]`` is rewritten in place by ``pack``; the bytes equal ``pack_command``'s. The
-    per-joint loop is plain Python on floats: for the handful of motors one CAN bus carries it is
-    cheaper than numpy's per-call overhead (measured in tests/test_can_codec.py).
+    per-joint work is plain Python on floats, unrolled: for the handful of motors one CAN bus
+    carries it is cheaper than numpy's per-call overhead (about 2.5 us for two motors here;
+    tests/test_can_codec.py measures it).
     """
 
     def __init__(self, models: Sequence[str | MotorRanges]) -> None:
         ranges = [resolve_model(m) for m in models]
+        # Per joint and field: (lo, hi, counts, span), the terms of to_uint in its own order.
         self._scales = [
             (
-                _Scale(r.p_min, r.p_max, POSITION_BITS),
-                _Scale(r.v_min, r.v_max, FIELD_BITS),
-                _Scale(r.kp_min, r.kp_max, FIELD_BITS),
-                _Scale(r.kd_min, r.kd_max, FIELD_BITS),
-                _Scale(r.t_min, r.t_max, FIELD_BITS),
+                (r.p_min, r.p_max, _P_MAX_COUNT, r.p_max - r.p_min),
+                (r.v_min, r.v_max, _F_MAX_COUNT, r.v_max - r.v_min),
+                (r.kp_min, r.kp_max, _F_MAX_COUNT, r.kp_max - r.kp_min),
+                (r.kd_min, r.kd_max, _F_MAX_COUNT, r.kd_max - r.kd_min),
+                (r.t_min, r.t_max, _F_MAX_COUNT, r.t_max - r.t_min),
             )
             for r in ranges
         ]
@@ -306,35 +310,48 @@ class CommandPacker:
         kd: Sequence[float],
         tau_ff: Sequence[float],
     ) -> list[bytearray]:
-        """Fill ``frames`` from per-joint arrays (clamped to each model's ranges)."""
+        """Fill ``frames`` from per-joint arrays (clamped to each model's ranges).
+
+        NaN raises ``ValueError`` (as ``to_uint``): comparisons with NaN are false, so it
+        passes the clamp and ``int()`` refuses it; no count would stand for it safely.
+        """
+        qs, vs, kps, kds = _floats(q_ref), _floats(qd_ref), _floats(kp), _floats(kd)
+        ts = _floats(tau_ff)
+        frames = self.frames
         for j, (sp, sv, skp, skd, st) in enumerate(self._scales):
-            p = _count(float(q_ref[j]), sp)
-            v = _count(float(qd_ref[j]), sv)
-            kpu = _count(float(kp[j]), skp)
-            kdu = _count(float(kd[j]), skd)
-            t = _count(float(tau_ff[j]), st)
+            x = qs[j]
+            lo, hi, n, span = sp
+            p = int(((lo if x < lo else hi if x > hi else x) - lo) * n / span)
+            x = vs[j]
+            lo, hi, n, span = sv
+            v = int(((lo if x < lo else hi if x > hi else x) - lo) * n / span)
+            x = kps[j]
+            lo, hi, n, span = skp
+            kpu = int(((lo if x < lo else hi if x > hi else x) - lo) * n / span)
+            x = kds[j]
+            lo, hi, n, span = skd
+            kdu = int(((lo if x < lo else hi if x > hi else x) - lo) * n / span)
+            x = ts[j]
+            lo, hi, n, span = st
+            t = int(((lo if x < lo else hi if x > hi else x) - lo) * n / span)
             if p == _P_MAX_COUNT and v == kpu == kdu == _F_MAX_COUNT and t >> 8 == 0xF:
                 p -= 1  # the special-frame guard (module docstring)
-            f = self.frames[j]
-            f[0] = p >> 8
-            f[1] = p & 0xFF
-            f[2] = v >> 4
-            f[3] = (v & 0xF) << 4 | kpu >> 8
-            f[4] = kpu & 0xFF
-            f[5] = kdu >> 4
-            f[6] = (kdu & 0xF) << 4 | t >> 8
-            f[7] = t & 0xFF
-        return self.frames
+            frames[j][:] = (
+                p >> 8,
+                p & 0xFF,
+                v >> 4,
+                (v & 0xF) << 4 | kpu >> 8,
+                kpu & 0xFF,
+                kdu >> 4,
+                (kdu & 0xF) << 4 | t >> 8,
+                t & 0xFF,
+            )
+        return frames
 
 
-def _count(x: float, s: _Scale) -> int:
-    # Clamp first (the firmware does not). NaN is not clamped: int() raises ValueError, as in
-    # to_uint, since no field has a value that would be a safe stand-in for it.
-    if x < s.lo:
-        x = s.lo
-    elif x > s.hi:
-        x = s.hi
-    return int((x - s.lo) * s.counts / s.span)
+def _floats(x: Sequence[float]) -> list[float]:
+    # One C call for a numpy array instead of a numpy scalar per element.
+    return x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
 
 
 class ReplyUnpacker:
