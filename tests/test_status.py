@@ -14,6 +14,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import zenoh
+from conftest import run_malc
 from zenoh_helpers import (
     LOOPBACK_HEX,
     daemon,
@@ -305,3 +306,52 @@ def test_telemetry_runs_with_normal_scheduling_even_if_started_in_the_realtime_s
             publisher.stop_telemetry()
         if not report.fifo and report.cpu is None:
             pytest.skip("neither SCHED_FIFO nor CPU affinity permitted here: nothing to undo")
+
+
+def listening_plain_session(port: int) -> zenoh.Session:
+    """A plain zenoh peer listening on 127.0.0.1:``port`` (the run connects to it)."""
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("listen/endpoints", json.dumps([loopback(port)]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    return zenoh.open(config)
+
+
+def test_malc_run_is_seen_by_a_plain_zenoh_subscriber(tmp_path):
+    watch_port, run_port = free_port(), free_port()
+    config = tmp_path / "status.toml"
+    config.write_text(f'[status]\nlisten = ["{loopback(run_port)}"]\n'
+                      f'connect = ["{loopback(watch_port)}"]\n')
+    session = listening_plain_session(watch_port)
+    try:
+        got, sub = collect(session, "malc/**")
+        result = run_malc("run", str(config), "--fast", "--trials", "2", "--json",
+                          "--logs", str(tmp_path / "logs"), timeout=300)
+        assert result.returncode in (0, 1), result.stderr
+        last = json.loads(result.stdout.splitlines()[-1])
+        wait_for(lambda: any(m.get("trial") == last["trials"] - 1 and "ticks" in m
+                             for _, m in got))
+        sub.undeclare()
+    finally:
+        session.close()
+    status = [m for key, m in got if key == "malc/arm1/status"]
+    states = [m["state"] for m in status]
+    assert {"resetting", "running"} <= set(states) and set(states) <= set(STATES)
+    ends = [m for m in status if "ticks" in m]
+    assert [m["trial"] for m in ends][-1] == 1
+    assert all(SUMMARY_FIELDS <= m.keys() and m["run_id"] == last["run"] for m in ends)
+    assert any(key == "malc/arm1/telemetry" for key, _ in got)
+
+
+def test_malc_run_with_a_taken_status_port_exits_2_before_anything_moves(tmp_path, port):
+    config = tmp_path / "status.toml"
+    config.write_text(f'[status]\nlisten = ["{loopback(port)}"]\n')
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        result = run_malc("run", str(config), "--fast", "--logs", str(tmp_path / "logs"),
+                          timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "in use" in result.stderr
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
