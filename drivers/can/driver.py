@@ -88,7 +88,8 @@ class MitCanDriver(Driver):
         self._packer = CommandPacker(self.ranges)
         self._unpacker = ReplyUnpacker(self.motor_ids, self.ranges)
         self._zero_frames = [pack_command(0.0, 0.0, 0.0, 0.0, 0.0, r) for r in self.ranges]
-        self._span = np.array([r.position_span for r in self.ranges])
+        # Python lists: per-reply bookkeeping on floats, cheaper than numpy scalars.
+        self._span = [r.position_span for r in self.ranges]
 
         self._bus: can.BusABC | None = None
         self._emulator: MotorEmulator | None = None
@@ -102,8 +103,8 @@ class MitCanDriver(Driver):
         self._q = np.zeros(n)
         self._qd = np.zeros(n)
         self._tau = np.zeros(n)
-        self._raw_p = np.zeros(n)
-        self._turns = np.zeros(n)  # position offset added to the reported position, rad
+        self._raw_p = [0.0] * n
+        self._turns = [0.0] * n  # position offset added to the reported position, rad
         self._seen = [False] * n  # a first reply fixes the unwrapping's origin
         self._got = [False] * n
         self._error = [0] * n
