@@ -237,3 +237,44 @@ def test_replay_publish_republishes_a_logged_run_at_its_real_pace(tmp_path):
     assert 15 <= len(telemetry) <= 30
     ends = {m["trial"]: m["tick"] for m in telemetry}
     assert ends == {0: 300, 1: 199}
+
+
+def test_once_json_sees_two_malc_runs_at_once(tmp_path):
+    """Two real-time ``malc run`` processes, each arm on its own port, one monitor for both."""
+    ports = {"left": free_port(), "right": free_port()}
+    runs = []
+    try:
+        for arm, port in ports.items():
+            config = tmp_path / f"{arm}.toml"
+            config.write_text(f'[arm]\nname = "{arm}"\n[status]\nlisten = ["{loopback(port)}"]\n'
+                              f'[logs]\ndir = "{tmp_path / "logs"}"\n')
+            runs.append(subprocess.Popen(
+                [sys.executable, "-m", "runtime", "run", str(config), "--forever"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        connect = [a for port in ports.values() for a in ("--connect", loopback(port))]
+
+        def both_running() -> list[dict] | None:
+            result = run_malc("monitor", "--once", "--json", *connect, timeout=30)
+            rows = [json.loads(line) for line in result.stdout.splitlines()]
+            alive = {r["arm"] for r in rows if r["alive"] and r["state"] is not None}
+            return rows if alive == set(ports) else None
+
+        deadline = time.monotonic() + 60
+        rows = both_running()
+        while rows is None and time.monotonic() < deadline:
+            assert all(run.poll() is None for run in runs), [r.stderr.read() for r in runs]
+            time.sleep(0.5)
+            rows = both_running()
+        assert rows is not None, "the monitor never saw both arms"
+        assert [r["arm"] for r in rows] == ["left", "right"]
+        assert all(r["state"] in ("idle", "resetting", "running", "learning", "converged")
+                   for r in rows)
+        for run in runs:
+            run.send_signal(signal.SIGTERM)  # a clean stop: the trial ends, the log finishes
+        assert [run.wait(timeout=60) for run in runs] == [130, 130]
+    finally:
+        for run in runs:
+            if run.poll() is None:
+                run.kill()
+            run.wait(timeout=30)
+            run.stderr.close()
