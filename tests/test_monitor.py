@@ -278,3 +278,36 @@ def test_once_json_sees_two_malc_runs_at_once(tmp_path):
                 run.kill()
             run.wait(timeout=30)
             run.stderr.close()
+
+
+def test_malc_replay_publish_of_a_real_run(tmp_path):
+    watch_port, replay_port = free_port(), free_port()
+    config = tmp_path / "run.toml"
+    config.write_text(f'[status]\nlisten = ["{loopback(replay_port)}"]\n'
+                      f'connect = ["{loopback(watch_port)}"]\n')
+    ran = run_malc("run", str(config), "--fast", "--trials", "2", "--no-status", "--json",
+                   "--logs", str(tmp_path / "logs"), timeout=300)
+    assert ran.returncode == 0, ran.stderr
+    log_dir = json.loads(ran.stdout.splitlines()[-1])["log_dir"]
+
+    got: list[dict] = []
+    watcher_config = zenoh.Config()
+    watcher_config.insert_json5("mode", '"peer"')
+    watcher_config.insert_json5("listen/endpoints", json.dumps([loopback(watch_port)]))
+    watcher_config.insert_json5("scouting/multicast/enabled", "false")
+    watcher_config.insert_json5("scouting/gossip/enabled", "false")
+    watcher = zenoh.open(watcher_config)
+    try:
+        sub = watcher.declare_subscriber(
+            "malc/arm1/status", lambda s: got.append(json.loads(s.payload.to_bytes())))
+        replayed = run_malc("replay", log_dir, "--publish", timeout=120)
+        assert replayed.returncode == 0, replayed.stderr
+        wait_for(lambda: got and got[-1]["state"] == "stopped")
+        sub.undeclare()
+    finally:
+        watcher.close()
+    ends = [m for m in got if m["state"] in ("learning", "converged", "aborted")]
+    assert [m["trial"] for m in ends] == [0, 1]
+    assert all(m["replay"] is True for m in got)
+    logged = [json.loads(line) for line in ran.stdout.splitlines()[:-1]]
+    assert [m["max_error"] for m in ends] == [m["max_error"] for m in logged]
