@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -53,6 +54,7 @@ class ArmView:
     telemetry: dict[str, Any] = field(default_factory=dict)
     alive: bool = False
     last_ns: int = 0
+    appeared: float = field(default_factory=time.monotonic)
 
     def heard(self, at_ns: int) -> None:
         self.last_ns = max(self.last_ns, at_ns)
@@ -159,6 +161,12 @@ class Picture:
             ]
             self._asked.update(silent)
             return silent
+
+    def young(self, arm: str, seconds: float = 1.0) -> bool:
+        """Whether ``arm`` was first seen less than ``seconds`` ago."""
+        with self._lock:
+            view = self.arms.get(arm)
+            return view is not None and time.monotonic() - view.appeared < seconds
 
     def rows(self, now_ns: int | None = None) -> list[dict[str, Any]]:
         now = time.time_ns() if now_ns is None else now_ns
@@ -332,6 +340,8 @@ def watch(
                 drawn = len(lines)
             else:
                 for row in rows:
+                    if row["state"] is None and row["alive"] and picture.young(row["arm"]):
+                        continue  # its status is on the way: print the row once, complete
                     key = {k: v for k, v in row.items() if k != "age_s"}
                     if previous.get(row["arm"]) != key:
                         previous[row["arm"]] = key
@@ -360,13 +370,22 @@ def main_monitor(
     connect: list[str] | None, *, once: bool, as_json: bool, timeout: float,
     out: TextIO = sys.stdout, prefix: str = "malc",
 ) -> int:
-    """``malc monitor``: 0 when done (``--once``: at least one arm seen, else 1)."""
+    """``malc monitor``: 0 when done (``--once``: at least one arm seen, else 1).
+
+    A reader that goes away (``malc monitor --json | head -3``) ends the monitor quietly.
+    """
     with monitor_session(connect) as session:
-        if once:
-            seen = print_picture(snapshot(session, prefix, timeout), out, as_json=as_json)
-            if not seen:
-                where = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
-                print(f"malc monitor: no arm seen on {where}", file=sys.stderr)
-            return 0 if seen else 1
-        watch(session, Picture(prefix), out, as_json=as_json)
+        try:
+            if once:
+                seen = print_picture(snapshot(session, prefix, timeout), out, as_json=as_json)
+                if not seen:
+                    where = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
+                    print(f"malc monitor: no arm seen on {where}", file=sys.stderr)
+                return 0 if seen else 1
+            watch(session, Picture(prefix), out, as_json=as_json)
+        except BrokenPipeError:
+            # Point stdout at /dev/null so the interpreter's final flush cannot fail again.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, out.fileno())
+            os.close(devnull)
         return 0

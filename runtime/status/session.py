@@ -94,5 +94,6 @@ def _reason(message: str) -> str:
     inner = re.search(r"\[([^\[\]]*(?:in use|refused|invalid)[^\[\]]*)\]", message)
     text = inner.group(1) if inner else message
     if "Address already in use" in text:
-        text += " (another malc daemon? give this arm its own status.listen port)"
+        text += (" (another malc daemon? give this arm its own status.listen port;"
+                 f" malc monitor watches 127.0.0.1:{LOCAL_PORTS[0]}-{LOCAL_PORTS[-1]})")
     return " ".join(text.split())
