@@ -111,25 +111,18 @@ def test_motor_error_code_aborts_with_the_reason(tmp_path: Path) -> None:
     assert "mit-can: motor 2: over-current" in err
 
 
-SETTLE_XFAIL = pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "the sequencer's settle integrator (hold_bias += kp * e every 0.1 s) diverges on an "
-        "underdamped hold; kd <= 5 (the protocol's bound) leaves the shoulder decaying at "
-        "kd / 2I ~ 1.9 /s, so the run aborts in settle before trial 0"
-    ),
-)
-
-
-@SETTLE_XFAIL
 @pytest.mark.parametrize("drop", [0.0, 0.05])
 def test_run_converges_through_the_emulated_motors(tmp_path: Path, drop: float) -> None:
+    """The default task learned through codec, virtual bus and emulated motors, lockstep."""
     config = can_config(tmp_path, f"[driver.mit_can.faults]\ndrop = {drop}\nseed = 3\n")
     code, lines, err = malc_run(tmp_path, str(config))
     assert code == 0, err
     trials, run = lines[:-1], lines[-1]
     assert run["converged"] and trials[-1]["converged"]
     assert max(trials[-1]["max_error"]) <= np.radians(1.0)
+    # Like the sim driver on this config (10 trials): the 12-bit path costs nothing visible.
+    assert len(trials) <= 12
+    assert max(trials[-1]["max_error"]) < 0.5 * max(trials[0]["max_error"])
     missed = sum(t["missed_replies"] for t in trials)
     if drop:
         # About 5 % of 2 replies x 1001 ticks per trial, counted and survived.
