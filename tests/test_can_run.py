@@ -111,6 +111,27 @@ def test_motor_error_code_aborts_with_the_reason(tmp_path: Path) -> None:
     assert "mit-can: motor 2: over-current" in err
 
 
+def test_motor_error_during_a_trial_is_logged_with_its_reason(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    # Lockstep is deterministic: 5000 plant ticks (enable, reset move, settle) land the fault
+    # inside trial 0 with the sequencer of this writing. If its reset timing changes, the
+    # fault may land in a reset instead, whose reason goes to stderr and not to a trial log.
+    config = can_config(tmp_path, "[driver.mit_can.faults]\nerror_motor = 2\nerror_after = 5000\n")
+    code, lines, err = malc_run(tmp_path, str(config))
+    assert code == 3
+    aborted = [t for t in lines[:-1] if t["aborted"]]
+    assert aborted, f"the fault did not land in a trial: {err}"
+    (summary,) = aborted
+    assert summary["abort_reason"].endswith("mit-can: motor 2: over-current")
+    log = Path(lines[-1]["log_dir"]) / f"trial-{summary['trial']:04d}.mcap"
+    with log.open("rb") as f:
+        logged = [
+            orjson.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/malc/trial"])
+        ]
+    assert [t["abort_reason"] for t in logged] == [summary["abort_reason"]]
+
+
 @pytest.mark.parametrize("drop", [0.0, 0.05])
 def test_run_converges_through_the_emulated_motors(tmp_path: Path, drop: float) -> None:
     """The default task learned through codec, virtual bus and emulated motors, lockstep."""
