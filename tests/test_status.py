@@ -355,3 +355,16 @@ def test_malc_run_with_a_taken_status_port_exits_2_before_anything_moves(tmp_pat
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "in use" in result.stderr
     assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())
+
+
+def test_status_probe_measures_both_sides_with_a_real_subscriber():
+    from runtime.status.bench import status_probe
+
+    result = status_probe(seconds=1.0, rounds=2, priority=0)
+    assert result["subscriber"] is True  # a malc monitor process was connected and matched
+    for side in ("off", "on"):
+        stats = result[side]
+        assert 0 <= stats["lateness_p50_us"] <= stats["lateness_p99_us"] <= stats[
+            "lateness_max_us"]
+    # One telemetry sample holds the GIL for microseconds, not for a tick.
+    assert 0 < result["sample_cost"]["sample_p50_us"] < 200
