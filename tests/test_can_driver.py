@@ -66,6 +66,8 @@ def test_registered_and_rejects_what_the_protocol_cannot_send() -> None:
         MitCanDriver.from_config(config(**{"driver.mit_can.models": ["AK10-9", "AK99"]}))
     with pytest.raises(ConfigError, match="must be unique"):
         MitCanDriver.from_config(config(**{"driver.mit_can.motor_ids": [3, 3]}))
+    with pytest.raises(ConfigError, match="needs loop.clock = 'realtime'"):
+        MitCanDriver.from_config(config(**{"driver.mit_can.emulator_mode": "realtime"}))
     with pytest.raises(ConfigError, match=r"arm\.limits\.torque\[1\]"):
         MitCanDriver.from_config(config(**{"arm.limits.torque": [60.0, 20.0]}))
 
@@ -201,6 +203,7 @@ def test_position_is_unwrapped_across_the_range_ends() -> None:
 def test_realtime_emulator_at_1khz() -> None:
     changes = {
         "driver.mit_can.emulator_mode": "realtime",
+        "loop.clock": "realtime",
         "driver.mit_can.reply_timeout_us": 800,
         # The machine is shared: a stall of a few ms must not trip the watchdog in this test.
         "driver.mit_can.max_missed": 1000,

@@ -405,6 +405,11 @@ def check_config(config: RunConfig, ranges: list[MotorRanges]) -> None:
         )
     if mc.host_id in ids:
         raise ConfigError(f"driver.mit_can.host_id: {mc.host_id} is also a motor id")
+    if mc.emulator and mc.emulator_mode == "realtime" and config.loop.clock == "lockstep":
+        raise ConfigError(
+            "driver.mit_can.emulator_mode: 'realtime' needs loop.clock = 'realtime' "
+            "(a lockstep loop does not wait for the emulator's clock)"
+        )
     if len(ranges) != config.joints:
         raise ConfigError(f"driver.mit_can.models: needs one entry per joint ({config.joints})")
     for section in ("learning", "reset"):
