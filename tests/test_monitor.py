@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import run_malc
-from test_status import make_record
+from test_status import listening_plain_session, make_record
 from zenoh_helpers import SUMMARY, daemon, free_port, loopback, wait_for
 
 from runtime.config import StatusConfig, load_config
@@ -311,3 +311,20 @@ def test_malc_replay_publish_of_a_real_run(tmp_path):
     assert all(m["replay"] is True for m in got)
     logged = [json.loads(line) for line in ran.stdout.splitlines()[:-1]]
     assert [m["max_error"] for m in ends] == [m["max_error"] for m in logged]
+
+
+def test_replay_of_a_run_without_trials_publishes_idle_then_stopped():
+    watch_port = free_port()
+    config = load_config("default").replace(**{
+        "status.listen": [loopback(free_port())], "status.connect": [loopback(watch_port)]})
+    run = RunLog(run_dir=None, run_json={"run_id": "empty"}, config=config, trials=[])
+    got: list[str] = []
+    watcher = listening_plain_session(watch_port)
+    try:
+        sub = watcher.declare_subscriber(
+            "malc/arm1/status", lambda s: got.append(json.loads(s.payload.to_bytes())["state"]))
+        assert publish_run(run, None) == 0
+        wait_for(lambda: got == ["idle", "stopped"])
+        sub.undeclare()
+    finally:
+        watcher.close()

@@ -103,7 +103,7 @@ class Picture:
     def __init__(self, prefix: str = "malc") -> None:
         self.prefix = prefix
         self.arms: dict[str, ArmView] = {}
-        self._asked: set[str] = set()
+        self._asked: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def _arm_of(self, key: str) -> str | None:
@@ -150,16 +150,17 @@ class Picture:
         with self._lock:
             self._view(arm).alive = alive
             if alive:
-                self._asked.discard(arm)
+                self._asked.pop(arm, None)
 
-    def take_silent(self) -> list[str]:
-        """Alive arms with no status yet and not asked since they (re)appeared."""
+    def take_silent(self, again_s: float = 2.0) -> list[str]:
+        """Alive arms with no status yet, not asked in the last ``again_s`` seconds."""
+        now = time.monotonic()
         with self._lock:
             silent = [
                 arm for arm, view in self.arms.items()
-                if view.alive and not view.status and arm not in self._asked
+                if view.alive and not view.status and now - self._asked.get(arm, -1e9) > again_s
             ]
-            self._asked.update(silent)
+            self._asked.update(dict.fromkeys(silent, now))
             return silent
 
     def young(self, arm: str, seconds: float = 1.0) -> bool:

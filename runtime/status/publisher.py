@@ -257,8 +257,6 @@ class TelemetrySampler:
 class NullStatus:
     """The publisher's interface doing nothing: ``malc run --no-status``."""
 
-    keys: dict[str, str] = {}
-
     def __enter__(self) -> NullStatus:
         return self
 

@@ -63,7 +63,7 @@ def trial_state(summary: dict, finished: bool) -> str:
 
 def gaps_s(trials: list[TrialLike]) -> list[float]:
     """Seconds of reset before each trial: the logged gap, clipped; ``FIRST_RESET_S`` first."""
-    gaps = [FIRST_RESET_S]
+    gaps = [FIRST_RESET_S] if trials else []
     for before, after in zip(trials, trials[1:], strict=False):
         done = before.record.ticks_done
         end = int(before.record.actual_ns[done - 1]) if done else 0
@@ -94,6 +94,8 @@ def replay_trial(publisher: StatusPublisher, record: Record) -> None:
 
 def publish_run(run_log: RunLike, args: argparse.Namespace | None = None) -> int:
     """Republish ``run_log`` over Zenoh at its real pace; 0 when done.
+
+    ``args`` is the ``malc replay`` command's namespace; nothing in it changes the publishing.
 
     Raises ``BadInput`` if the run's status session cannot open (its port is taken, for
     instance by the arm's live daemon). Ctrl-C stops it after publishing ``stopped``.
