@@ -15,7 +15,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 from conftest import run_malc
 from test_status import listening_plain_session, make_record
 from zenoh_helpers import SUMMARY, daemon, free_port, loopback, wait_for
@@ -206,12 +205,7 @@ def test_replay_publish_republishes_a_logged_run_at_its_real_pace(tmp_path):
     run = RunLog(run_dir=tmp_path, run_json={"run_id": "r7"}, config=config, trials=trials)
 
     got: list[tuple[float, str, dict]] = []
-    watcher_config = zenoh.Config()
-    watcher_config.insert_json5("mode", '"peer"')
-    watcher_config.insert_json5("listen/endpoints", json.dumps([loopback(listen)]))
-    watcher_config.insert_json5("scouting/multicast/enabled", "false")
-    watcher_config.insert_json5("scouting/gossip/enabled", "false")
-    watcher = zenoh.open(watcher_config)
+    watcher = listening_plain_session(listen)
     try:
         sub = watcher.declare_subscriber("malc/arm7/*", lambda s: got.append(
             (time.monotonic(), str(s.key_expr), json.loads(s.payload.to_bytes()))))
@@ -291,12 +285,7 @@ def test_malc_replay_publish_of_a_real_run(tmp_path):
     log_dir = json.loads(ran.stdout.splitlines()[-1])["log_dir"]
 
     got: list[dict] = []
-    watcher_config = zenoh.Config()
-    watcher_config.insert_json5("mode", '"peer"')
-    watcher_config.insert_json5("listen/endpoints", json.dumps([loopback(watch_port)]))
-    watcher_config.insert_json5("scouting/multicast/enabled", "false")
-    watcher_config.insert_json5("scouting/gossip/enabled", "false")
-    watcher = zenoh.open(watcher_config)
+    watcher = listening_plain_session(watch_port)
     try:
         sub = watcher.declare_subscriber(
             "malc/arm1/status", lambda s: got.append(json.loads(s.payload.to_bytes())))
