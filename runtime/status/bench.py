@@ -102,7 +102,7 @@ def status_probe(
         try:
             matched = subscriber and publisher.wait_for_peer(10.0)
             deadline = time.monotonic() + 5.0
-            while matched and not publisher._telemetry_pub.matching_status.matching:
+            while matched and not publisher.telemetry_subscribed():
                 if time.monotonic() > deadline:
                     matched = False
                 time.sleep(0.01)

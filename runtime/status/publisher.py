@@ -136,6 +136,10 @@ class StatusPublisher:
             time.sleep(0.01)
         return False
 
+    def telemetry_subscribed(self) -> bool:
+        """Whether any subscriber anywhere matches this arm's telemetry key right now."""
+        return not self._closed and self._telemetry_pub.matching_status.matching
+
     def publish_state(self, state: str, summary: dict | None = None) -> None:
         """Publish ``state``; ``summary`` (a trial's ``trial_summary``) when a trial has ended.
 
