@@ -15,7 +15,7 @@ import pytest
 from drivers import get_driver
 from drivers.base import JointCommand, JointState
 from drivers.can.driver import MitCanDriver
-from drivers.can.mit import MOTOR_MODELS, pack_reply
+from drivers.can.mit import pack_reply
 from runtime.config import RunConfig, load_config
 from runtime.errors import EXIT_SAFETY, ConfigError, DriverFault
 
@@ -93,30 +93,40 @@ def test_enable_holds_and_disable_leaves_every_motor_safe() -> None:
     assert state.tau[0] == pytest.approx(19.6, abs=1.5)
 
 
+def run_swing(ticks: int, **faults: float) -> tuple[np.ndarray, list[int], MitCanDriver]:
+    changes = {f"driver.mit_can.faults.{k}": v for k, v in faults.items()}
+    driver = MitCanDriver.from_config(config(**changes))
+    with driver:
+        driver.enable()
+        q, missed = play(driver, swing(ticks))
+    return q, missed, driver
+
+
 def test_dropped_replies_are_counted_and_tracking_holds() -> None:
-    commands = swing(1500)
-    runs = {}
-    for drop in (0.0, 0.05):
-        driver = MitCanDriver.from_config(config(**{"driver.mit_can.faults.drop": drop}))
-        with driver:
-            driver.enable()
-            runs[drop] = play(driver, commands), driver.missed_replies
-    (q_ok, _), missed_ok = runs[0.0]
-    (q_drop, per_tick), missed = runs[0.05]
-    assert missed_ok == 0
+    q_ok, _, clean = run_swing(1500)
+    q_drop, per_tick, driver = run_swing(1500, drop=0.05)
+    assert clean.missed_replies == 0
     # Two motors, 1500 ticks, 5 %: about 150 missed replies (seeded, so exactly reproducible).
-    assert 100 <= missed <= 200 and sum(per_tick) == missed
-    # The motors close their loop themselves: the arm moves the same; a missed reply only
-    # leaves the previous tick's reading in place, so the readings differ by one tick's motion.
-    step = np.abs(np.diff(q_ok, axis=0)).max()
-    assert np.abs(q_drop - q_ok).max() <= 6 * step
-    hits = np.isclose(q_drop, q_ok, atol=2 * MOTOR_MODELS["AK10-9"].position_step()).all(axis=1)
-    assert hits.mean() > 0.85
-    again = MitCanDriver.from_config(config(**{"driver.mit_can.faults.drop": 0.05}))
-    with again:
-        again.enable()
-        q_again, _ = play(again, commands)
+    assert 100 <= driver.missed_replies <= 200 and sum(per_tick) == driver.missed_replies
+    # The motors close their loop themselves, so the arm moves exactly as without faults; a
+    # missed reply leaves the previous reading in place (read at tick i: the reply to i - 1).
+    fresh = q_drop[1:] == q_ok[1:]
+    kept = q_drop[1:] == q_drop[:-1]
+    assert np.all(fresh | kept)
+    assert (~fresh).any(axis=1).sum() >= 0.8 * driver.missed_replies / 2
+    q_again, _, _ = run_swing(1500, drop=0.05)
     np.testing.assert_array_equal(q_again, q_drop)  # lockstep: deterministic
+
+
+def test_delayed_replies_arrive_a_tick_late_and_the_newest_wins() -> None:
+    q_ok, _, _ = run_swing(600)
+    q_late, _, driver = run_swing(600, delay=0.1)
+    assert driver.emulator is None  # closed with the driver
+    assert 0 < driver.missed_replies < 0.1 * 2 * 600
+    # A reading is this tick's, or one tick old (the delayed reply), or the one kept before.
+    ok = (q_late[2:] == q_ok[2:]) | (q_late[2:] == q_ok[1:-1]) | (q_late[2:] == q_late[1:-1])
+    assert np.all(ok)
+    assert np.abs(q_late - q_ok).max() < 0.01
 
 
 def test_silent_motor_at_enable_names_it_and_leaves_the_arm_safe() -> None:

@@ -36,6 +36,10 @@ Faults (``EmulatorFaults``, or the ``set_*`` methods at run time): drop, delay o
 fraction of replies (seeded RNG; a delayed reply is sent ``delay_us`` later in real time, one
 tick later in lockstep), an AK error code from one motor after some ticks (the motor then stops
 driving, as a faulted controller does), silent motors (they act, but never answer).
+
+A reply delayed in lockstep reaches the driver during the next tick's collection, ahead of that
+tick's own reply: like the real bus, with no sequence number in a reply, it cannot be told from
+a fresh one, so the driver counts the tick it missed, and the newest reply wins.
 """
 
 from __future__ import annotations
