@@ -356,3 +356,54 @@ def test_emulate_command_stops_cleanly_on_sigterm() -> None:
             proc.kill()
     assert proc.returncode == 0
     assert "stopped after" in rest
+
+
+def test_emulate_process_answers_a_driver_over_vcan() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    from drivers.base import JointCommand, JointState
+    from drivers.can.driver import MitCanDriver
+
+    try:
+        probe = can.Bus(interface="socketcan", channel="vcan0")
+    except (OSError, can.CanError, ImportError):
+        pytest.skip("no socketcan vcan0 on this host")
+    probe.shutdown()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime", "emulate", "can-emulated"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert "on socketcan:vcan0" in proc.stderr.readline()
+        config = load_config("can-emulated").replace(
+            **{
+                "driver.mit_can.interface": "socketcan",
+                "driver.mit_can.channel": "vcan0",
+                "driver.mit_can.emulator": False,
+                "driver.mit_can.max_missed": 1000,
+            }
+        )
+        driver = MitCanDriver.from_config(config)
+        with driver:
+            driver.enable()
+            state = JointState.zeros(2)
+            hold = JointCommand(
+                np.zeros(2),
+                np.zeros(2),
+                np.array([100.0, 40.0]),
+                np.array([5.0, 2.0]),
+                np.array([19.6, 4.9]),
+            )
+            for _ in range(200):
+                time.sleep(0.001)
+                driver.read(state)
+                driver.write(hold)
+            assert driver.missed_replies < 100
+            assert np.abs(state.q).max() < 0.05
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
