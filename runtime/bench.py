@@ -18,10 +18,8 @@ Sections (each a function returning a dict of plain numbers):
 from __future__ import annotations
 
 import contextlib
-import tempfile
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import numpy as np
 
@@ -100,22 +98,16 @@ def lateness_stats(lateness_ns: np.ndarray, period_ns: int) -> dict:
     }
 
 
-def bare_loop(config: RunConfig, seconds: float) -> dict:
-    """The wait strategy alone: sleep then spin to each deadline, record lateness, no work."""
+def bare_lateness(config: RunConfig, ticks: int) -> np.ndarray:
+    """The wait strategy alone: sleep then spin to each deadline, no work; lateness in ns."""
     period = round(1e9 / config.loop.rate_hz)
     clock = RealTimeClock(config.loop.spin_us * 1000)
-    ticks = max(2, round(seconds * config.loop.rate_hz))
     late = np.zeros(ticks, np.int64)
-    work = np.zeros(ticks, np.int64)
-    now_ns = time.perf_counter_ns
-    with realtime_section(config.loop.realtime_priority, config.loop.cpu):
-        t0 = clock.now_ns() + period
-        for i in range(ticks):
-            deadline = t0 + i * period
-            now = clock.wait_until(deadline)
-            late[i] = now - deadline
-            work[i] = now_ns() - now
-    return {**lateness_stats(late, period), "work_p50_us": float(np.median(work)) / 1e3}
+    t0 = clock.now_ns() + period
+    for i in range(ticks):
+        deadline = t0 + i * period
+        late[i] = clock.wait_until(deadline) - deadline
+    return late
 
 
 @contextlib.contextmanager
@@ -131,67 +123,83 @@ def _driver(config: RunConfig, kind: str) -> Iterator[Driver]:
         yield driver
 
 
-def timed_loop(
-    config: RunConfig,
-    seconds: float,
-    driver_kind: str = "sim",
-    *,
-    realtime: bool = True,
-    around: Callable[[Record], contextlib.AbstractContextManager] | None = None,
-) -> tuple[Record, float]:
-    """Play a hold plan through the real loop; returns the record and wall seconds taken."""
+@contextlib.contextmanager
+def loop_player(config: RunConfig, driver_kind: str = "sim") -> Iterator[Callable[[Record], None]]:
+    """A function that plays a record through the real loop and a driver, in real time.
+
+    The loop, logging and status benchmarks all play through it, so each off/on comparison is
+    the runtime's own loop with the arm's driver. The caller enters the real-time section.
+    """
+    period = round(1e9 / config.loop.rate_hz)
+    with _driver(config, driver_kind) as driver:
+        clock = RealTimeClock(config.loop.spin_us * 1000)
+        loop = Loop(driver, clock, period, overrun_budget=10**9)
+
+        def play(record: Record) -> None:
+            loop.play(record, None)
+
+        yield play
+
+
+def lockstep_loop(config: RunConfig, seconds: float, driver_kind: str) -> tuple[Record, float]:
+    """Play a hold plan through the lockstep loop; the record and the wall seconds it took."""
     period = round(1e9 / config.loop.rate_hz)
     plan, desired = hold_trial(config, seconds)
     with _driver(config, driver_kind) as driver:
-        clock = RealTimeClock(config.loop.spin_us * 1000) if realtime else LockstepClock()
-        loop = Loop(driver, clock, period, overrun_budget=10**9)
+        loop = Loop(driver, LockstepClock(), period, overrun_budget=10**9)
         safety = SafetyMonitor(driver.limits, envelope=1.0, joint_names=driver.joint_names)
         record = Record.allocate(plan, desired)
-        context = around(record) if around is not None else contextlib.nullcontext()
-        with context:
-            if realtime:
-                with realtime_section(config.loop.realtime_priority, config.loop.cpu):
-                    start = time.perf_counter()
-                    loop.play(record, safety)
-                    elapsed = time.perf_counter() - start
-            else:
-                start = time.perf_counter()
-                loop.play(record, safety)
-                elapsed = time.perf_counter() - start
+        start = time.perf_counter()
+        loop.play(record, safety)
+        elapsed = time.perf_counter() - start
     if not record.complete:
         raise RuntimeError(f"bench trial ended early: {record.abort_reason}")
     return record, elapsed
 
 
-def realtime_stats(record: Record, period_ns: int) -> dict:
-    return lateness_stats(record.lateness_ns[: record.ticks_done], period_ns)
+def bench_loop(config: RunConfig, seconds: float, rounds: int = 6) -> dict:
+    """The real-time loop with the sim driver against the bare loop, ``seconds`` each side.
 
-
-def bench_loop(config: RunConfig, seconds: float) -> dict:
-    """Real-time loop with the sim driver against the bare loop, side by side."""
+    The two alternate in ``rounds`` stretches (bare, sim, sim, bare, ...) so that a shared
+    machine's drifting load hits both alike; ``p99_delta_us_median`` is the median over rounds
+    of the per-round difference, the number least moved by a stall of the whole machine.
+    """
     period = round(1e9 / config.loop.rate_hz)
-    bare = bare_loop(config, seconds)
-    record, _ = timed_loop(config, seconds, "sim")
-    # Work per tick: from the wake-up (actual time) to the next wait; the tick's deadline
-    # leaves ``period - work`` to spare, which is what the loop must never run out of.
-    actual = record.actual_ns[: record.ticks_done]
+    ticks = max(2, round(seconds / rounds * config.loop.rate_hz))
+    lateness: dict[str, list[np.ndarray]] = {"bare": [], "sim": []}
+    with loop_player(config, "sim") as play:
+        for r in range(rounds):
+            for side in ("bare", "sim") if r % 2 == 0 else ("sim", "bare"):
+                with realtime_section(config.loop.realtime_priority, config.loop.cpu):
+                    if side == "bare":
+                        late = bare_lateness(config, ticks)
+                    else:
+                        record = Record.allocate(*hold_trial(config, ticks / config.loop.rate_hz))
+                        play(record)
+                        late = record.lateness_ns[: record.ticks_done].copy()
+                lateness[side].append(late)
+    per_round = [
+        (np.percentile(s, 99) - np.percentile(b, 99)) / 1e3
+        for b, s in zip(lateness["bare"], lateness["sim"], strict=True)
+    ]
+    bare = lateness_stats(np.concatenate(lateness["bare"]), period)
+    sim = lateness_stats(np.concatenate(lateness["sim"]), period)
     return {
-        "seconds": seconds,
+        "seconds_each": seconds,
+        "rounds": rounds,
         "rate_hz": config.loop.rate_hz,
         "bare": bare,
-        "sim": realtime_stats(record, period),
-        "p99_ratio_sim_over_bare": _ratio(
-            realtime_stats(record, period)["lateness_p99_us"], bare["lateness_p99_us"]
-        ),
-        "sim_tick_interval_p50_us": float(np.median(np.diff(actual))) / 1e3,
+        "sim": sim,
+        "p99_delta_us": sim["lateness_p99_us"] - bare["lateness_p99_us"],
+        "p99_delta_us_median": float(np.median(per_round)),
     }
 
 
 def bench_tick_cost(config: RunConfig, ticks: int = 20_000) -> dict:
     """The runtime's own per-tick work: the lockstep loop with a driver that does nothing."""
     seconds = ticks / config.loop.rate_hz
-    _, elapsed = timed_loop(config, seconds, "null", realtime=False)
-    record, elapsed_sim = timed_loop(config, seconds, "sim", realtime=False)
+    _, elapsed = lockstep_loop(config, seconds, "null")
+    record, elapsed_sim = lockstep_loop(config, seconds, "sim")
     return {
         "ticks": record.ticks_done,
         "runtime_per_tick_us": elapsed / record.ticks_done * 1e6,
@@ -237,7 +245,7 @@ def bare_pybullet(config: RunConfig, ticks: int) -> dict:
 
 def bench_lockstep(config: RunConfig, ticks: int) -> dict:
     seconds = ticks / config.loop.rate_hz
-    record, elapsed = timed_loop(config, seconds, "sim", realtime=False)
+    record, elapsed = lockstep_loop(config, seconds, "sim")
     bare = bare_pybullet(config, ticks)
     malc = record.ticks_done / elapsed
     return {
@@ -249,70 +257,26 @@ def bench_lockstep(config: RunConfig, ticks: int) -> dict:
     }
 
 
-def bench_logging(config: RunConfig, seconds: float) -> dict:
-    """Real-time loop with the sim driver, MCAP logging off then on."""
-    from runtime.logs import RunLogger
+def bench_logging(config: RunConfig, seconds: float, rounds: int = 4) -> dict:
+    """The real-time loop with the sim driver, MCAP logging off and on, interleaved."""
+    from runtime.logs.bench import logging_overhead_probe
 
-    period = round(1e9 / config.loop.rate_hz)
-    off, _ = timed_loop(config, seconds, "sim")
-    with tempfile.TemporaryDirectory() as tmp:
-        logger = RunLogger(Path(tmp), "bench", config, list(config.arm.joints))
-        try:
-            plan, desired = hold_trial(config, seconds)
-            record = logger.begin_trial(0, plan, desired, {"bench": "logging"})
-            with _driver(config, "sim") as driver:
-                clock = RealTimeClock(config.loop.spin_us * 1000)
-                loop = Loop(driver, clock, period, overrun_budget=10**9)
-                with realtime_section(config.loop.realtime_priority, config.loop.cpu):
-                    loop.play(record, None)
-            path = logger.end_trial(record, {"trial": 0})
-            size = path.stat().st_size
-        finally:
-            logger.close()
-    on_stats = realtime_stats(record, period)
-    off_stats = realtime_stats(off, period)
-    return {
-        "seconds": seconds,
-        "off": off_stats,
-        "on": on_stats,
-        "p99_delta_us": on_stats["lateness_p99_us"] - off_stats["lateness_p99_us"],
-        "file_bytes": size,
-        "file_bytes_per_s": size / seconds,
-    }
+    with loop_player(config, "sim") as play:
+        return logging_overhead_probe(config, seconds / (2 * rounds), rounds, play=play)
 
 
-def bench_status(config: RunConfig, seconds: float, port: int) -> dict:
-    """Real-time loop with the sim driver, Zenoh status and telemetry off then on."""
-    from runtime.status.publisher import StatusPublisher
+def bench_status(config: RunConfig, seconds: float, rounds: int = 4) -> dict:
+    """The real-time loop with the sim driver, Zenoh status and telemetry off and on,
+    interleaved, with a ``malc monitor`` process subscribed."""
+    from runtime.status.bench import status_probe
 
-    period = round(1e9 / config.loop.rate_hz)
-    status_config = config.replace(
-        **{"status.listen": [f"tcp/127.0.0.1:{port}"], "status.enabled": True}
-    ).status
-    off, _ = timed_loop(config, seconds, "sim")
-    publisher = StatusPublisher(status_config, "bench")
-
-    @contextlib.contextmanager
-    def telemetry(record: Record) -> Iterator[None]:
-        publisher.publish_state("running")
-        publisher.start_telemetry(record)
-        try:
-            yield
-        finally:
-            publisher.stop_telemetry()
-
-    try:
-        on, _ = timed_loop(config, seconds, "sim", around=telemetry)
-    finally:
-        publisher.close()
-    on_stats, off_stats = realtime_stats(on, period), realtime_stats(off, period)
-    return {
-        "seconds": seconds,
-        "off": off_stats,
-        "on": on_stats,
-        "p99_delta_us": on_stats["lateness_p99_us"] - off_stats["lateness_p99_us"],
-    }
-
-
-def _ratio(a: float, b: float) -> float | None:
-    return a / b if b else None
+    with loop_player(config, "sim") as play:
+        return status_probe(
+            seconds,
+            rounds,
+            config.loop.rate_hz,
+            config.status.telemetry_hz,
+            priority=config.loop.realtime_priority,
+            cpu=config.loop.cpu,
+            play=play,
+        )

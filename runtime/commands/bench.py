@@ -8,18 +8,11 @@ a shared machine where absolute numbers drift. ``--quick`` runs each part for a 
 from __future__ import annotations
 
 import argparse
-import socket
 import sys
 
 import orjson
 
 from runtime import bench
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -33,7 +26,7 @@ def main(args: argparse.Namespace) -> int:
         "lockstep": lambda: bench.bench_lockstep(config, ticks),
         "loop": lambda: bench.bench_loop(config, loop_s),
         "logging": lambda: bench.bench_logging(config, side_s),
-        "status": lambda: bench.bench_status(config, side_s, free_port()),
+        "status": lambda: bench.bench_status(config, side_s),
         "can": lambda: _can(can_s),
     }
     results: dict[str, object] = {"quick": bool(args.quick)}
@@ -43,7 +36,7 @@ def main(args: argparse.Namespace) -> int:
         if not args.json:
             print(format_section(name, results[name]), flush=True)
     if args.json:
-        print(orjson.dumps(results).decode())
+        print(orjson.dumps(results, option=orjson.OPT_SERIALIZE_NUMPY, default=float).decode())
     return 0
 
 

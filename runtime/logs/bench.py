@@ -4,7 +4,7 @@ its throughput and the file size per trial.
 ``logging_overhead_probe`` isolates the logging path: a 1 kHz sleep-then-spin loop in the real-time
 section (as ``runtime.loop``) that fills a Record's rows and advances its progress counter, with
 the record in plain memory (logging off) or in a RunLogger's shared memory (on), alternating so
-that drifting machine load hits both alike. ``malc bench`` measures the full loop with a driver.
+that drifting machine load hits both alike; ``malc bench`` runs it through the sim driver.
 
 Run: ``python -m runtime.logs.bench [SECONDS] [REPEATS]`` (prints JSON).
 """
@@ -14,16 +14,18 @@ from __future__ import annotations
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import orjson
 
+from runtime.bench import lateness_stats, loop_player
 from runtime.config import RunConfig, load_config
 from runtime.logs.channels import PER_TICK
 from runtime.logs.writer import RunLogger
-from runtime.loop import RealTimeClock, realtime_section
+from runtime.loop import realtime_section
 from runtime.trial import DesiredPath, Plan, Record
 
 
@@ -43,43 +45,23 @@ def probe_trial(config: RunConfig, seconds: float) -> tuple[Plan, DesiredPath]:
     return plan, desired
 
 
-def _play(record: Record, period_ns: int, spin_ns: int) -> None:
-    """The loop's side of logging: fill row i, then advance progress. Nothing else."""
-    clock = RealTimeClock(spin_ns)
-    q, qd, tau = record.q, record.qd, record.tau
-    sched, actual, late, over = (record.scheduled_ns, record.actual_ns, record.lateness_ns,
-                                 record.overrun)
-    progress = record.progress
-    measured = record.desired.q
-    t0 = clock.now_ns() + period_ns
-    for i in range(record.plan.ticks):
-        deadline = t0 + i * period_ns
-        now = clock.wait_until(deadline)
-        q[i] = measured[i]
-        qd[i] = measured[i]
-        tau[i] = measured[i]
-        sched[i] = deadline
-        actual[i] = now
-        late[i] = now - deadline
-        over[i] = now - deadline > period_ns
-        progress[0] = i + 1
-
-
-def _stats(lateness: np.ndarray, period_ns: int) -> dict[str, float]:
-    p50, p99, p999 = np.percentile(lateness, [50, 99, 99.9]) / 1e3
-    return {"ticks": int(lateness.size), "lateness_p50_us": float(p50),
-            "lateness_p99_us": float(p99), "lateness_p999_us": float(p999),
-            "lateness_max_us": float(lateness.max() / 1e3),
-            "overruns": int((lateness > period_ns).sum())}
-
-
 def logging_overhead_probe(
-    config: RunConfig | None = None, seconds: float = 1.0, repeats: int = 3
+    config: RunConfig | None = None,
+    seconds: float = 1.0,
+    repeats: int = 3,
+    *,
+    play: Callable[[Record], None] | None = None,
 ) -> dict[str, Any]:
-    """Lateness off/on (interleaved), writer CPU per trial second, throughput, file size."""
+    """Lateness off/on (interleaved), writer CPU per trial second, throughput, file size.
+
+    ``play`` plays a record in real time (``runtime.bench.loop_player``); by default the real
+    loop with a driver that does nothing, so that only the logging path differs.
+    """
     config = config or load_config()
+    if play is None:
+        with loop_player(config, "null") as null_play:
+            return logging_overhead_probe(config, seconds, repeats, play=null_play)
     period_ns = round(1e9 / config.loop.rate_hz)
-    spin_ns = config.loop.spin_us * 1000
     plan, desired = probe_trial(config, seconds)
     lateness: dict[str, list[np.ndarray]] = {"off": [], "on": []}
     cpu = 0.0
@@ -95,7 +77,7 @@ def logging_overhead_probe(
                     else:
                         record = Record.allocate(plan, desired)
                     with realtime_section(config.loop.realtime_priority, config.loop.cpu):
-                        _play(record, period_ns, spin_ns)
+                        play(record)
                     if mode == "on":
                         path = logger.end_trial(record, {"trial": trial})
                         cpu += logger.writer_cpu_seconds() - cpu0
@@ -103,8 +85,8 @@ def logging_overhead_probe(
                         trial += 1
                     lateness[mode].append(record.lateness_ns.copy())
             throughput = _throughput(logger, trial, config)
-    off = _stats(np.concatenate(lateness["off"]), period_ns)
-    on = _stats(np.concatenate(lateness["on"]), period_ns)
+    off = lateness_stats(np.concatenate(lateness["off"]), period_ns)
+    on = lateness_stats(np.concatenate(lateness["on"]), period_ns)
     return {
         "trial_seconds": seconds,
         "repeats": repeats,

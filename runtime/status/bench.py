@@ -17,11 +17,13 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
+from runtime.bench import bench_config, lateness_stats, loop_player
 from runtime.config import StatusConfig
-from runtime.loop import RealTimeClock, realtime_section
+from runtime.loop import realtime_section
 from runtime.status.publisher import StatusPublisher, TelemetrySampler
 from runtime.trial import DesiredPath, Plan, Record
 
@@ -37,23 +39,6 @@ def _hold_record(ticks: int, period: float) -> Record:
     q = np.zeros((ticks, 2))
     plan = Plan(0, t, q, q, q, np.zeros(2), np.zeros(2))
     return Record.allocate(plan, DesiredPath(t, q, q, q))
-
-
-def _play(record: Record, period_ns: int, clock: RealTimeClock) -> None:
-    start = clock.now_ns() + period_ns
-    for i in range(record.plan.ticks):
-        deadline = start + i * period_ns
-        actual = clock.wait_until(deadline)
-        record.lateness_ns[i] = actual - deadline
-        record.q[i] = record.desired.q[i]
-        record.progress[0] = i + 1
-
-
-def _stats(lateness_ns: np.ndarray) -> dict[str, float]:
-    p50, p99, p999 = np.percentile(lateness_ns, [50, 99, 99.9])
-    return {"lateness_p50_us": round(p50 / 1e3, 3), "lateness_p99_us": round(p99 / 1e3, 3),
-            "lateness_p999_us": round(p999 / 1e3, 3),
-            "lateness_max_us": round(float(lateness_ns.max()) / 1e3, 3)}
 
 
 def sample_cost(ticks: int = 100_000, every: int = 20) -> dict[str, float]:
@@ -80,6 +65,7 @@ def status_probe(
     priority: int = 50,
     cpu: int = -1,
     spin_us: int = 200,
+    play: Callable[[Record], None] | None = None,
 ) -> dict:
     """Lateness of a ``rate_hz`` loop with status off and on, ``seconds`` in all, interleaved.
 
@@ -87,11 +73,15 @@ def status_probe(
     ``p99_delta_us`` (on minus off), ``p99_delta_us_median`` (median over rounds of the
     per-round difference), whether the telemetry had a subscriber, and ``sample_cost``.
     """
+    if play is None:
+        config = bench_config().replace(**{"loop.rate_hz": rate_hz, "loop.spin_us": spin_us})
+        with loop_player(config, "null") as null_play:
+            return status_probe(seconds, rounds, rate_hz, telemetry_hz, subscriber=subscriber,
+                                priority=priority, cpu=cpu, spin_us=spin_us, play=null_play)
     period_ns = round(1e9 / rate_hz)
     ticks = max(2, int(seconds / (2 * rounds) * rate_hz))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     config = StatusConfig(listen=[endpoint], telemetry_hz=telemetry_hz)
-    clock = RealTimeClock(spin_us * 1000)
     lateness: dict[bool, list[np.ndarray]] = {False: [], True: []}
     monitor = None
     with StatusPublisher(config, "probe") as publisher:
@@ -113,7 +103,7 @@ def status_probe(
                         publisher.publish_state("running")
                         publisher.start_telemetry(record)
                     with realtime_section(priority, cpu):
-                        _play(record, period_ns, clock)
+                        play(record)
                     if on:
                         publisher.stop_telemetry()
                         publisher.publish_state("learning")
@@ -127,7 +117,7 @@ def status_probe(
         np.percentile(b, 99) - np.percentile(a, 99)
         for a, b in zip(lateness[False], lateness[True], strict=True)
     ]
-    off_stats, on_stats = _stats(off), _stats(on)
+    off_stats, on_stats = lateness_stats(off, period_ns), lateness_stats(on, period_ns)
     return {
         "seconds": seconds,
         "rounds": rounds,
