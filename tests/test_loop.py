@@ -87,9 +87,10 @@ def test_realtime_loop_keeps_the_period_and_counts_lateness_in_integer_ns():
     assert record.complete
     assert record.lateness_ns.dtype == np.int64
     assert np.all(record.lateness_ns >= 0)
-    span = record.actual_ns[-1] - record.actual_ns[0]
-    expected = (record.plan.ticks - 1) * PERIOD
-    assert abs(span - expected) < 5 * PERIOD
+    assert np.all(record.actual_ns - record.scheduled_ns == record.lateness_ns)
+    # Deadlines are a fixed grid: a late tick (a stalled machine) does not shift later ones.
+    assert np.all(np.diff(record.scheduled_ns) == PERIOD)
+    assert abs(np.median(np.diff(record.actual_ns)) - PERIOD) < 50_000
 
 
 def test_overruns_are_counted_and_the_leaky_counter_aborts():
