@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.sim.physics import (
+    disconnect,
     is_packaged_urdf,
     load_arm,
     pybullet,
@@ -67,7 +68,7 @@ class UrdfArm:
         self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise BadInput("model: PyBullet cannot open a physics client")
-        self._finalizer = weakref.finalize(self, _disconnect, self._client)
+        self._finalizer = weakref.finalize(self, disconnect, self._client)
         try:
             pybullet.setGravity(*gravity, physicsClientId=self._client)
             if is_packaged_urdf(model.urdf):
@@ -119,10 +120,3 @@ class UrdfArm:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _disconnect(client: int) -> None:
-    try:
-        pybullet.disconnect(physicsClientId=client)
-    except pybullet.error:
-        pass

@@ -240,7 +240,7 @@ class PyBulletArm:
             self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise BadInput("PyBullet: cannot open a physics client" + (" (GUI)" if gui else ""))
-        self._finalizer = weakref.finalize(self, _disconnect, self._client)
+        self._finalizer = weakref.finalize(self, disconnect, self._client)
         try:
             self._setup(config, urdf, gui)
         except BaseException:
@@ -409,7 +409,8 @@ class PyBulletArm:
         self.close()
 
 
-def _disconnect(client: int) -> None:
+def disconnect(client: int) -> None:
+    """Disconnect a PyBullet physics client; a client already gone is not an error."""
     try:
         pybullet.disconnect(physicsClientId=client)
     except pybullet.error:
