@@ -171,7 +171,13 @@ def realtime_section(priority: int = 50, cpu: int = -1) -> Iterator[RealtimeRepo
 
 
 class Loop:
-    """Plays plans through one driver at ``period_ns`` on one clock."""
+    """Plays plans through one driver at ``period_ns`` on one clock.
+
+    ``hold_gains = (kp, kd)``: when a trial is aborted or stopped, the tick that found it sends
+    one more command at once, holding the measured position with these gains and the row's
+    feedforward, so the arm is held (not left on the last set-point of a trial gone wrong)
+    until the caller brakes it.
+    """
 
     def __init__(
         self,
@@ -181,12 +187,14 @@ class Loop:
         *,
         overrun_budget: int = 20,
         stop: StopFlag | None = None,
+        hold_gains: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.driver = driver
         self.clock = clock
         self.period_ns = int(period_ns)
         self.overrun_budget = int(overrun_budget)
         self.stop = stop if stop is not None else StopFlag()
+        self.hold_gains = hold_gains
 
     def play(
         self,
@@ -199,7 +207,12 @@ class Loop:
         ``reference`` (default: the desired path) is what the tracking-error envelope compares
         the measured position with. A safety violation, driver fault, overrun budget or stop
         flag ends the trial at that tick: ``record.aborted``/``interrupted`` and
-        ``abort_reason`` say why, ``record.progress`` how far it got. Nothing is raised.
+        ``abort_reason`` say why, ``record.progress`` how far it got (the tick that found a
+        violation is kept, so the log shows the offending sample). Nothing is raised.
+
+        After an overrun the deadline grid is re-anchored at the late tick: the rows missed
+        during a stall are played at the period, never back to back to catch up, so a stall
+        costs one overrun, not one per missed period.
         """
         plan = record.plan
         driver = self.driver
@@ -226,35 +239,35 @@ class Loop:
         t0 = clock.now_ns() + period
         ticks = plan.ticks
         i = 0
+        ended: str | None = None
         try:
             for i in range(ticks):
                 deadline = t0 + i * period
                 now = clock.wait_until(deadline)
-                q_i = q_rec[i]
-                read(q_i, qd_rec[i], tau_rec[i])
-                if check is not None:
-                    reason = check(q_i, qd_rec[i], tau_rec[i], ref[i])
-                    if reason is not None:
-                        record.aborted = True
-                        record.abort_reason = f"tick {i}: {reason}"
-                        break
-                if stop:
-                    record.interrupted = True
-                    record.abort_reason = f"tick {i}: {stop.reason}"
-                    break
-                write(q_ref[i], qd_ref[i], kp, kd, tau_ff[i])
                 late = now - deadline
                 sched_rec[i] = deadline + offset
                 actual_rec[i] = now + offset
                 late_rec[i] = late
+                q_i = q_rec[i]
+                read(q_i, qd_rec[i], tau_rec[i])
+                if check is not None:
+                    ended = check(q_i, qd_rec[i], tau_rec[i], ref[i])
+                    if ended is not None:
+                        record.aborted = True
+                        break
+                if stop:
+                    ended = stop.reason
+                    record.interrupted = True
+                    break
+                write(q_ref[i], qd_ref[i], kp, kd, tau_ff[i])
                 if late > period:
                     over_rec[i] = True
                     leaky += 1
                     good = 0
+                    t0 = now - i * period
                     if leaky > budget:
-                        progress[0] = i + 1
+                        ended = f"overrun budget exceeded ({leaky})"
                         record.aborted = True
-                        record.abort_reason = f"tick {i}: overrun budget exceeded ({leaky})"
                         break
                 else:
                     good += 1
@@ -262,6 +275,11 @@ class Loop:
                         leaky -= 1
                         good = 0
                 progress[0] = i + 1
+            if ended is not None:
+                progress[0] = i + 1
+                record.abort_reason = f"tick {i}: {ended}"
+                if self.hold_gains is not None:
+                    write(q_rec[i], np.zeros_like(q_rec[i]), *self.hold_gains, tau_ff[i])
         except DriverFault as exc:
             record.aborted = True
             record.abort_reason = f"tick {i}: {exc}"

@@ -51,6 +51,7 @@ from runtime.safety import SafetyMonitor
 from runtime.trial import DesiredPath, Plan, Record, trial_summary
 
 SETTLE_CHUNK_S = 0.02
+BRAKE_HOLD_S = 0.5
 SETTLE_MARGIN = 8.0
 
 
@@ -226,6 +227,10 @@ class Sequencer:
             np.asarray(cfg.jerk),
             self.config.loop.rate_hz,
         )
+        # Then hold where the set-point stopped, so the arm itself comes to rest on the hold.
+        hold = max(2, round(BRAKE_HOLD_S * self.config.loop.rate_hz))
+        q = np.vstack([q, np.broadcast_to(q[-1], (hold, q.shape[1]))])
+        qd = np.vstack([qd, np.zeros((hold, qd.shape[1]))])
         kp, kd = np.asarray(cfg.kp, float), np.asarray(cfg.kd, float)
         plan, path = self._plan_from_path(q, qd, kp, kd, self.hold_bias)
         # No safety monitor here: the stop must run even when the arm is past a limit.
@@ -273,6 +278,9 @@ class Sequencer:
         finally:
             if self.status is not None:
                 self.status.stop_telemetry()
+        if not record.complete:
+            # Brake before anything else (the log can be finished once the arm is at rest).
+            self.brake_and_hold()
         summary = trial_summary(
             record,
             run_id=self.run_id,
@@ -308,21 +316,21 @@ class Sequencer:
                 return self._stopped(summaries, converged)
             self._publish("resetting")
             failure = self.reset()
+            if failure is not None or self.stop:
+                self.brake_and_hold()
             if self.stop:
                 return self._stopped(summaries, converged)
             if failure is not None:
-                self.brake_and_hold()
-                self._publish("aborted")
+                failure = f"trial {trial} reset: {failure}"
+                self._publish("aborted", {"aborted": True, "abort_reason": failure})
                 return RunResult(EXIT_SAFETY, played, False, summaries, failure)
             record, summary = self.play_trial(plan, trial)
             summaries.append(summary)
             played += 1
             self.on_trial(summary)
             if record.interrupted:
-                self.brake_and_hold()
                 return self._stopped(summaries, converged)
             if record.aborted:
-                self.brake_and_hold()
                 self._publish("aborted", summary)
                 return RunResult(EXIT_SAFETY, played, False, summaries, record.abort_reason)
             converged = summary["converged"]

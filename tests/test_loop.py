@@ -88,8 +88,9 @@ def test_realtime_loop_keeps_the_period_and_counts_lateness_in_integer_ns():
     assert record.lateness_ns.dtype == np.int64
     assert np.all(record.lateness_ns >= 0)
     assert np.all(record.actual_ns - record.scheduled_ns == record.lateness_ns)
-    # Deadlines are a fixed grid: a late tick (a stalled machine) does not shift later ones.
-    assert np.all(np.diff(record.scheduled_ns) == PERIOD)
+    # Deadlines are a grid of periods, re-anchored only after an overrun (a stalled machine).
+    steps = np.diff(record.scheduled_ns)
+    assert np.all(steps[~record.overrun[:-1]] == PERIOD)
     assert abs(np.median(np.diff(record.actual_ns)) - PERIOD) < 50_000
 
 
@@ -114,6 +115,39 @@ def test_isolated_overruns_leak_away_without_abort():
         record = loop.play(_record(0.8))
     assert record.complete, record.abort_reason
     assert record.overruns() == 5  # counted, but 100 good ticks after each leak it away
+
+
+def test_after_a_stall_missed_rows_are_not_played_back_to_back():
+    driver = NullDriver(("a", "b"), limits(), 1e-3)
+    with driver:
+        driver.enable()
+        loop = Loop(driver, LateClock(every=50, late_ns=30 * PERIOD), PERIOD, overrun_budget=5)
+        record = loop.play(_record(0.2))
+    assert record.complete, record.abort_reason
+    assert record.overruns() == 4  # one per stall, not one per missed period
+    steps = np.diff(record.actual_ns)
+    assert steps.min() >= PERIOD  # the grid moved on: no catch-up burst after a stall
+
+
+def test_an_abort_holds_the_arm_where_it_was_measured():
+    hold_kp, hold_kd = np.array([50.0, 20.0]), np.array([3.0, 1.0])
+    config = load_config("default").replace(**{"arm.plane": "horizontal"})
+    plan, desired = hold_trial(config, 0.3)
+    plan.q_ref[:] = np.linspace(0, 0.5, plan.ticks)[:, None]  # a set-point running away
+    with SimDriver.from_config(config) as driver:
+        driver.enable()
+        sent = []
+        write = driver.write_unchecked
+        driver.write_unchecked = lambda *cmd: (sent.append(cmd), write(*cmd))
+        monitor = SafetyMonitor(driver.limits, envelope=math.radians(2), joint_names=("a", "b"))
+        loop = Loop(driver, LockstepClock(), PERIOD, hold_gains=(hold_kp, hold_kd))
+        record = loop.play(Record.allocate(plan, desired), monitor)
+    assert record.aborted and "tracking error" in record.abort_reason
+    k = record.ticks_done - 1
+    q_ref, qd_ref, kp, kd, _ = sent[-1]
+    assert len(sent) == record.ticks_done  # rows 0..k-1, then the hold in place of row k
+    assert np.array_equal(q_ref, record.q[k]) and np.all(qd_ref == 0)
+    assert np.array_equal(kp, hold_kp) and np.array_equal(kd, hold_kd)
 
 
 def test_a_late_tick_within_the_period_is_not_an_overrun():
@@ -143,7 +177,7 @@ def test_stop_flag_interrupts_at_the_next_tick():
         driver.enable()
         record = Loop(driver, LockstepClock(), PERIOD, stop=stop).play(_record())
     assert record.interrupted and not record.complete
-    assert record.ticks_done == 0
+    assert record.ticks_done == 1  # the sample of the tick that saw the flag is kept
     assert "SIGTERM" in record.abort_reason
 
 

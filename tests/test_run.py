@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -193,3 +194,72 @@ def test_a_signal_stops_the_trial_safely_and_exits_130(tmp_path, signum):
     final = json_lines(stdout)[-1]
     assert final["exit_code"] == 130
     assert "Traceback" not in stderr
+
+
+def test_a_stop_during_the_reset_move_brakes_the_arm_to_rest():
+    config = load_config("default")
+    with SimDriver.from_config(config) as driver:
+        driver.enable()
+        driver.reset_state(np.array([1.2, -0.8]), np.zeros(2))
+        sequencer, plan = _sequencer(config, driver)
+        writes = []
+        write = driver.write_unchecked
+
+        def counting_write(*command):
+            writes.append(command)
+            if len(writes) == 400:  # mid-move: the arm is travelling at speed
+                sequencer.stop.set("stopped by SIGTERM", signal.SIGTERM)
+            write(*command)
+
+        driver.write_unchecked = counting_write
+        result = sequencer.run(plan)
+        state = driver.read(sequencer.state)
+    assert result.exit_code == 130 and result.trials == 0
+    assert len(writes) > 400  # the brake ran after the stop
+    assert np.all(np.abs(state.qd) < 0.05)
+
+
+def test_resume_after_a_stop_in_the_first_open_loop_trial_learns_as_if_never_stopped(
+    malc, tmp_path
+):
+    # Real time, so that a signal can land inside trial 0 of the paper's open-loop setting.
+    source = (resources.files("runtime") / "configs" / "paper-example-2.toml").read_text()
+    assert 'clock = "lockstep"' in source
+    config = write_config(
+        tmp_path,
+        source.replace('clock = "lockstep"', 'clock = "realtime"\noverrun_budget = 100000'),
+        "p2.toml",
+    )
+    logs = tmp_path / "logs"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "runtime", "run", config, "--no-status", "--logs", str(logs)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not list(logs.glob("*/trial-0000.mcap.part")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.4)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, stderr
+    (run_dir,) = logs.iterdir()
+    resumed = malc("run", "--resume", str(run_dir), "--fast", "--no-status", "--json",
+                   "--trials", "2")
+    assert resumed.returncode == 0, resumed.stderr
+    fresh = malc("run", "paper-example-2", "--no-status", "--json", "--trials", "2",
+                 "--logs", str(tmp_path / "fresh"))
+    resumed_trials, fresh_trials = json_lines(resumed.stdout)[:-1], json_lines(fresh.stdout)[:-1]
+    assert [t["max_error"] for t in resumed_trials] == [t["max_error"] for t in fresh_trials]
+    verify = malc("replay", str(run_dir), "--verify")
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_resume_refuses_a_config_or_another_log_folder(malc, tmp_path):
+    result = malc("run", "default", "--resume", str(tmp_path))
+    assert result.returncode == 2
+    assert "cannot be given with it" in result.stderr

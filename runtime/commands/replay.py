@@ -142,11 +142,14 @@ def verify(trials: list[TrialLog], config: RunConfig,
     the same plan as their re-run, up to where they stopped.
     """
     from runtime.learning import RecordNotLearnable, make_learner
+    from runtime.preflight import desired_path
 
     result = Verification()
     if not trials:
         return result
-    learner = make_learner(config, trials[0].record.desired)
+    # The learner is built as ``malc run`` builds it, from the configured task: a logged
+    # desired path is only complete for the ticks its trial played.
+    learner = make_learner(config, desired_path(config))
     present = {t.trial for t in trials}
     # The plan the next trial must have: the update of the last learnable trial so far (the
     # sequencer and ``--resume`` never learn from an aborted or incomplete trial).

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import orjson
 
 from drivers import get_driver
@@ -39,8 +40,6 @@ def configure(args: argparse.Namespace) -> RunConfig:
         changes["logs.dir"] = args.logs
     if args.no_status:
         changes["status.enabled"] = False
-    if args.trials is not None and args.trials < 1:
-        raise BadInput(f"--trials: must be at least 1, got {args.trials}")
     return config.replace(**changes) if changes else config
 
 
@@ -93,9 +92,13 @@ class Progress:
                 "converged": result.converged,
                 "log_dir": log_dir,
                 "exit_code": result.exit_code,
+                "reason": result.reason if result.exit_code else None,
             }
             sys.stdout.buffer.write(orjson.dumps(line) + b"\n")
             sys.stdout.flush()
+            if result.exit_code == EXIT_SAFETY:
+                # A fault is never only in a JSON field: say it where people look, too.
+                print(f"malc: aborted: {result.reason}", file=sys.stderr, flush=True)
             return
         verdict = {
             0: "converged" if result.converged else "done",
@@ -119,7 +122,16 @@ def install_signal_handlers(stop: StopFlag) -> None:
 def main(args: argparse.Namespace) -> int:
     progress = Progress(args.json, 0.0)
     resume = None
+    if args.trials is not None and args.trials < 1:
+        raise BadInput(f"--trials: must be at least 1, got {args.trials}")
     if args.resume:
+        given = [flag for flag, value in (("CONFIG", args.config), ("--driver", args.driver),
+                                          ("--logs", args.logs)) if value]
+        if given:
+            raise BadInput(
+                f"--resume continues a run with its logged configuration and folder; "
+                f"{', '.join(given)} cannot be given with it"
+            )
         from runtime.logs import resume_point
 
         run_log, next_trial, last = resume_point(Path(args.resume))
@@ -143,8 +155,9 @@ def main(args: argparse.Namespace) -> int:
         run_log, first_trial, last = resume
         run_dir = Path(run_log.run_dir)
         root, run_id = run_dir.parent, run_dir.name
+        # The plan keeps the learner's own trial number (the first plan is trial 0, which the
+        # mac law's first update depends on); the file index goes on from ``first_trial``.
         plan = learner.update(last.record) if last is not None else learner.first_plan()
-        plan.trial = first_trial
     else:
         root = Path(config.logs.dir)
         run_id = new_run_id(root, config.arm.name)
@@ -177,7 +190,15 @@ def main(args: argparse.Namespace) -> int:
             if config.loop.clock == "realtime"
             else LockstepClock()
         )
-        loop = Loop(driver, clock, period_ns, overrun_budget=config.loop.overrun_budget, stop=stop)
+        hold_gains = (np.asarray(config.reset.kp, float), np.asarray(config.reset.kd, float))
+        loop = Loop(
+            driver,
+            clock,
+            period_ns,
+            overrun_budget=config.loop.overrun_budget,
+            stop=stop,
+            hold_gains=hold_gains,
+        )
         try:
             result = _drive(
                 driver,
