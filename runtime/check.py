@@ -53,6 +53,7 @@ from runtime.paper.plants import LinearTimeVaryingPlant
 from runtime.tasks import sample_times
 
 TABLE = "linear_plant"
+MAX_SAMPLES = 5000
 REQUIRED = ("duration", "rate_hz", "tolerance", "s", "A", "B", "AM", "BM")
 OPTIONAL = ("x0", "bandwidth_hz")
 DEFAULT_BANDWIDTH_HZ = 10.0
@@ -204,6 +205,12 @@ def parse_linear_plant(data: dict | None, source: str = "<dict>") -> LinearPlant
             f"{source}: {TABLE}.bandwidth_hz: must be below the Nyquist rate {spec.rate_hz / 2}"
         )
     spec.t  # noqa: B018 - validates duration against rate (at least two periods)
+    samples = spec.duration * spec.rate_hz
+    if samples > MAX_SAMPLES:
+        raise ConfigError(
+            f"{source}: {TABLE}: duration x rate_hz = {samples:.3g} samples; the lifted system "
+            f"is checked on at most {MAX_SAMPLES} (its matrix grows with the square)"
+        )
     return spec
 
 
@@ -245,6 +252,8 @@ def check_linear_plant(data: dict, source: str = "<dict>") -> dict:
     basis, r = np.linalg.qr(lifted)
     keep = np.abs(np.diag(r)) > 1e-9 * np.abs(np.diag(r)).max()
     basis = basis[:, keep]  # orthonormal basis of the reachable, smooth errors
+    if basis.shape[1] == 0:
+        raise ConfigError(f"{source}: no input reaches the state (B is zero): nothing to learn")
     errors = _unlift(basis, ticks, n)  # (ticks, n, k)
     scaled = spec.s[None, :, None] * errors
     corrections = inverse.inverse(scaled, time_derivative(scaled, dt))  # (ticks, m, k) = PM S e

@@ -76,14 +76,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in PATH_LIKE:
+        if getattr(args, name, None) == "":
+            parser.error(f"{name.replace('_', '-')}: must not be empty")
     module = importlib.import_module(f"runtime.commands.{args.command}")
     try:
         return int(module.main(args))
     except MalcError as exc:
         print(f"malc: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        # A path the operating system refuses (too long, not a folder, ...) is bad input.
+        print(f"malc: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("malc: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -191,6 +192,8 @@ def _replace_dotted(obj: Any, path: list[str], value: Any) -> Any:
     return dataclasses.replace(obj, **{head: new})
 
 
+ARM_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
 PER_JOINT = {
     "arm.limits": ("position_min", "position_max", "velocity", "torque"),
     "driver.sim": ("friction", "coulomb"),
@@ -204,6 +207,11 @@ PER_JOINT = {
 def validate(config: RunConfig) -> RunConfig:
     """Checks across sections: per-joint list lengths, limits that make sense."""
     n = config.joints
+    if not ARM_NAME.fullmatch(config.arm.name) or config.arm.name in (".", ".."):
+        raise ConfigError(
+            f"arm.name: {config.arm.name[:40]!r} must be 1-64 letters, digits, '_', '-' or '.'"
+            " (it names the log folder and the status keys)"
+        )
     if n < 1:
         raise ConfigError("arm.joints: at least one joint is needed")
     if len(set(config.arm.joints)) != n:
@@ -264,9 +272,11 @@ def read_config_document(name_or_path: str | None = None) -> tuple[dict[str, Any
         text = resource.read_text(encoding="utf-8")
         source = name
     try:
-        return tomllib.loads(text), source
+        return tomllib.loads(text.removeprefix("\ufeff")), source
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid TOML: nested too deeply") from None
 
 
 def load_config(name_or_path: str | None = None) -> RunConfig:
@@ -278,6 +288,10 @@ def load_config(name_or_path: str | None = None) -> RunConfig:
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> RunConfig:
     """Validate a parsed TOML document into a RunConfig."""
     try:
+        if "linear_plant" in data:
+            raise ConfigError(
+                "describes a linear plant (for `malc check`), not an arm: it cannot be run"
+            )
         if "source" in data:
             raise ConfigError("source: unknown key")
         config = parse_section(RunConfig, data, "")

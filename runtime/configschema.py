@@ -19,6 +19,7 @@ from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 from runtime.errors import ConfigError
 
 T = TypeVar("T")
+MAX_INT = 2**53  # every integer a float (and JSON) carries exactly
 
 
 def spec(
@@ -114,10 +115,14 @@ def _convert(hint: Any, raw: Any, where: str, meta: Any) -> Any:
     if hint is int:
         if isinstance(raw, bool) or not isinstance(raw, int):
             raise ConfigError(f"{where}: must be an integer, got {_kind(raw)}")
+        if abs(raw) > MAX_INT:
+            raise ConfigError(f"{where}: must be within +-{MAX_INT}, got an integer that large")
         return _bounded(raw, where, meta)
     if hint is float:
         if isinstance(raw, bool) or not isinstance(raw, int | float):
             raise ConfigError(f"{where}: must be a number, got {_kind(raw)}")
+        if isinstance(raw, int) and abs(raw) > MAX_INT:
+            raise ConfigError(f"{where}: must be a number of sane size, got an integer that large")
         if raw != raw or raw in (float("inf"), float("-inf")):
             raise ConfigError(f"{where}: must be finite, got {raw}")
         return _bounded(float(raw), where, meta)

@@ -78,6 +78,8 @@ def _calculate(otg: Ruckig, inp: InputParameter, what: str) -> Trajectory:
     trajectory = Trajectory(inp.degrees_of_freedom)
     try:
         result = otg.calculate(inp, trajectory)
+    except ValueError as exc:  # a result code the Python enum does not name
+        raise BadInput(f"motion: ruckig cannot compute {what} ({exc})") from exc
     except RuckigError as exc:
         reason = str(exc).strip().splitlines()[0].removeprefix("[ruckig] ")
         reason = reason.strip().removesuffix(":").removesuffix(" input").replace("dof", "joint")

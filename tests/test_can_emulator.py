@@ -354,7 +354,7 @@ def test_emulate_command_stops_cleanly_on_sigterm() -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0
+    assert proc.returncode == 130  # DESIGN.md: interrupted by a signal after a clean stop
     assert "stopped after" in rest
 
 

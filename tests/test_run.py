@@ -77,6 +77,11 @@ def test_not_converged_within_the_allowed_trials_exits_one(malc, tmp_path):
         ("[loop]\nrate_hz = 'fast'\n", "loop.rate_hz: must be a number"),
         ("[arm]\ncolour = 'red'\n", "arm.colour: unknown key"),
         ("[arm\n", "not valid TOML"),
+        ("[arm]\nname = '../../escaped'\n", "arm.name: '../../escaped' must be"),
+        ("[loop]\ncpu = 99999999999999999999\n", "loop.cpu: must be within"),
+        ("[loop]\nrate_hz = 1" + "0" * 400 + "\n", "loop.rate_hz: must be a number of sane"),
+        ("a = " + "[" * 3000 + "]" * 3000 + "\n", "nested too deeply"),
+        ("[linear_plant]\nduration = 1.0\n", "describes a linear plant"),
     ],
 )
 def test_bad_config_is_one_line_and_exit_two(malc, tmp_path, text, message):
@@ -89,7 +94,8 @@ def test_bad_config_is_one_line_and_exit_two(malc, tmp_path, text, message):
 
 def test_missing_config_and_bad_arguments_exit_two(malc, tmp_path):
     for args in (("run", str(tmp_path / "nope.toml")), ("run", "no-such-config"),
-                 ("run", "--trials", "0"), ("run", "--driver", "warp-drive"), ("run", "--bogus")):
+                 ("run", "--trials", "0"), ("run", "--driver", "warp-drive"), ("run", "--bogus"),
+                 ("run", "--logs", ""), ("check", "y" * 300), ("replay", "y" * 300)):
         result = malc(*args)
         assert result.returncode == 2, args
         assert len(result.stderr.strip().splitlines()) == 1, result.stderr
@@ -108,6 +114,14 @@ def test_check_validates_without_moving(malc):
     result = malc("check", "default")
     assert result.returncode == 0, result.stderr
     assert "valid" in result.stdout and "nothing moved" in result.stdout
+
+
+def test_check_runs_the_drivers_own_checks(malc, tmp_path):
+    # The default's damping (kd 30) is more than the MIT protocol can carry (kd <= 5).
+    config = write_config(tmp_path, "[driver]\nname = 'mit-can'\n")
+    result = malc("check", config)
+    assert result.returncode == 2
+    assert "learning.kd[0]: 30 exceeds the range of motor AK10-9" in result.stderr
 
 
 def _sequencer(config, driver):

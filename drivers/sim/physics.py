@@ -42,10 +42,10 @@ if TYPE_CHECKING:
     from runtime.config import RunConfig
 
 
-def _import_pybullet_quietly() -> ModuleType:
-    """Import pybullet with fds 1 and 2 pointed at /dev/null: its banner is printed from C."""
-    if "pybullet" in sys.modules:
-        return sys.modules["pybullet"]
+@contextlib.contextmanager
+def _c_output_silenced() -> Iterator[None]:
+    """Point fds 1 and 2 at /dev/null for the block: PyBullet prints URDF parse errors from C,
+    on stdout (which may carry JSON lines); the error it raises becomes malc's own one line."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
@@ -53,16 +53,21 @@ def _import_pybullet_quietly() -> ModuleType:
     try:
         os.dup2(devnull, 1)
         os.dup2(devnull, 2)
-        import pybullet
-
-        # The banner may sit in C stdio's buffer (stdout is block-buffered on a pipe): flush it
-        # into /dev/null before the real fds come back.
-        ctypes.CDLL(None).fflush(None)
+        yield
     finally:
+        ctypes.CDLL(None).fflush(None)
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
         for fd in (*saved, devnull):
             os.close(fd)
+
+
+def _import_pybullet_quietly() -> ModuleType:
+    """Import pybullet with its C banner silenced."""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    with _c_output_silenced():
+        import pybullet
     return pybullet
 
 
@@ -160,14 +165,15 @@ def load_arm(
     off, so that torque control acts alone.
     """
     try:
-        body = pybullet.loadURDF(
-            str(urdf),
-            basePosition=(0.0, 0.0, 0.0),
-            baseOrientation=orientation,
-            useFixedBase=True,
-            flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
-            physicsClientId=client,
-        )
+        with _c_output_silenced():
+            body = pybullet.loadURDF(
+                str(urdf),
+                basePosition=(0.0, 0.0, 0.0),
+                baseOrientation=orientation,
+                useFixedBase=True,
+                flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=client,
+            )
     except pybullet.error as exc:
         raise ConfigError(f"{where}: PyBullet cannot load {urdf}: {exc}") from exc
     movable = [

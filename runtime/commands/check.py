@@ -6,6 +6,9 @@ system, and whether it is below 1. For a run configuration it validates every se
 the task and checks it against the arm's limits (exactly what ``malc run`` does before the arm
 moves), and builds the learner's first plan.
 
+It also builds the driver from the config without opening it (so the mit-can driver's checks
+of motor ids, models and protocol ranges run) and checks the status endpoints.
+
 Exit 0 when the config is valid (and, for a linear plant, ``rho < 1``), 1 when the linear
 plant's ``S`` does not contract, 2 for bad input.
 """
@@ -18,6 +21,7 @@ import math
 import numpy as np
 import orjson
 
+from drivers import get_driver
 from runtime.config import config_from_dict, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
 
@@ -38,6 +42,15 @@ def main(args: argparse.Namespace) -> int:
     desired = desired_path(config)
     demands = check_task(config, desired)
     plan = make_learner(config, desired).first_plan()
+    # What ``malc run`` checks before it opens anything: the driver's own settings (motor ids,
+    # models, the gains a protocol can carry) and the status endpoints.
+    get_driver(config.driver.name).from_config(config)
+    if config.status.enabled:
+        from runtime.status.session import check_endpoint
+
+        for key in ("listen", "connect"):
+            for i, endpoint in enumerate(getattr(config.status, key)):
+                check_endpoint(endpoint, f"status.{key}[{i}]")
     report = {
         "config": source,
         "valid": True,

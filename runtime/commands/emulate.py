@@ -21,7 +21,7 @@ import threading
 from typing import Any
 
 from runtime.config import RunConfig, load_config
-from runtime.errors import EXIT_OK, BadInput
+from runtime.errors import EXIT_INTERRUPTED, EXIT_OK, BadInput
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"
@@ -75,8 +75,10 @@ def main(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     interface, channel = bus_of(config, args.interface, args.channel)
     stop = threading.Event()
+    stopped_by: list[int] = []
 
     def _stop(signum: int, frame: object) -> None:
+        stopped_by.append(signum)
         stop.set()
 
     signal.signal(signal.SIGINT, _stop)
@@ -98,4 +100,4 @@ def main(args: argparse.Namespace) -> int:
         f"{stats['replies']} replies",
         file=sys.stderr,
     )
-    return EXIT_OK
+    return EXIT_INTERRUPTED if stopped_by else EXIT_OK
