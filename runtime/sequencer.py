@@ -322,6 +322,8 @@ class Sequencer:
                 return self._stopped(summaries, converged)
             if failure is not None:
                 failure = f"trial {trial} reset: {failure}"
+                if self.logger is not None:
+                    self.logger.record_fault(trial, "reset", failure)
                 self._publish("aborted", {"aborted": True, "abort_reason": failure})
                 return RunResult(EXIT_SAFETY, played, False, summaries, failure)
             record, summary = self.play_trial(plan, trial)
@@ -331,6 +333,8 @@ class Sequencer:
             if record.interrupted:
                 return self._stopped(summaries, converged)
             if record.aborted:
+                if self.logger is not None:
+                    self.logger.record_fault(trial, "trial", record.abort_reason or "aborted")
                 self._publish("aborted", summary)
                 return RunResult(EXIT_SAFETY, played, False, summaries, record.abort_reason)
             converged = summary["converged"]

@@ -277,3 +277,17 @@ def test_resume_refuses_a_config_or_another_log_folder(malc, tmp_path):
     result = malc("run", "default", "--resume", str(tmp_path))
     assert result.returncode == 2
     assert "cannot be given with it" in result.stderr
+
+
+def test_a_fault_in_the_reset_is_in_run_json_and_in_the_final_json_line(malc, tmp_path):
+    # A settle that cannot succeed in the time given: the run aborts before trial 0.
+    config = write_config(tmp_path, "[reset]\nsettle_timeout = 0.001\nsettle_deg = 0.0001\n")
+    result = malc("run", config, "--fast", "--no-status", "--json", "--logs", str(tmp_path / "l"))
+    assert result.returncode == 3
+    final = json_lines(result.stdout)[-1]
+    assert final["exit_code"] == 3 and "did not settle" in final["reason"]
+    assert "did not settle" in result.stderr
+    (run_dir,) = (tmp_path / "l").iterdir()
+    faults = json.loads((run_dir / "run.json").read_text())["faults"]
+    assert faults[0]["phase"] == "reset" and faults[0]["trial"] == 0
+    assert "did not settle" in faults[0]["reason"]

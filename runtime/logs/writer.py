@@ -200,9 +200,26 @@ class RunLogger:
                 "joint_names": self.joint_names,
                 "config": config_document(config),
             }
+        self._replace_run_json(document)
+
+    def _replace_run_json(self, document: dict[str, Any]) -> None:
+        path = self.run_dir / RUN_JSON
         tmp = path.with_suffix(".json.tmp")
         tmp.write_bytes(orjson.dumps(document, option=orjson.OPT_INDENT_2))
         os.replace(tmp, path)
+
+    def record_fault(self, trial: int, phase: str, reason: str) -> None:
+        """Add a fault to ``run.json``'s ``faults`` list: the aborts no trial file holds (a
+        reset or settle that failed) as well as those of trials, so one file lists them all."""
+        path = self.run_dir / RUN_JSON
+        document = orjson.loads(path.read_bytes())
+        document.setdefault("faults", []).append({
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "trial": trial,
+            "phase": phase,
+            "reason": reason,
+        })
+        self._replace_run_json(document)
 
     # -- writer process ---------------------------------------------------------------------
 
