@@ -14,11 +14,11 @@ model, until the start error and speed are under the configured thresholds.
 
 The integrator's gain comes from the hold's stability margin. A joint of inertia ``I`` held by
 ``kp, kd`` with an integral gain ``ki`` is ``I s^3 + kd s^2 + kp s + ki``, stable only while
-``ki < kd kp / I`` (Routh). The integrator runs at a quarter of that bound (with the modelled
-inertia, which Table I's model underestimates by half): per chunk of ``T`` seconds,
-``bias += g kp e`` with ``g = kd T / (4 I)``, capped at 1. Chunks are short (20 ms) so that
-the sampled integrator adds little phase lag. A lightly damped hold (MIT motors allow only
-kd <= 5) thus integrates slowly instead of winding up on its own oscillation.
+``ki < kd kp / I`` (Routh). The integrator runs at an eighth of that bound (``SETTLE_MARGIN``,
+with the modelled inertia, which Table I's model underestimates by half): per chunk of ``T``
+seconds, ``bias += g kp e`` with ``g = kd T / (8 I)``, capped at 1. Chunks are short (20 ms)
+so that the sampled integrator adds little phase lag. A lightly damped hold (MIT motors allow
+only kd <= 5) thus integrates slowly instead of winding up on its own oscillation.
 
 A safety abort ends the run: the arm is braked to rest (a jerk-limited ruckig stop), held, the
 trial is logged with its reason and the run exits 3. A signal stops the trial in progress the
