@@ -91,7 +91,6 @@ class Driver(ABC):
         self.period_s = float(period_s)
         self.state = DriverState.CLOSED
         self._tau_clamped = np.zeros(len(joint_names))
-        self._ever_opened = False
 
     # -- construction -----------------------------------------------------------------------
 
@@ -113,7 +112,6 @@ class Driver(ABC):
 
     def open(self) -> Driver:
         if self.state is DriverState.CLOSED:
-            self._ever_opened = True
             self._open()
             self.state = DriverState.OPEN
         return self

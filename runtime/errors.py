@@ -6,8 +6,10 @@
     ├── BadInput (ValueError)       exit 2: configuration, arguments, files
     │   ├── ConfigError
     │   └── LogFileError
-    ├── SafetyAbort                 exit 3: a limit, envelope or non-finite value
     └── DriverFault (RuntimeError)  exit 3: hardware fault, silent motor, watchdog, error code
+
+A safety limit is not an exception: the loop ends the trial with the reason in its record
+(``Record.aborted``, ``abort_reason``), the sequencer brakes the arm and the run exits 3.
 """
 
 from __future__ import annotations
@@ -37,12 +39,6 @@ class ConfigError(BadInput):
 
 class LogFileError(BadInput):
     """A log file or run folder cannot be read."""
-
-
-class SafetyAbort(MalcError):
-    """A safety limit was violated; the trial is aborted and the arm brought to rest."""
-
-    exit_code = EXIT_SAFETY
 
 
 class DriverFault(MalcError, RuntimeError):

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -285,8 +284,3 @@ class Loop:
             record.abort_reason = f"tick {i}: {exc}"
         record.missed_replies = driver.missed_replies - missed_before
         return record
-
-
-def print_notice(message: str) -> None:
-    """One-line human notice on stderr (never on stdout, which may carry JSON lines)."""
-    print(f"malc: {message}", file=sys.stderr)

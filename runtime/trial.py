@@ -159,11 +159,6 @@ class Record:
         k = self.ticks_done
         return self.desired.q[:k] - self.q[:k]
 
-    @property
-    def velocity_error(self) -> np.ndarray:
-        k = self.ticks_done
-        return self.desired.qd[:k] - self.qd[:k]
-
     def max_error(self) -> np.ndarray:
         """Maximum absolute position error per joint over the completed ticks, rad."""
         e = self.error
