@@ -18,7 +18,6 @@ import numpy as np
 import orjson
 
 from drivers import get_driver
-from drivers.base import Driver
 from runtime.config import RunConfig, load_config
 from runtime.errors import EXIT_SAFETY, BadInput, DriverFault
 from runtime.learning import make_learner
@@ -199,28 +198,30 @@ def main(args: argparse.Namespace) -> int:
             stop=stop,
             hold_gains=hold_gains,
         )
+        sequencer = Sequencer(
+            config,
+            driver,
+            learner,
+            desired,
+            loop=loop,
+            run_id=run_id,
+            logger=logger,
+            status=status,
+            on_trial=progress.trial,
+            on_notice=progress.notice,
+        )
         try:
-            result = _drive(
-                driver,
-                dict(
-                    config=config,
-                    learner=learner,
-                    desired=desired,
-                    loop=loop,
-                    run_id=run_id,
-                    logger=logger,
-                    status=status,
-                    on_trial=progress.trial,
-                    on_notice=progress.notice,
-                ),
-                dict(
-                    plan=plan,
+            # Leaving the ``with`` closes the driver on every path, which leaves the arm safe.
+            with driver:
+                driver.enable()
+                result = sequencer.run(
+                    plan,
                     first_trial=first_trial,
                     max_trials=args.trials,
                     trials_requested=args.trials is not None,
                     forever=args.forever,
-                ),
-            )
+                )
+                driver.disable()
         except DriverFault as exc:
             progress.notice(f"error: {exc}")
             result = RunResult(EXIT_SAFETY, 0, False, [], str(exc))
@@ -235,13 +236,3 @@ def main(args: argparse.Namespace) -> int:
     progress.done(result, run_id, log_dir)
     return result.exit_code
 
-
-def _drive(
-    driver: Driver, sequencer_args: dict, run_args: dict
-) -> RunResult:
-    """Enable the driver, run the sequencer, and always close the driver (arm safe)."""
-    with driver:
-        driver.enable()
-        result = Sequencer(driver=driver, **sequencer_args).run(**run_args)
-        driver.disable()
-    return result
