@@ -8,12 +8,13 @@ trial; the loop only fills rows. Joint arrays are ``(N+1, n)`` in the arm's join
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+
+from runtime.schema import json_schema, schema_field, schema_text
 
 Allocator = Callable[[tuple[int, ...], type], np.ndarray]
 
@@ -205,10 +206,11 @@ ABSENT: Any = type("Absent", (), {"__repr__": lambda self: "ABSENT"})()
 
 
 def _field(schema: dict[str, Any], description: str, *, required: bool = True) -> Any:
-    meta = {"schema": schema, "description": description, "required": required}
+    """A ``TrialSummary`` field (``runtime.schema.schema_field``); the optional ones ``ABSENT``
+    until set. The descriptions carry their units in their text."""
     if required:
-        return field(metadata=meta)
-    return field(default=ABSENT, metadata=meta)
+        return schema_field(schema, description)
+    return schema_field(schema, description, required=False, default=ABSENT)
 
 
 @dataclass(kw_only=True)
@@ -218,10 +220,13 @@ class TrialSummary:
     The ``malc.TrialSummary`` channel of a trial file, the ``--json`` line of ``malc run`` and the
     status's last summary carry ``to_dict()``; the shipped JSON Schema
     (``runtime/logs/schemas/malc.TrialSummary.json``) is ``schema_text()``, generated from the
-    fields below (a test checks the file equals it). The optional fields are ``ABSENT`` until
+    fields below by ``runtime.schema``, as the per-tick channels' are (``runtime.logs.records``;
+    a test checks the file equals it). The optional fields are ``ABSENT`` until
     set: ``interrupted`` (a recovered file), and the learning fields, which the sequencer adds
     for a trial it played (``runtime.guard``).
     """
+
+    SCHEMA_NAME: ClassVar[str] = "malc.TrialSummary"
 
     run_id: str = _field(
         {"type": "string"},
@@ -380,32 +385,12 @@ class TrialSummary:
     @classmethod
     def json_schema(cls) -> dict[str, Any]:
         """The JSON Schema (draft 2020-12) of ``to_dict()``."""
-        fields = dataclasses.fields(cls)
-        return {
-            "title": "malc.TrialSummary",
-            "description": (cls.__doc__ or "").strip().split("\n")[0].rstrip("."),
-            "type": "object",
-            "properties": {
-                f.name: {**f.metadata["schema"], "description": f.metadata["description"]}
-                for f in fields
-            },
-            "required": [f.name for f in fields if f.metadata["required"]],
-        }
+        return json_schema(cls)
 
     @classmethod
     def schema_text(cls) -> str:
         """``json_schema()`` as the shipped file's text: one property per line."""
-        schema = cls.json_schema()
-        props = ",\n".join(
-            f"    {json.dumps(name)}: {json.dumps(value, ensure_ascii=False)}"
-            for name, value in schema["properties"].items()
-        )
-        head = ",\n".join(
-            f"  {json.dumps(k)}: {json.dumps(schema[k])}" for k in ("title", "description", "type")
-        )
-        required = json.dumps(schema["required"])
-        return (f"{{\n{head},\n  \"properties\": {{\n{props}\n  }},\n"
-                f"  \"required\": {required}\n}}\n")
+        return schema_text(cls)
 
 
 def trial_summary(

@@ -49,6 +49,40 @@ def test_replay_table_lists_every_trial(run_dir):
     assert rows[-1]["exit_code"] == 0
 
 
+def test_a_real_runs_files_carry_the_generated_schemas_and_messages_of_exactly_their_fields(
+        run_dir):
+    """Every malc message of a real ``malc run`` is valid against its generated schema (a real
+    validator, ``jsonschema``) and has exactly its record's fields in order: a field added to a
+    type but not written, or written but not in the type, fails here. ``/malc/trial`` has every
+    key in ``TrialSummary`` and the required ones."""
+    from jsonschema import Draft202012Validator
+
+    from runtime.logs import channels as ch
+    from runtime.logs.records import RECORDS
+    from runtime.schema import field_names, json_schema, schema_text
+
+    records = {cls.SCHEMA_NAME: cls for cls in RECORDS}
+    checked: dict[str, int] = {}
+    for path in sorted(run_dir.glob("trial-*.mcap")):
+        with open(path, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages():
+                record = records.get(schema.name)
+                if record is None:
+                    continue  # Foxglove's own: tests/test_foxglove.py checks them
+                assert schema.data.decode() == schema_text(record), (path.name, schema.name)
+                assert ch.SCHEMA_NAMES[channel.topic] == schema.name
+                document = orjson.loads(message.data)
+                # Open as shipped (a later malc may add fields), closed for malc's own files.
+                strict = {**json_schema(record), "additionalProperties": False}
+                Draft202012Validator(strict).validate(document)
+                if schema.name != "malc.TrialSummary":  # its optional fields come and go
+                    assert tuple(document) == field_names(record), (path.name, schema.name)
+                checked[schema.name] = checked.get(schema.name, 0) + 1
+    assert set(checked) == set(records)
+    assert checked["malc.TrialSummary"] == len(list(run_dir.glob("trial-*.mcap")))
+    assert checked["malc.LoopTiming"] > 1000
+
+
 def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
     result = run_malc("replay", str(run_dir), "--verify", "--json")
     assert result.returncode == 0, result.stdout + result.stderr

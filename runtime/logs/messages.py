@@ -16,6 +16,10 @@ same messages. Per tick, in this order:
   tick: the links' transforms for the measured angles; the first one also carries the static
   transforms (``runtime.robot``).
 
+malc's own messages are encoded by their record types (``runtime.logs.records``: exactly the
+type's fields, in order, at the cost of a dict literal); Foxglove's are built here in
+Foxglove's layout.
+
 Once per trial file, before its first tick: ``/robot_description`` (``std_msgs/String``) with
 the arm's URDF, meshes embedded, if that message fits ``channels.MAX_ROBOT_DESCRIPTION_BYTES``
 (``oversized_description``). Log and publish times are the tick's ``actual_ns``.
@@ -30,6 +34,7 @@ import numpy as np
 import orjson
 
 from runtime.logs import channels as ch
+from runtime.logs.records import DesiredState, JointCommand, LoopTiming, Tracking
 
 if TYPE_CHECKING:
     from runtime.robot import RobotModel
@@ -179,6 +184,8 @@ class TrialMessages:
                 tf_rows = dict(zip(wanted, transforms, strict=True))
 
         names, kp, kd, limit = self.names, self.kp, self.kd, self.tau_limit
+        encode_command, encode_desired = JointCommand.encode, DesiredState.encode
+        encode_timing, encode_tracking = LoopTiming.encode, Tracking.encode
         for k, i in enumerate(ticks):
             t_ns = actual[k]
             if not self.description_sent:
@@ -191,21 +198,17 @@ class TrialMessages:
                 "timestamp": {"sec": sec, "nsec": nsec},
                 "joints": _joint_entries(names, q[k], qd[k], tau[k], finite),
             }), i
-            yield ch.COMMAND, t_ns, _dumps({
-                "tick": i, "time_ns": t_ns, "t": plan_t[k], "q_ref": q_ref[k],
-                "qd_ref": qd_ref[k], "kp": kp, "kd": kd, "tau_ff": tau_ff[k],
-            }), i
-            yield ch.DESIRED, t_ns, _dumps({
-                "tick": i, "time_ns": t_ns, "t": desired_t[k], "q": desired_q[k],
-                "qd": desired_qd[k], "qdd": desired_qdd[k],
-            }), i
-            yield ch.TIMING, t_ns, _dumps({
-                "tick": i, "scheduled_ns": scheduled[k], "actual_ns": t_ns,
-                "lateness_ns": lateness[k], "overrun": overrun[k],
-            }), i
-            yield ch.TRACKING, t_ns, _dumps({
-                "tick": i, "time_ns": t_ns, "error": error[k], "tau_limit": limit,
-            }), i
+            yield ch.COMMAND, t_ns, encode_command(
+                tick=i, time_ns=t_ns, t=plan_t[k], q_ref=q_ref[k], qd_ref=qd_ref[k], kp=kp,
+                kd=kd, tau_ff=tau_ff[k]), i
+            yield ch.DESIRED, t_ns, encode_desired(
+                tick=i, time_ns=t_ns, t=desired_t[k], q=desired_q[k], qd=desired_qd[k],
+                qdd=desired_qdd[k]), i
+            yield ch.TIMING, t_ns, encode_timing(
+                tick=i, scheduled_ns=scheduled[k], actual_ns=t_ns, lateness_ns=lateness[k],
+                overrun=overrun[k]), i
+            yield ch.TRACKING, t_ns, encode_tracking(
+                tick=i, time_ns=t_ns, error=error[k], tau_limit=limit), i
             row = tf_rows.get(k)
             if row is not None:
                 if not self.static_sent:

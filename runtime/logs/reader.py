@@ -1,7 +1,8 @@
 """Reading trial logs back: files into ``Record`` objects, runs into lists of trials, resume points.
 
 ``read_trial`` rebuilds the trial's ``Plan`` (from ``/malc/command``), ``DesiredPath`` (from
-``/malc/desired``), the measured arrays (``/joint_states``) and timing (``/malc/timing``) exactly:
+``/malc/desired``), the measured arrays (``/joint_states``) and timing (``/malc/timing``) exactly,
+malc's channels decoded as their record types (``runtime.logs.records``) and read by their fields:
 JSON floats are written in shortest round-trip form and read back to the same bits. Non-finite
 floats are written as JSON ``null`` and read back as NaN.
 
@@ -55,6 +56,7 @@ from runtime.logs.folder import (
     read_regular,
     unique_temporary,
 )
+from runtime.logs.records import DesiredState, JointCommand, LoopTiming
 from runtime.logs.writer import RUN_JSON, RUN_JSON_LIMIT
 from runtime.trial import DesiredPath, Plan, Record
 
@@ -269,11 +271,13 @@ class _TrialRows:
         i = self.counts[topic]
         if i >= self.ticks:
             raise _Bound(f"more {topic} messages than the layout's {self.ticks} ticks")
-        msg = orjson.loads(data)
-        if topic != ch.JOINT_STATES and msg["tick"] != i:
-            raise ValueError(f"{topic} message {i} is for tick {msg['tick']}")
-        self._decoders[topic](self, i, msg)
+        self._decoders[topic](self, i, orjson.loads(data))
         self.counts[topic] = i + 1
+
+    @staticmethod
+    def _tick(topic: str, i: int, tick: int) -> None:
+        if tick != i:
+            raise ValueError(f"{topic} message {i} is for tick {tick}")
 
     def _row(self, name: str, i: int, values: Any) -> None:
         row = np.array(values, dtype=np.float64)  # JSON null (a non-finite value) -> NaN
@@ -301,23 +305,30 @@ class _TrialRows:
                 self.arrays[name][i, k] = np.nan if value is None else float(value)
 
     def _command(self, i: int, msg: dict) -> None:
-        self.plan_t[i] = msg.get("t", np.nan)
-        self._row("q_ref", i, msg["q_ref"])
-        self._row("qd_ref", i, msg["qd_ref"])
-        self._row("tau_ff", i, msg["tau_ff"])
+        command = JointCommand.decode(msg)
+        self._tick(ch.COMMAND, i, command.tick)
+        self.plan_t[i] = command.t
+        self._row("q_ref", i, command.q_ref)
+        self._row("qd_ref", i, command.qd_ref)
+        self._row("tau_ff", i, command.tau_ff)
         if self.gains is None:
-            self.gains = {"kp": msg["kp"], "kd": msg["kd"]}
+            self.gains = {"kp": command.kp, "kd": command.kd}
 
     def _desired(self, i: int, msg: dict) -> None:
-        self.desired_t[i] = msg.get("t", np.nan)
-        self._row("des_q", i, msg["q"])
-        self._row("des_qd", i, msg["qd"])
-        self._row("des_qdd", i, msg.get("qdd", [None] * self.n))
+        desired = DesiredState.decode(msg)
+        self._tick(ch.DESIRED, i, desired.tick)
+        self.desired_t[i] = desired.t
+        self._row("des_q", i, desired.q)
+        self._row("des_qd", i, desired.qd)
+        self._row("des_qdd", i, [None] * self.n if desired.qdd is None else desired.qdd)
 
     def _timing(self, i: int, msg: dict) -> None:
-        for name, values in self.timing.items():
-            values[i] = msg[name]
-        self.overrun[i] = bool(msg["overrun"])
+        timing = LoopTiming.decode(msg)
+        self._tick(ch.TIMING, i, timing.tick)
+        self.timing["scheduled_ns"][i] = timing.scheduled_ns
+        self.timing["actual_ns"][i] = timing.actual_ns
+        self.timing["lateness_ns"][i] = timing.lateness_ns
+        self.overrun[i] = bool(timing.overrun)
 
     _decoders: dict[str, Callable[[_TrialRows, int, dict], None]] = {
         ch.JOINT_STATES: _joint_states, ch.COMMAND: _command, ch.DESIRED: _desired,
