@@ -172,6 +172,30 @@ def test_rows_say_gone_replay_and_unknowns():
     assert cells[:3] == ["a", "stopped", "(replay)"] and "gone" in cells and "-" in cells
 
 
+def test_telemetry_is_read_as_its_type_and_a_message_missing_a_field_is_heard_not_shown():
+    from runtime.status.telemetry import Telemetry
+
+    picture = Picture()
+    now = time.time_ns()
+    picture.on_status("malc/a/status", json.dumps(
+        {"arm": "a", "state": "running", "time_ns": now, "trial": 2}).encode())
+    sample = Telemetry.encode(
+        arm="a", trial=3, tick=99, ticks=200, t=0.099, time_ns=now, q=[0.0], qd=[0.0],
+        tau=[0.0], q_desired=[0.0], error=[0.0], max_error=[0.01], overruns=0,
+        lateness_max_ns=0)
+    picture.on_telemetry("malc/a/telemetry", sample, now)
+    (row,) = picture.rows(now)
+    assert row["running"] == {"trial": 3, "tick": 99, "ticks": 200,
+                              "max_error_deg": [0.573]}
+    assert "running 50%" in format_row(row)
+    partial = json.loads(sample)
+    del partial["ticks"]  # not malc's telemetry: the progress it shows stays the last good one
+    partial["tick"] = 150
+    picture.on_telemetry("malc/a/telemetry", json.dumps(partial).encode(), now + 10**9)
+    (row,) = picture.rows(now + 10**9)
+    assert row["running"]["tick"] == 99 and row["age_s"] == 0.0
+
+
 def test_main_monitor_once_in_process_counts_arms():
     port = free_port()
     with daemon("solo", port):

@@ -160,6 +160,16 @@ def test_telemetry_is_decimated_and_tracks_the_trial(port):
     assert last["lateness_max_ns"] == 2000
     assert {"q", "qd", "tau", "time_ns", "overruns", "arm"} <= last.keys()
     assert len(json.dumps(last)) < 1000
+    # What a plain subscriber received is the Telemetry type's schema, exactly its fields.
+    from jsonschema import Draft202012Validator
+
+    from runtime.schema import field_names, json_schema
+    from runtime.status.telemetry import Telemetry
+
+    validator = Draft202012Validator({**json_schema(Telemetry), "additionalProperties": False})
+    for sample in samples:
+        validator.validate(sample)
+        assert tuple(sample) == field_names(Telemetry)
 
 
 def kind(sample: zenoh.Sample) -> str:

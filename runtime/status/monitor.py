@@ -37,6 +37,7 @@ from typing import Any, TextIO
 import zenoh
 
 from runtime.status.session import monitor_config, open_session
+from runtime.status.telemetry import Telemetry
 
 REDRAW_S = 0.2
 COLUMNS = (
@@ -51,7 +52,7 @@ class ArmView:
 
     arm: str
     status: dict[str, Any] = field(default_factory=dict)
-    telemetry: dict[str, Any] = field(default_factory=dict)
+    telemetry: Telemetry | None = None
     alive: bool = False
     last_ns: int = 0
     appeared: float = field(default_factory=time.monotonic)
@@ -79,18 +80,20 @@ class ArmView:
             "replay": bool(s.get("replay", False)),
         }
         t = self.telemetry
-        if state == "running" and t and t.get("trial") != s.get("trial"):
+        if state == "running" and t is not None and t.trial != s.get("trial"):
             row["running"] = {
-                "trial": t.get("trial"),
-                "tick": t.get("tick"),
-                "ticks": t.get("ticks"),
-                "max_error_deg": _degrees(t.get("max_error")),
+                "trial": t.trial,
+                "tick": t.tick,
+                "ticks": t.ticks,
+                "max_error_deg": _degrees(t.max_error),
             }
         return row
 
 
-def _degrees(radians: list[float] | None) -> list[float] | None:
-    return None if radians is None else [round(math.degrees(x), 3) for x in radians]
+def _degrees(radians: list[float | None] | None) -> list[float | None] | None:
+    if radians is None:
+        return None
+    return [None if x is None else round(math.degrees(x), 3) for x in radians]
 
 
 def _micro(ns: int | None) -> float | None:
@@ -138,9 +141,14 @@ class Picture:
         message = _json(payload)
         if arm is None or message is None:
             return
+        try:
+            telemetry = Telemetry.decode(message)
+        except ValueError:
+            telemetry = None  # not malc's telemetry (a field missing): heard, not shown
         with self._lock:
             view = self._view(arm)
-            view.telemetry = message
+            if telemetry is not None:
+                view.telemetry = telemetry
             view.heard(received_ns)
 
     def on_alive(self, key: str, alive: bool) -> None:

@@ -7,10 +7,11 @@ payloads (DESIGN.md, Status):
   the latest one: ``arm``, ``state`` (one of ``STATES``), ``time_ns`` (wall clock, integer ns)
   and the last ended trial's ``malc.TrialSummary`` fields (``trial``, ``max_error``, ...), which
   stay in every later status until the next trial ends.
-- ``telemetry``: while a trial runs, about ``telemetry_hz`` samples a second of its latest row:
-  ``arm``, ``trial``, ``tick``, ``ticks``, ``t`` (s into the trial), ``time_ns``, ``q``, ``qd``,
-  ``tau``, ``q_desired``, ``error`` (``qD - q``, rad), and over the trial so far ``max_error``
-  (rad per joint), ``overruns`` and ``lateness_max_ns``.
+- ``telemetry``: while a trial runs, about ``telemetry_hz`` samples a second of its latest row
+  (``runtime.status.telemetry.Telemetry``): ``arm``, ``trial``, ``tick``, ``ticks``, ``t`` (s
+  into the trial), ``time_ns``, ``q``, ``qd``, ``tau``, ``q_desired``, ``error`` (``qD - q``,
+  rad), and over the trial so far ``max_error`` (rad per joint), ``overruns`` and
+  ``lateness_max_ns``.
 - ``alive``: a liveliness token held while the publisher is open.
 
 Nothing here runs on the loop's tick path. ``publish_state`` is called between trials; the
@@ -43,6 +44,7 @@ import zenoh
 from runtime.config import StatusConfig
 from runtime.errors import BadInput
 from runtime.status.session import daemon_config, open_session
+from runtime.status.telemetry import Telemetry
 from runtime.trial import Record
 
 STATES = ("idle", "resetting", "running", "learning", "converged", "aborted", "stopped")
@@ -243,22 +245,22 @@ class TelemetrySampler:
         self.lateness_max_ns = max(self.lateness_max_ns, int(r.lateness_ns[new].max()))
         self.done = k
         i = k - 1
-        return orjson.dumps({
-            "arm": self.arm,
-            "trial": r.plan.trial,
-            "tick": i,
-            "ticks": r.plan.ticks,
-            "t": float(r.plan.t[i]),
-            "time_ns": time.time_ns(),
-            "q": r.q[i].tolist(),
-            "qd": r.qd[i].tolist(),
-            "tau": r.tau[i].tolist(),
-            "q_desired": r.desired.q[i].tolist(),
-            "error": (r.desired.q[i] - r.q[i]).tolist(),
-            "max_error": self.max_error.tolist(),
-            "overruns": self.overruns,
-            "lateness_max_ns": self.lateness_max_ns,
-        })
+        return Telemetry.encode(
+            arm=self.arm,
+            trial=r.plan.trial,
+            tick=i,
+            ticks=r.plan.ticks,
+            t=float(r.plan.t[i]),
+            time_ns=time.time_ns(),
+            q=r.q[i].tolist(),
+            qd=r.qd[i].tolist(),
+            tau=r.tau[i].tolist(),
+            q_desired=r.desired.q[i].tolist(),
+            error=(r.desired.q[i] - r.q[i]).tolist(),
+            max_error=self.max_error.tolist(),
+            overruns=self.overruns,
+            lateness_max_ns=self.lateness_max_ns,
+        )
 
 
 class NullStatus:
