@@ -196,6 +196,18 @@ def test_telemetry_is_read_as_its_type_and_a_message_missing_a_field_is_heard_no
     assert row["running"]["tick"] == 99 and row["age_s"] == 0.0
 
 
+def test_a_trial_aborted_before_its_first_tick_shows_its_unknown_error_as_a_dash():
+    """Its summary's max_error is null per joint (no tick, no error): the row says so."""
+    picture = Picture()
+    now = time.time_ns()
+    picture.on_status("malc/a/status", json.dumps(
+        {"arm": "a", "state": "aborted", "time_ns": now, "trial": 0,
+         "max_error": [None, 0.01]}).encode())
+    (row,) = picture.rows(now)
+    assert row["max_error_deg"] == [None, 0.573]
+    assert format_row(row).split()[3:5] == ["-", "0.573"]
+
+
 def test_main_monitor_once_in_process_counts_arms():
     port = free_port()
     with daemon("solo", port):

@@ -287,7 +287,7 @@ def format_row(row: dict[str, Any]) -> str:
         row["arm"],
         state,
         _cell(row["trial"]),
-        "-" if max_error is None else " ".join(f"{x:.3f}" for x in max_error),
+        "-" if max_error is None else " ".join("-" if x is None else f"{x:.3f}" for x in max_error),
         {True: "yes", False: "no", None: "-"}[row["converged"]],
         _cell(row["lateness_p99_us"]),
         _cell(row["overruns"]),
