@@ -12,8 +12,10 @@ After changing a record, regenerate the files with::
 
 Arrays are per joint in the arm's joint order, SI units; a non-finite value (a fault sample
 the loop kept) is JSON ``null``, read back as NaN. Times are integer nanoseconds. The records
-are slotted dataclasses, not frozen ones: the reader makes four per tick, and a frozen
-dataclass costs three times as much to make; nothing keeps one past its tick.
+are slotted dataclasses, not frozen ones: the reader makes three per tick, and a frozen
+dataclass costs about three times as much to make (1.1 against 0.3 us here); nothing keeps one
+past its tick. ``JointCommand`` is the logged command, not ``drivers.base.JointCommand`` (the
+arrays the loop hands a driver).
 """
 
 from __future__ import annotations
