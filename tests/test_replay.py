@@ -91,7 +91,8 @@ def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
     assert final["verified"] is True and final["verified_trials"] == list(range(n))
 
 
-def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff") -> None:
+def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff",
+                  remove: bool = False) -> None:
     """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step."""
     with open(src, "rb") as f:
         reader = make_reader(f)
@@ -113,7 +114,10 @@ def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff") -> Non
             if channel.topic == "/malc/command":
                 body = orjson.loads(data)
                 if body["tick"] == tick:
-                    body[field][1] = body[field][1] * (1 + 1e-12)
+                    if remove:
+                        del body[field]
+                    else:
+                        body[field][1] = body[field][1] * (1 + 1e-12)
                     data = orjson.dumps(body)
             writer.add_message(channel_ids[channel.id], message.log_time, data,
                                message.publish_time, message.sequence)
@@ -132,6 +136,20 @@ def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_
     assert "tau_ff at tick 17" in result.stdout
     final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
     assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17
+
+
+def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17,
+                  field="qd_ref", remove=True)
+    result = run_malc("replay", str(altered))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "trial-0001.mcap" in result.stderr
+    assert "malc.JointCommand message without 'qd_ref'" in result.stderr
 
 
 def test_drive_sim_reproduces_the_logged_lockstep_trajectory(run_dir):
