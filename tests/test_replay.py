@@ -93,7 +93,8 @@ def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
 
 def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff",
                   remove: bool = False) -> None:
-    """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step."""
+    """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step (or
+    removing the field from that tick's message)."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
