@@ -46,7 +46,7 @@ class JointCommand:
     tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff.
 
     ``/malc/command``: the command sent, the plan's feedforward clamped to the torque limit.
-    ``t`` is missing in files of malc before 0.1 (read as NaN).
+    ``t`` is not required: a message without it reads as NaN.
     """
 
     SCHEMA_NAME: ClassVar[str] = "malc.JointCommand"
@@ -70,7 +70,7 @@ class DesiredState:
     """The desired state xD = (q, qd) at one tick, per joint; qdd is the desired acceleration
     models use.
 
-    ``/malc/desired``. ``t`` and ``qdd`` are missing in files of malc before 0.1 (read as NaN).
+    ``/malc/desired``. ``t`` and ``qdd`` are not required: a message without them reads as NaN.
     """
 
     SCHEMA_NAME: ClassVar[str] = "malc.DesiredState"
