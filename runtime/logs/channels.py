@@ -3,7 +3,8 @@
 Every message is JSON (``message_encoding = "json"``) described by a JSON Schema
 (``schema encoding = "jsonschema"``) shipped in ``runtime/logs/schemas``, so Foxglove and the
 ``mcap`` tools read the files as they are. Times are integer nanoseconds. What each message
-holds: ``runtime.logs.messages``.
+holds: ``runtime.logs.messages``; malc's own (``malc.*``) are typed records
+(``runtime.logs.records``) whose schema files are generated from the types.
 
 ``foxglove.*`` schemas are Foxglove's own published JSON Schemas, byte for byte (their source
 and SHA-256 are in ``FOXGLOVE_SCHEMAS``); Foxglove recognises the messages by those names.
