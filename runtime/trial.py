@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from runtime.schema import json_schema, schema_field, schema_text
+from runtime.schema import json_decoder, json_schema, schema_field, schema_text
 
 Allocator = Callable[[tuple[int, ...], type], np.ndarray]
 
@@ -383,6 +383,16 @@ class TrialSummary:
         }
 
     @classmethod
+    def from_dict(cls, message: dict[str, Any]) -> TrialSummary:
+        """A summary read back from its message (``to_dict()``'s inverse): the optional fields
+        it lacks are ``ABSENT``, keys the type does not have (a later malc's) are ignored, and
+        a required field missing is a ``ValueError`` naming it."""
+        if not isinstance(message, dict):
+            raise ValueError(f"malc.TrialSummary message is a {type(message).__name__}, "
+                             "not an object")
+        return _decode_summary(message)
+
+    @classmethod
     def json_schema(cls) -> dict[str, Any]:
         """The JSON Schema (draft 2020-12) of ``to_dict()``."""
         return json_schema(cls)
@@ -391,6 +401,9 @@ class TrialSummary:
     def schema_text(cls) -> str:
         """``json_schema()`` as the shipped file's text: one property per line."""
         return schema_text(cls)
+
+
+_decode_summary: Callable[[dict[str, Any]], TrialSummary] = json_decoder(TrialSummary)
 
 
 def trial_summary(

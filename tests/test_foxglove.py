@@ -455,7 +455,7 @@ def test_replay_serves_a_logged_run_at_its_pace(tmp_path):
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, err
-    assert [m for _, m in got[ch.TRIAL]] == [t.summary for t in logged], err
+    assert [m for _, m in got[ch.TRIAL]] == [t.summary.to_dict() for t in logged], err
     states = got[ch.JOINT_STATES]
     # Each 1 s trial took about a second at 50 samples a second, stamped on the replay's clock.
     assert len(states) >= 50

@@ -45,7 +45,9 @@ def test_replay_table_lists_every_trial(run_dir):
     rows = json_lines(run_malc("replay", str(run_dir), "--json").stdout)
     assert [r["trial"] for r in rows[:-1]] == list(range(len(trials)))
     for row, path in zip(rows, trials, strict=False):
-        assert row == {**read_trial(path).summary, "file": str(path), "recovered": False}
+        logged = read_trial(path).summary
+        assert logged is not None
+        assert row == {**logged.to_dict(), "file": str(path), "recovered": False}
     assert rows[-1]["exit_code"] == 0
 
 
@@ -91,10 +93,10 @@ def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
     assert final["verified"] is True and final["verified_trials"] == list(range(n))
 
 
-def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff",
-                  remove: bool = False) -> None:
+def alter_command(src: Path, dst: Path, tick: int | None, field: str = "tau_ff",
+                  remove: bool = False, topic: str = "/malc/command") -> None:
     """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step (or
-    removing the field from that tick's message)."""
+    removing the field from that tick's message; ``tick=None``: from every ``topic`` message)."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -112,9 +114,9 @@ def alter_command(src: Path, dst: Path, tick: int, field: str = "tau_ff",
             writer.add_metadata(m.name, m.metadata)
         for _, channel, message in messages:
             data = message.data
-            if channel.topic == "/malc/command":
+            if channel.topic == topic:
                 body = orjson.loads(data)
-                if body["tick"] == tick:
+                if tick is None or body["tick"] == tick:
                     if remove:
                         del body[field]
                     else:
@@ -151,6 +153,20 @@ def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run
     assert len(result.stderr.strip().splitlines()) == 1
     assert "trial-0001.mcap" in result.stderr
     assert "malc.JointCommand message without 'qd_ref'" in result.stderr
+
+
+def test_a_summary_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=None,
+                  field="max_error", remove=True, topic="/malc/trial")
+    result = run_malc("replay", str(altered))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "trial-0001.mcap: bad /malc/trial message" in result.stderr
+    assert "malc.TrialSummary message without 'max_error'" in result.stderr
 
 
 def test_drive_sim_reproduces_the_logged_lockstep_trajectory(run_dir):

@@ -33,7 +33,7 @@ import orjson
 
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput, DriverFault, LogFileError
 from runtime.logs.reader import RunLog, TrialLog, read_run, read_run_json, read_trial
-from runtime.trial import Plan, TrialSummary
+from runtime.trial import ABSENT, Plan, TrialSummary
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
@@ -110,7 +110,7 @@ def load(path: Path) -> tuple[RunLog | None, list[TrialLog], dict | None, RunCon
 def summary_for(trial: TrialLog, config: RunConfig | None, run_id: str) -> dict[str, Any]:
     """The logged ``malc.TrialSummary``, or one computed from the record for a recovered file."""
     if trial.summary is not None:
-        return dict(trial.summary)
+        return trial.summary.to_dict()
     tolerance = config.learning.tolerance if config is not None else float(
         trial.metadata.get("tolerance_rad", "nan"))
     law = config.learning.law if config is not None else trial.metadata.get("law", "?")
@@ -216,8 +216,9 @@ def verify(trials: list[TrialLog], config: RunConfig,
             expected = decision.plan
             source = _described(decision)
             result.checked.append(k)
-            logged_source = (log.summary or {}).get("plan_source")
-            if logged_source is not None and logged_source != decision.source:
+            logged_source = None if log.summary is None else log.summary.plan_source
+            if logged_source is not ABSENT and logged_source is not None \
+                    and logged_source != decision.source:
                 result.mismatch = Mismatch(k, "plan_source", -1, source, log.path.name)
                 return result
             for played in [log] + [t for t in interrupted or [] if t.trial == k]:

@@ -49,7 +49,7 @@ def replay_run(run_log: RunLike, publisher: Any) -> int:
             time.sleep(gap)
             publisher.publish_state("running")
             replay_trial(publisher, restamped(trial.record, time.time_ns()))
-            last = dict(trial.summary) if trial.summary is not None else trial_summary(
+            last = trial.summary.to_dict() if trial.summary is not None else trial_summary(
                 trial.record, run_id=run_id, arm=config.arm.name, trial=trial.trial,
                 law=config.learning.law, tolerance=config.learning.tolerance)
             publisher.publish_state(trial_state(last, trial.summary is not None), last)

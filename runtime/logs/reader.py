@@ -58,7 +58,7 @@ from runtime.logs.folder import (
 )
 from runtime.logs.records import DesiredState, JointCommand, LoopTiming
 from runtime.logs.writer import RUN_JSON, RUN_JSON_LIMIT
-from runtime.trial import DesiredPath, Plan, Record
+from runtime.trial import DesiredPath, Plan, Record, TrialSummary
 
 _TRIAL_FILE = re.compile(
     r"^trial-(\d{4,})(\.mcap|\.mcap\.part|\.interrupted(?:-\d+)?\.mcap)$"
@@ -86,7 +86,8 @@ def is_recovered_name(name: str) -> bool:
 class TrialLog:
     """One trial read back from its file.
 
-    ``summary`` is the ``/malc/trial`` message (None when the trial never finished);
+    ``summary`` is the ``/malc/trial`` message as its type (None when the trial never
+    finished);
     ``metadata`` the trial's learning parameters; ``record`` the rebuilt Record, whose
     ``ticks_done`` counts the ticks logged; ``recovered`` is True for a file that was never
     finished (``.part`` or ``.interrupted.mcap``), read up to its last complete chunk;
@@ -96,7 +97,7 @@ class TrialLog:
 
     path: Path
     trial: int
-    summary: dict | None
+    summary: TrialSummary | None
     metadata: dict[str, str]
     record: Record
     recovered: bool
@@ -376,7 +377,7 @@ class _TrialScan:
         self.metadata: dict[str, dict[str, str]] = {}
         self.layout: _Layout | None = None
         self.rows: _TrialRows | None = None
-        self.summary: dict | None = None
+        self.summary: TrialSummary | None = None
         self.channel_counts: dict[int, int] = {}
         self.finished = False
         self.stopped_by: str | None = None  # why a lenient read stopped early
@@ -454,7 +455,10 @@ class _TrialScan:
         if topic in rows.counts:
             rows.put(topic, message.data)
         elif topic == ch.TRIAL:
-            self.summary = orjson.loads(message.data)
+            try:
+                self.summary = TrialSummary.from_dict(orjson.loads(message.data))
+            except ValueError as exc:
+                raise LogFileError(f"{self.path}: bad /malc/trial message ({exc})") from None
 
 
 def read_trial(path: Path | str) -> TrialLog:
@@ -487,11 +491,11 @@ def _read_trial(path: Path, lenient: bool) -> TrialLog:
     summary = scan.summary
     if summary is not None:
         try:
-            record.aborted = bool(summary.get("aborted", False))
-            record.abort_reason = summary.get("abort_reason")
-            record.missed_replies = int(summary.get("missed_replies", 0))
-            record.interrupted = bool(summary.get("interrupted", False))
-        except (AttributeError, TypeError, ValueError) as exc:
+            record.aborted = bool(summary.aborted)
+            record.abort_reason = summary.abort_reason
+            record.missed_replies = int(summary.missed_replies)
+            record.interrupted = summary.interrupted is True
+        except (TypeError, ValueError) as exc:
             raise LogFileError(f"{path}: bad /malc/trial message ({_one_line(exc)})") from exc
     else:
         record.interrupted = True

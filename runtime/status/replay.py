@@ -120,7 +120,7 @@ def publish_run(run_log: RunLike, args: argparse.Namespace | None = None) -> int
                 time.sleep(gap)
                 publisher.publish_state("running")
                 replay_trial(publisher, trial.record)
-                last = dict(trial.summary) if trial.summary is not None else trial_summary(
+                last = trial.summary.to_dict() if trial.summary is not None else trial_summary(
                     trial.record, run_id=run_id, arm=config.arm.name, trial=trial.trial,
                     law=config.learning.law, tolerance=config.learning.tolerance)
                 publisher.publish_state(trial_state(last, trial.summary is not None), last)
