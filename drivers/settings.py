@@ -280,4 +280,6 @@ def toml_value(value: Any) -> str:
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, dict):
         return "{" + ", ".join(f"{json.dumps(k)} = {toml_value(v)}" for k, v in value.items()) + "}"
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return toml_value(dataclasses.asdict(value))  # a table in a list: an inline table
     raise TypeError(f"no TOML form for {value!r}")

@@ -27,7 +27,7 @@ from runtime.errors import ConfigError
 
 if TYPE_CHECKING:
     from drivers.can.config import MitCanConfig
-    from drivers.can.emulator import Plant
+    from drivers.can.emulator import MotorEmulator, Plant
 
 
 def arm_description(config: RunConfig, start: Sequence[float] = ()) -> ArmDescription:
@@ -86,13 +86,16 @@ def check_capabilities(config: RunConfig, caps: DriverCapabilities) -> None:
 def emulator_plant(
     config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
 ) -> Callable[[], Plant]:
-    """What builds the in-process CAN emulator's physics: the arm of ``[driver.sim]`` (its URDF,
-    friction, payload) clamped to each motor's torque range, not the controller's limits."""
+    """What builds the CAN emulator's physics: the arm of ``[driver.sim]`` (its URDF, friction,
+    payload) clamped, joint by joint, to its motor's torque range through its gear (``t_max``
+    times ``gear_ratio``), not to the controller's limits."""
     from drivers.sim.config import SimConfig
 
     sim = config.driver.table_settings("sim", SimConfig)
     arm = arm_description(config, start)
-    torque = [r.t_max for r in mc.motor_ranges()]
+    ranges = mc.motor_ranges()
+    gears = list(mc.gear_ratio) or [1.0] * len(ranges)
+    torque = [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
 
     def make() -> Plant:
         from drivers.sim.physics import PyBulletArm
@@ -105,17 +108,36 @@ def emulator_plant(
 def start_emulator(
     config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
 ) -> MitCanConfig:
-    """Serve ``[driver.mit_can]``'s channel with the in-process motor emulator (the arm of
-    ``[driver.sim]`` behind it, built afresh for each bus opened there); the settings for the
-    driver: the same, on interface ``malc-emulator``."""
+    """Serve every bus of ``[driver.mit_can]`` with the in-process motor emulator, one arm
+    behind all of them (``drivers.can.emulator.SharedArm``: the arm of ``[driver.sim]``, built
+    afresh when the driver opens its buses again); the settings for the driver: the same, on
+    interface ``malc-emulator``."""
     import dataclasses
+    import threading
 
-    from drivers.can.emulator import emulator_for
+    from drivers.can.emulator import SharedArm, bus_emulator_for, shared_arm
     from drivers.can.emulator_bus import serve
 
     make_plant = emulator_plant(config, mc, start)
-    serve(mc.channel, lambda: emulator_for(mc, make_plant(), None))
-    return dataclasses.replace(mc, interface="malc-emulator")
+    lock = threading.Lock()
+    current: list[SharedArm] = []
+    opened: set[int] = set()
+
+    def member(b: int) -> MotorEmulator:
+        with lock:
+            # A bus opened again (the driver reopened), or the arm closed: a fresh arm.
+            if not current or current[0].closed or b in opened:
+                current[:] = [shared_arm(mc, make_plant())]
+                opened.clear()
+            opened.add(b)
+            return bus_emulator_for(mc, current[0], b, None)
+
+    for b, bus in enumerate(mc.bus_list()):
+        serve(bus.channel, lambda b=b: member(b))
+    if not mc.buses:
+        return dataclasses.replace(mc, interface="malc-emulator")
+    buses = [dataclasses.replace(bus, interface="malc-emulator") for bus in mc.buses]
+    return dataclasses.replace(mc, buses=buses)
 
 
 def build_driver(

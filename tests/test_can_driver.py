@@ -182,10 +182,10 @@ def test_error_code_aborts_with_its_reason_and_the_healthy_motor_stays_commanded
     with driver:
         emulator = driver.emulator
         driver.enable()
-        with pytest.raises(DriverFault, match="motor 2: over-current"):
+        with pytest.raises(DriverFault, match=r"motor 2 on malc-emulator:\S+: over-current"):
             play(driver, [hold()] * 100)
         assert emulator.stats.ticks < 50
-        assert driver.fault == "mit-can: motor 2: over-current"
+        assert driver.fault == f"mit-can: motor 2 on {driver.bus_name}: over-current"
         assert driver.lost_joints == (1,)
         # The faulted controller let its motor go; the healthy one stays in motor mode and
         # takes the commands a brake sends (later writes do not raise the same fault again).
@@ -207,7 +207,7 @@ def test_watchdog_on_consecutive_missed_replies_damps_the_silent_motor() -> None
         for _ in range(3):
             driver.write(hold())
         assert driver.missed_replies == 3
-        with pytest.raises(DriverFault, match="motor 1: 4 consecutive replies missed"):
+        with pytest.raises(DriverFault, match=r"motor 1 on malc-emulator:\S+: 4 consecutive"):
             driver.write(hold())
         assert driver.lost_joints == (0,)
         driver.write(hold())

@@ -153,6 +153,6 @@ def test_a_recorded_bus_is_still_the_emulators_for_drills():
     driver.frame_log = log
     try:
         with driver:
-            assert isinstance(driver._bus, RecordingBus) and driver.emulator is not None
+            assert isinstance(driver.can_buses[0], RecordingBus) and driver.emulator is not None
     finally:
         log.close()

@@ -6,6 +6,7 @@ never meets another's.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import uuid
@@ -99,7 +100,7 @@ def test_silent_motor_aborts_with_exit_3_naming_it(tmp_path: Path) -> None:
     config = can_config(tmp_path, "[driver.mit_can.faults]\nsilent = [2]\n")
     code, lines, err = malc_run(tmp_path, str(config))
     assert code == 3
-    assert "motor 2 (id 0x002)" in err and "does not answer" in err
+    assert re.search(r"motor 2 \(id 0x002\) on malc-emulator:\S+ does not answer", err), err
     assert "Traceback" not in err
     assert lines[-1]["exit_code"] == 3 and lines[-1]["trials"] == 0
 
@@ -108,7 +109,7 @@ def test_motor_error_code_aborts_with_the_reason(tmp_path: Path) -> None:
     config = can_config(tmp_path, "[driver.mit_can.faults]\nerror_motor = 2\nerror_after = 30\n")
     code, _, err = malc_run(tmp_path, str(config), "--driver", "mit-can", json=False)
     assert code == 3
-    assert "mit-can: motor 2: over-current" in err
+    assert re.search(r"mit-can: motor 2 on malc-emulator:\S+: over-current", err), err
 
 
 def test_motor_error_during_a_trial_is_logged_with_its_reason(tmp_path: Path) -> None:
@@ -123,7 +124,8 @@ def test_motor_error_during_a_trial_is_logged_with_its_reason(tmp_path: Path) ->
     aborted = [t for t in lines[:-1] if t["aborted"]]
     assert aborted, f"the fault did not land in a trial: {err}"
     (summary,) = aborted
-    assert summary["abort_reason"].endswith("mit-can: motor 2: over-current")
+    assert re.search(r"mit-can: motor 2 on malc-emulator:\S+: over-current$",
+                     summary["abort_reason"])
     log = Path(lines[-1]["log_dir"]) / f"trial-{summary['trial']:04d}.mcap"
     with log.open("rb") as f:
         logged = [

@@ -246,8 +246,8 @@ def test_a_stale_command_left_in_the_motors_is_zeroed_before_motor_mode():
     ("fault", "reason", "faulted", "answered"),
     [
         ({"driver.mit_can.faults.error_motor": 2, "driver.mit_can.faults.error_after": 30},
-         "motor 2: over-current", 2, ANSWERED),
-        ({"driver.mit_can.max_missed": 2}, "motor 1: 3 consecutive replies missed", None, [2]),
+         r"motor 2 on malc-emulator:\S+: over-current", 2, ANSWERED),
+        ({"driver.mit_can.max_missed": 2}, r"motor 1 on \S+: 3 consecutive", None, [2]),
     ],
     ids=["error-code", "watchdog"],
 )
@@ -294,7 +294,7 @@ def test_after_a_fault_the_driver_sends_only_damping_brake_and_disable_frames():
         last_reply = [bytes(m.data) for m in frames(tap)
                       if m.arbitration_id == HOST_ID and m.data[0] == 1][-1]
         emulator.set_silent(1)
-        with pytest.raises(DriverFault, match="motor 1: 3 consecutive replies missed"):
+        with pytest.raises(DriverFault, match=r"motor 1 on malc-emulator:\S+: 3 consecutive"):
             for _ in range(10):
                 driver.write(hold())
         reason = driver.fault
@@ -520,7 +520,7 @@ def test_the_watchdog_counts_from_zero_after_enable():
         for _ in range(3):
             driver.write(hold())  # three misses in a row are allowed right after enable
         assert driver.missed_replies == 3
-        with pytest.raises(DriverFault, match="motor 1: 4 consecutive replies missed"):
+        with pytest.raises(DriverFault, match=r"motor 1 on malc-emulator:\S+: 4 consecutive"):
             driver.write(hold())
 
 
@@ -534,14 +534,14 @@ def test_a_fault_carries_the_motor_id_and_its_error_code_as_data():
             for _ in range(50):
                 driver.write(cmd)
     assert (fault.value.motor_id, fault.value.joint, fault.value.code) == (2, 1, 2)
-    assert str(fault.value).startswith("mit-can: motor 2: ")
+    assert str(fault.value).startswith(f"mit-can: motor 2 on {driver.bus_name}: ")
 
 
 def test_a_can_interface_going_down_is_a_driver_fault_not_a_traceback():
     # What python-can's socketcan raises when the interface goes down mid-run (ENETDOWN).
     with build_driver(config()) as driver:
         driver.enable()
-        bus = driver._bus
+        bus = driver.can_buses[0]
 
         def down(timeout=None):
             raise can.CanOperationError("Network is down [Error Code 100]")

@@ -13,6 +13,7 @@ Runs are lockstep (``--fast``) unless the case is about time (the writer's healt
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -159,7 +160,8 @@ def test_a_third_signal_turns_the_brake_into_a_damped_stop(tmp_path):
 def test_watchdog_damps_the_silent_motor_and_brakes_the_others(tmp_path):
     probe = {"silence": {"phase": "trial", "after": 500, "motor": 2}}
     out = run_probe(tmp_path, config_file(tmp_path, "can"), probe=probe)
-    assert_stopped(out, 3, "motor 2: 6 consecutive replies missed (watchdog")
+    assert_stopped(out, 3, ": 6 consecutive replies missed (watchdog")
+    assert re.search(r"motor 2 on malc-emulator:\S+: 6 consecutive", out.final["reason"])
     first = out.run_json()["stops"][0]
     assert first["lost_joints"] == ["elbow"] and first["speed_released"][1] is None
     # The healthy shoulder braked to rest; the silent elbow was damped for the whole bound.
@@ -182,7 +184,8 @@ def test_motor_error_brakes_the_healthy_motor(tmp_path):
     assert [e["motor"] for e in by_firmware] == [2]
     stops = out.run_json()["stops"]
     bound = max(REST, stops[-1]["speed_released"][0] + 0.03)
-    assert_stopped(out, 3, "motor 2: over-current", bound=bound)
+    assert_stopped(out, 3, ": over-current", bound=bound)
+    assert re.search(r"motor 2 on malc-emulator:\S+: over-current", out.final["reason"])
     assert stops[0]["lost_joints"] == ["elbow"]
     assert "over-current" in read_trial(out.run_dir / "trial-0000.mcap").brake["why"]
 

@@ -2,7 +2,8 @@
 
 ::
 
-    [driver.mit_can]            bus, motors, reply handling, the in-process emulator
+    [driver.mit_can]            bus, motors, joint mapping, reply handling, the emulator
+    [[driver.mit_can.buses]]    several buses: one table per bus (else the one-bus keys)
     [driver.mit_can.ranges]     per-joint overrides of the motor model table (PROTOCOL.md)
     [driver.mit_can.faults]     fault injection by the emulator (tests, drills)
 """
@@ -57,6 +58,28 @@ class MitCanRanges:
 
 
 @dataclass(frozen=True)
+class CanBusConfig:
+    """One CAN bus of an arm whose motors sit on several (``[[driver.mit_can.buses]]``).
+
+    What ``interface``, ``channel`` and ``bitrate`` leave unset comes from python-can's own
+    configuration, bus by bus, as for the one-bus form; an emulated bus's channel defaults to
+    ``malc<i>`` (``malc0``, ``malc1``, ...: bus ``i`` from 0).
+    """
+
+    interface: str = spec("", help="python-can interface; \"\": python-can's configuration")
+    channel: str = spec("", help="python-can channel; \"\": python-can's, else malc<i> emulated")
+    bitrate: int = spec(
+        0, min=0, max=8_000_000, unit="bit/s", help="bus bit rate; 0: python-can's, else 1 Mbit/s"
+    )
+    motor_ids: list[int] = spec([], min=1, max=0x7FF, help="CAN ids of this bus's motors")
+
+    @property
+    def name(self) -> str:
+        """The bus as python-can names it, ``interface:channel`` (``socketcan:can1``)."""
+        return f"{self.interface}:{self.channel}"
+
+
+@dataclass(frozen=True)
 class EmulatorFaults:
     """Faults the emulator injects. Fractions are per reply, drawn from a seeded RNG."""
 
@@ -72,6 +95,11 @@ class EmulatorFaults:
     error_code: int = spec(2, min=1, max=255, help="AK error code (2 = over-current)")
     error_after: int = spec(0, min=0, help="plant ticks before the error appears")
     seed: int = spec(0, min=0, help="seed of the fault draws")
+    bus: int = spec(
+        0, min=0, max=64,
+        help="the bus (1, 2, ... in [[driver.mit_can.buses]]) whose emulator injects these "
+             "faults; 0: every bus",
+    )
 
 
 @dataclass(frozen=True)
@@ -90,6 +118,23 @@ class MitCanConfig:
     (``drivers.can.driver.resolve_bus``). ``emulator_mode``: ``lockstep`` (the
     plant advances one period when every motor has its command: deterministic) or ``realtime``
     (the emulator's own clock).
+
+    Several buses: ``buses`` lists them (``[[driver.mit_can.buses]]``, each with its interface,
+    channel, bit rate and motor ids), and the top-level ``interface``, ``channel``, ``bitrate``
+    and ``motor_ids`` are then left out (giving both is an error). The joints map to the buses'
+    motors in order: the first bus's motors are the first joints, the next bus's the next ones.
+    The same motor id may be on two buses; within a bus ids (and their low bytes) are unique.
+
+    The joint mapping (per joint; a scalar is every joint's): ``direction`` (+1 or -1),
+    ``zero_offset`` (the joint angle at the motor's zero, rad) and ``gear_ratio`` (motor turns
+    per joint turn, a reduction after the motor's own output). The driver converts both ways::
+
+        q   = d q_m / g + o        q_m   = d g (q - o)          (d direction, g gear_ratio,
+        qd  = d qd_m / g           qd_m  = d g qd                o zero_offset, _m: motor)
+        tau = d g tau_m            tau_m = d tau / g
+                                   kp_m  = kp / g^2, kd_m = kd / g^2
+
+    so everything above the driver (gains, torques, limits, capabilities) is in joint terms.
     """
 
     interface: str = spec(
@@ -105,11 +150,24 @@ class MitCanConfig:
         help=f"bus bit rate; 0: python-can's configuration, else {DEFAULT_BITRATE}; --bitrate",
     )
     motor_ids: list[int] = spec(
-        [1, 2], min=1, max=0x7FF, per_joint=True, help="CAN id of each joint's motor"
+        [1, 2], min=1, max=0x7FF, per_joint=True,
+        help="CAN id of each joint's motor (one bus; several: [[driver.mit_can.buses]])",
     )
     models: list[str] = spec(
         ["AK10-9", "AK80-9"], per_joint=True,
         help="motor model of each joint: its ranges (drivers/can/PROTOCOL.md)",
+    )
+    direction: list[int] = spec(
+        [], min=-1, max=1, per_joint=True,
+        help="+1: joint and motor turn the same way, -1: opposite; []: +1 on every joint",
+    )
+    zero_offset: list[float] = spec(
+        [], unit="rad", per_joint=True,
+        help="joint angle at the motor's zero position; []: 0 on every joint",
+    )
+    gear_ratio: list[float] = spec(
+        [], min=0.0, exclusive_min=True, per_joint=True,
+        help="motor turns per joint turn, a reduction after the motor's output; []: 1 (none)",
     )
     host_id: int = spec(0, min=0, max=0x7FF, help="CAN id the motors reply on")
     reply_length: int = spec(
@@ -142,8 +200,35 @@ class MitCanConfig:
     temperature_c: int = spec(
         30, min=0, max=255, unit="deg C", help="temperature the emulated motors report"
     )
+    buses: list[CanBusConfig] = spec(
+        [], help="several buses, one [[driver.mit_can.buses]] table each; []: the keys above"
+    )
     ranges: MitCanRanges = field(default_factory=MitCanRanges)
     faults: EmulatorFaults = field(default_factory=EmulatorFaults)
+
+    def __post_init__(self) -> None:
+        if self.buses:
+            given = [key for key in ("interface", "channel", "bitrate") if getattr(self, key)]
+            if self.motor_ids != [1, 2]:
+                given.append("motor_ids")
+            if given:
+                raise ConfigError(
+                    f"driver.mit_can.{given[0]}: give the bus in [[driver.mit_can.buses]] or "
+                    "at the top of [driver.mit_can], not both"
+                )
+        for j, d in enumerate(self.direction):
+            if d not in (1, -1):
+                raise ConfigError(f"driver.mit_can.direction[{j}]: must be 1 or -1, got {d}")
+
+    def bus_list(self) -> list[CanBusConfig]:
+        """The buses, each with its motors: ``buses``, or the one bus of the top-level keys."""
+        if self.buses:
+            return list(self.buses)
+        return [CanBusConfig(self.interface, self.channel, self.bitrate, list(self.motor_ids))]
+
+    def all_motor_ids(self) -> list[int]:
+        """Each joint's motor id, over the buses in order (the joint order)."""
+        return [m for bus in self.bus_list() for m in bus.motor_ids]
 
     def motor_ranges(self) -> list[MotorRanges]:
         """Each joint's ranges: its model's, with this section's overrides applied.

@@ -45,6 +45,7 @@ entry to motor mode). In the protocol's terms (``drivers.can.mit``) the frames p
 
 from __future__ import annotations
 
+import select
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -52,8 +53,9 @@ import can
 import numpy as np
 
 from drivers.base import ArmDescription, Driver, DriverCapabilities
-from drivers.can.config import DEFAULT_BITRATE, DEFAULT_CHANNEL, MitCanConfig
+from drivers.can.config import DEFAULT_BITRATE, DEFAULT_CHANNEL, CanBusConfig, MitCanConfig
 from drivers.can.framelog import FrameLog, RecordingBus
+from drivers.can.mapping import JointMapping
 from drivers.can.mit import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -67,6 +69,10 @@ from drivers.errors import BadInput, ConfigError, DriverFault
 
 if TYPE_CHECKING:
     from drivers.can.emulator import MotorEmulator
+
+POLL_S = 100e-6
+"""Several buses without descriptors to select() on: the longest wait on one of them while
+another may have a reply queued (measured in ``malc bench``'s CAN tick, 7 motors on 2 buses)."""
 
 
 def python_can_config(given: dict[str, Any]) -> dict[str, Any]:
@@ -88,58 +94,137 @@ def python_can_config(given: dict[str, Any]) -> dict[str, Any]:
 
 
 def resolve_bus(mc: MitCanConfig) -> MitCanConfig:
-    """``mc`` with its bus named: what the config leaves unset from python-can's configuration.
+    """``mc`` with its buses named: what the config leaves unset from python-can's configuration.
 
     python-can's ``load_config`` merges, key by key, the config's own values, then
     ``can.rc``, the ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment variables and
     the config files (``~/.canrc``, ``can.ini``). An emulated bus needs no interface (it is
-    ``malc-emulator``) and defaults its channel to ``malc0``; a real one needs both named
-    somewhere, or it is a one-line error saying where to name them. The bit rate defaults to
-    the MIT motors' 1 Mbit/s.
+    ``malc-emulator``) and defaults its channel to ``malc0`` (several buses: ``malc0``,
+    ``malc1``, ...); a real one needs both named somewhere, or it is a one-line error saying
+    where to name them. The bit rate defaults to the MIT motors' 1 Mbit/s. Each bus of
+    ``[[driver.mit_can.buses]]`` is resolved alike; two buses on one channel are an error.
     """
     import dataclasses
 
+    if not mc.buses:
+        one = _resolve_one(mc, mc.bus_list()[0], "driver.mit_can", DEFAULT_CHANNEL)
+        return dataclasses.replace(
+            mc, interface=one.interface, channel=one.channel, bitrate=one.bitrate
+        )
+    buses = [
+        _resolve_one(mc, bus, f"driver.mit_can.buses[{i}]", f"{DEFAULT_CHANNEL[:-1]}{i}")
+        for i, bus in enumerate(mc.buses)
+    ]
+    names = [bus.name for bus in buses]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ConfigError(
+                f"driver.mit_can.buses[{i}]: {name} is also bus {names.index(name)}; "
+                "each bus needs its own channel"
+            )
+    return dataclasses.replace(mc, buses=buses)
+
+
+def _resolve_one(
+    mc: MitCanConfig, bus: CanBusConfig, where: str, default_channel: str
+) -> CanBusConfig:
+    import dataclasses
+
     given = {key: value for key, value in (
-        ("interface", mc.interface), ("channel", mc.channel), ("bitrate", mc.bitrate)) if value}
+        ("interface", bus.interface), ("channel", bus.channel), ("bitrate", bus.bitrate)) if value}
     try:
         found = python_can_config(given)
     except can.CanInterfaceNotImplementedError as exc:  # named, but python-can has none such
-        raise BadInput(f"driver.mit_can.interface: cannot use {mc.interface!r}: {exc}") from exc
+        raise BadInput(f"{where}.interface: cannot use {bus.interface!r}: {exc}") from exc
     except (ValueError, TypeError) as exc:  # a malformed python-can configuration file
-        raise BadInput(f"driver.mit_can: python-can's configuration: {exc}") from exc
+        raise BadInput(f"{where}: python-can's configuration: {exc}") from exc
     interface = str(found.get("interface") or "")
     channel = str(found.get("channel") or "")
     try:
         bitrate = int(found.get("bitrate") or DEFAULT_BITRATE)
     except (TypeError, ValueError) as exc:
-        raise BadInput(f"driver.mit_can.bitrate: python-can's configuration says {exc}") from exc
+        raise BadInput(f"{where}.bitrate: python-can's configuration says {exc}") from exc
     if not 10_000 <= bitrate <= 8_000_000:
-        raise ConfigError(f"driver.mit_can.bitrate: {bitrate} bit/s is outside 10000..8000000")
+        raise ConfigError(f"{where}.bitrate: {bitrate} bit/s is outside 10000..8000000")
     if not mc.emulator:
-        where = ("set driver.mit_can.{key}, pass --{key}, or name it in python-can's "
-                 "configuration (CAN_{KEY}, ~/.canrc)")
+        hint = ("set {where}.{key}, pass --{key}, or name it in python-can's "
+                "configuration (CAN_{KEY}, ~/.canrc)")
         for key, value in (("interface", interface), ("channel", channel)):
             if not value:
-                raise BadInput(f"driver.mit_can.{key}: not named for a real bus: "
-                               + where.format(key=key, KEY=key.upper()))
+                raise BadInput(f"{where}.{key}: not named for a real bus: "
+                               + hint.format(where=where, key=key, KEY=key.upper()))
+    elif mc.buses and not bus.channel:
+        # Several emulated buses: each its own channel, whatever python-can's default names.
+        channel = default_channel
     return dataclasses.replace(
-        mc, interface=interface, channel=channel or DEFAULT_CHANNEL, bitrate=bitrate
+        bus, interface=interface, channel=channel or default_channel, bitrate=bitrate
     )
 
 
-def open_bus(mc: MitCanConfig) -> can.BusABC:
-    """A python-can bus for ``mc``; a bad interface name is BadInput, a failure DriverFault."""
-    where = f"{mc.interface}:{mc.channel}"
+def with_bus_override(
+    mc: MitCanConfig,
+    interface: str | None = None,
+    channel: str | None = None,
+    bitrate: int | None = None,
+) -> MitCanConfig:
+    """``--interface``/``--channel``/``--bitrate`` over ``mc``: on the one bus, or with several
+    buses ``--interface`` and ``--bitrate`` on every bus; ``--channel`` names one bus, so with
+    several it is a ``BadInput`` (set each bus's channel in the config)."""
+    import dataclasses
+
+    if not mc.buses:
+        changes: dict[str, Any] = {key: value for key, value in (
+            ("interface", interface), ("channel", channel), ("bitrate", bitrate))
+            if value is not None}
+        return dataclasses.replace(mc, **changes)
+    if channel is not None:
+        raise BadInput(
+            f"--channel: the config has {len(mc.buses)} buses ([[driver.mit_can.buses]]); "
+            "name each bus's channel there"
+        )
+    buses = [
+        dataclasses.replace(
+            bus,
+            interface=bus.interface if interface is None else interface,
+            bitrate=bus.bitrate if bitrate is None else bitrate,
+        )
+        for bus in mc.buses
+    ]
+    return dataclasses.replace(mc, buses=buses)
+
+
+def open_bus(bus: CanBusConfig | MitCanConfig) -> can.BusABC:
+    """A python-can bus for ``bus`` (a ``MitCanConfig``: its first bus); a bad interface name
+    is BadInput, a failure DriverFault."""
+    if isinstance(bus, MitCanConfig):
+        bus = bus.bus_list()[0]
     try:
-        return can.Bus(interface=mc.interface, channel=mc.channel, bitrate=mc.bitrate)
+        return can.Bus(interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
     except can.CanInterfaceNotImplementedError as exc:
-        raise BadInput(f"driver.mit_can.interface: cannot use {mc.interface!r}: {exc}") from exc
+        raise BadInput(f"driver.mit_can.interface: cannot use {bus.interface!r}: {exc}") from exc
     except (can.CanError, OSError, ValueError) as exc:
-        raise DriverFault(f"mit-can: cannot open CAN bus {where}: {exc}") from exc
+        raise DriverFault(f"mit-can: cannot open CAN bus {bus.name}: {exc}") from exc
+
+
+class _Bus:
+    """One bus of the driver: its motors (joints ``start`` to ``stop`` - 1), codec, frames."""
+
+    def __init__(self, config: CanBusConfig, start: int, ranges: list[MotorRanges]) -> None:
+        self.config = config
+        self.name = config.name
+        self.start = start
+        self.stop = start + len(config.motor_ids)
+        self.joints = slice(self.start, self.stop)
+        self.motor_ids = [int(m) for m in config.motor_ids]
+        self.packer = CommandPacker(ranges)
+        self.unpacker = ReplyUnpacker(self.motor_ids, ranges)
+        self.bus: can.BusABC | None = None
+        self.messages: list[can.Message] = []
+        self.fd = -1  # the bus's file descriptor, where it has one (socketcan): select() on it
 
 
 class MitCanDriver(Driver):
-    """MIT-protocol motors on one CAN bus. See the module docstring."""
+    """MIT-protocol motors on one or several CAN buses. See the module docstring."""
 
     name = "mit-can"
     settings_type = MitCanConfig
@@ -155,38 +240,44 @@ class MitCanDriver(Driver):
         check_settings(settings, ranges, n)
         self.settings = settings
         self.ranges = list(ranges)
-        self.motor_ids = [int(m) for m in settings.motor_ids]
-        damping_kd = list(arm.damping) if arm.damping else None
-        self._where = f"{settings.interface}:{settings.channel}"
-        self._packer = CommandPacker(self.ranges)
-        self._unpacker = ReplyUnpacker(self.motor_ids, self.ranges)
+        self.motor_ids = settings.all_motor_ids()
+        self.mapping = JointMapping.of(settings, n)
+        check_positions(settings, self.ranges, self.mapping, arm)
+        self._buses: list[_Bus] = []
+        for config in settings.bus_list():
+            start = self._buses[-1].stop if self._buses else 0
+            self._buses.append(_Bus(config, start, self.ranges[start:start + len(
+                config.motor_ids)]))
+        self._where = ", ".join(bus.name for bus in self._buses)
+        # Each joint's motor and bus, as faults name them: "motor 3 on socketcan:can1".
+        self._label = [f"motor {bus.motor_ids[k]} on {bus.name}"
+                       for bus in self._buses for k in range(len(bus.motor_ids))]
         self._zero_frames = [pack_command(0.0, 0.0, 0.0, 0.0, 0.0, r) for r in self.ranges]
         # Damping for motors the driver lost and before leaving motor mode: within each motor's
-        # kd range, and never zero (kd = 0 would let the joint run free).
+        # kd range, and never zero (kd = 0 would let the joint run free). Joint terms.
+        damping_kd = list(arm.damping) if arm.damping else None
         kd_damp = [1.0] * n if damping_kd is None else [float(x) for x in damping_kd]
         if len(kd_damp) != n or not all(0.0 < k for k in kd_damp):
             raise ConfigError("mit-can: damping_kd needs one value > 0 per joint")
-        self.damping_kd = np.array([min(k, r.kd_max) for k, r in zip(kd_damp, self.ranges,
-                                                                       strict=True)])
+        kd_top = [r.kd_max / g for r, g in zip(self.ranges, self.mapping.gain, strict=True)]
+        self.damping_kd = np.array([min(k, top) for k, top in zip(kd_damp, kd_top, strict=True)])
         self._damping_frames = [
-            pack_command(0.0, 0.0, 0.0, float(k), 0.0, r)
-            for k, r in zip(self.damping_kd, self.ranges, strict=True)
+            pack_command(0.0, 0.0, 0.0, float(k * g), 0.0, r)
+            for k, g, r in zip(self.damping_kd, self.mapping.gain, self.ranges, strict=True)
         ]
         # Python lists: per-reply bookkeeping on floats, cheaper than numpy scalars.
         self._span = [r.position_span for r in self.ranges]
 
-        self._bus: can.BusABC | None = None
-        # Set before the driver is opened: every frame on the bus is recorded there (the run's
-        # raw frame log, ``logs.can_frames``; ``drivers.can.framelog``).
+        # Set before the driver is opened: every frame on the buses is recorded there (the
+        # run's raw frame log, ``logs.can_frames``; ``drivers.can.framelog``).
         self.frame_log: FrameLog | None = None
-        self._messages: list[can.Message] = []
 
-        # Measured state (unwrapped position), and the unwrapping bookkeeping.
+        # Measured state in joint terms, and the unwrapping bookkeeping in motor terms.
         self._q = np.zeros(n)
         self._qd = np.zeros(n)
         self._tau = np.zeros(n)
         self._raw_p = [0.0] * n
-        self._turns = [0.0] * n  # position offset added to the reported position, rad
+        self._turns = [0.0] * n  # motor position offset added to the reported position, rad
         self._seen = [False] * n  # a first reply fixes the unwrapping's origin
         self._got = [False] * n
         self._error = [0] * n
@@ -211,12 +302,18 @@ class MitCanDriver(Driver):
         return cls(arm, settings)
 
     def capabilities(self) -> DriverCapabilities:
-        """The motors' ranges: what the protocol's fixed-point fields can carry."""
+        """The motors' ranges at the joints: what the protocol's fixed-point fields can carry,
+        through each joint's gear (torque times ``g``, gains times ``g^2``)."""
+        gain = self.mapping.gain
+        gear = self.mapping.gear_ratio
         return DriverCapabilities(
-            kp_max=tuple(r.kp_max for r in self.ranges),
-            kd_max=tuple(r.kd_max for r in self.ranges),
-            torque_max=tuple(r.t_max for r in self.ranges),
-            carrier=tuple(f"motor {m}" for m in self.settings.models),
+            kp_max=tuple(float(r.kp_max / k) for r, k in zip(self.ranges, gain, strict=True)),
+            kd_max=tuple(float(r.kd_max / k) for r, k in zip(self.ranges, gain, strict=True)),
+            torque_max=tuple(float(r.t_max * g) for r, g in zip(self.ranges, gear, strict=True)),
+            carrier=tuple(
+                f"motor {m}" + (f" at gear {g:g}" if g != 1 else "")
+                for m, g in zip(self.settings.models, gear, strict=True)
+            ),
             reason="the protocol cannot send it",
         )
 
@@ -250,49 +347,79 @@ class MitCanDriver(Driver):
         return tuple(int(j) for j in np.flatnonzero(self._lost))
 
     @property
+    def emulators(self) -> tuple[MotorEmulator | None, ...]:
+        """Per bus, its motors' emulator when the open bus is one (``malc-emulator``), for
+        tests and drills; None for any other bus (and all None when closed)."""
+        found = []
+        for b in self._buses:
+            bus = b.bus.bus if isinstance(b.bus, RecordingBus) else b.bus
+            found.append(getattr(bus, "emulator", None))
+        return tuple(found)
+
+    @property
     def emulator(self) -> MotorEmulator | None:
-        """The motors' emulator when the open bus is one (``malc-emulator``), for tests and
-        drills; None on any other bus."""
-        bus = self._bus.bus if isinstance(self._bus, RecordingBus) else self._bus
-        return getattr(bus, "emulator", None)
+        """The first bus's emulator (``emulators``): the one of a one-bus arm."""
+        return self.emulators[0]
 
     @property
     def bus_name(self) -> str:
-        """The bus as python-can names it, ``interface:channel`` (``socketcan:can0``)."""
+        """The buses as python-can names them, ``interface:channel`` (``socketcan:can0``),
+        joined by ``, `` when there are several."""
         return self._where
+
+    @property
+    def bus_names(self) -> tuple[str, ...]:
+        return tuple(bus.name for bus in self._buses)
+
+    @property
+    def can_buses(self) -> tuple[can.BusABC | None, ...]:
+        """The open python-can buses, in the buses' order (None while closed)."""
+        return tuple(b.bus for b in self._buses)
 
     # -- hooks ------------------------------------------------------------------------------
 
     def _open(self) -> None:
-        mc = self.settings
+        host = self.settings.host_id
         try:
-            self._bus = open_bus(mc)
-            if type(self._bus)._apply_filters is not can.BusABC._apply_filters:
-                # Kernel-side filtering (socketcan) spares the loop other nodes' traffic. A bus
-                # without filters of its own filters in recv(), whose timeout=0 call returns
-                # None at a filtered frame even with replies queued behind it: _take sorts.
-                self._bus.set_filters(
-                    [{"can_id": mc.host_id, "can_mask": 0x7FF, "extended": False}]
-                )
-            if self.frame_log is not None:
-                self._bus = RecordingBus(self._bus, self.frame_log)
+            for b in self._buses:
+                b.bus = open_bus(b.config)
+                if type(b.bus)._apply_filters is not can.BusABC._apply_filters:
+                    # Kernel-side filtering (socketcan) spares the loop other nodes' traffic. A
+                    # bus without filters of its own filters in recv(), whose timeout=0 call
+                    # returns None at a filtered frame even with replies queued behind it:
+                    # _take sorts.
+                    b.bus.set_filters([{"can_id": host, "can_mask": 0x7FF, "extended": False}])
+                try:
+                    b.fd = int(b.bus.fileno())
+                except (NotImplementedError, AttributeError, OSError, ValueError):
+                    b.fd = -1
+                if self.frame_log is not None:
+                    b.bus = RecordingBus(b.bus, self.frame_log, channel=b.config.channel)
         except BaseException:
             self._close()
             raise
-        self._messages = [
-            can.Message(arbitration_id=m, data=bytes(8), is_extended_id=False)
-            for m in self.motor_ids
-        ]
-        for msg, frame in zip(self._messages, self._packer.frames, strict=True):
-            msg.data = frame  # packed in place every tick, sent without a copy of ours
+        for b in self._buses:
+            b.messages = [
+                can.Message(arbitration_id=m, data=bytes(8), is_extended_id=False)
+                for m in b.motor_ids
+            ]
+            for msg, frame in zip(b.messages, b.packer.frames, strict=True):
+                msg.data = frame  # packed in place every tick, sent without a copy of ours
+        # select() waits on every pending bus at once where all have a descriptor (socketcan).
+        self._selectable = len(self._buses) > 1 and all(b.fd >= 0 for b in self._buses)
 
     def _close(self) -> None:
-        bus, self._bus = self._bus, None
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except (can.CanError, OSError) as exc:
-                raise DriverFault(f"mit-can: cannot close CAN bus {self._where}: {exc}") from exc
+        problems = []
+        for b in self._buses:
+            bus, b.bus = b.bus, None
+            b.fd = -1
+            if bus is not None:
+                try:
+                    bus.shutdown()
+                except (can.CanError, OSError) as exc:
+                    problems.append(f"mit-can: cannot close CAN bus {b.name}: {exc}")
+        if problems:
+            raise DriverFault(problems[0])
 
     def _enable(self) -> None:
         self._fault = None
@@ -304,14 +431,19 @@ class MitCanDriver(Driver):
         answered = self._exchange(self._zero_frames, timeout)
         answered |= self._exchange([ENTER_MOTOR_MODE] * self.joints, timeout)
         answered |= self._exchange(self._zero_frames, timeout)
-        silent = [self.motor_ids[j] for j in range(self.joints) if j not in answered]
+        silent = [j for j in range(self.joints) if j not in answered]
         if silent:
-            names = ", ".join(f"motor {m} (id 0x{m:03X})" for m in silent)
-            raise DriverFault(f"mit-can: {names} on {self._where} does not answer")
+            names = ", ".join(
+                f"motor {self.motor_ids[j]} (id 0x{self.motor_ids[j]:03X}) on "
+                f"{self._bus_of(j).name}" for j in silent
+            )
+            j = silent[0]
+            raise DriverFault(f"mit-can: {names} does not answer",
+                              motor_id=self.motor_ids[j], joint=j)
         self._raise_motor_error()
 
     def _disable(self) -> None:
-        if self._bus is None:
+        if any(b.bus is None for b in self._buses):
             return
         timeout = self.settings.enable_timeout_ms / 1000.0
         problems = []
@@ -346,6 +478,34 @@ class MitCanDriver(Driver):
         except DriverFault as exc:
             self._fail(exc)
 
+    def _pack(
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        tau_ff: np.ndarray,
+    ) -> None:
+        """Every bus's frames for a joint command (through the mapping); ``ValueError`` if a
+        value is not finite."""
+        if not self.mapping.identity:
+            q_ref, qd_ref, kp, kd, tau_ff = self.mapping.to_motor(q_ref, qd_ref, kp, kd, tau_ff)
+        if len(self._buses) == 1:
+            self._buses[0].packer.pack(q_ref, qd_ref, kp, kd, tau_ff)
+            return
+        for b in self._buses:
+            s = b.joints
+            b.packer.pack(q_ref[s], qd_ref[s], kp[s], kd[s], tau_ff[s])
+
+    def _send_all(self) -> None:
+        """This tick's frames, every bus's, before any reply is collected."""
+        got = self._got
+        for j in range(self.joints):
+            got[j] = False
+        for b in self._buses:
+            for msg in b.messages:
+                self._send(b, msg)
+
     def _tick(
         self,
         q_ref: np.ndarray,
@@ -356,19 +516,16 @@ class MitCanDriver(Driver):
     ) -> None:
         self._drain_late()
         try:
-            self._packer.pack(q_ref, qd_ref, kp, kd, tau_ff)
+            self._pack(q_ref, qd_ref, kp, kd, tau_ff)
         except ValueError as exc:
             raise DriverFault(f"mit-can: command not finite ({exc})") from None
-        got = self._got
-        for j, msg in enumerate(self._messages):
-            got[j] = False
-            self._send(msg)
+        self._send_all()
         self._collect(self.settings.reply_timeout_us * 1e-6)
         missed = self._count_replies()
         for j, count in enumerate(self._consecutive):
             if count > self.settings.max_missed:
                 raise DriverFault(
-                    f"mit-can: motor {self.motor_ids[j]}: {count} consecutive replies "
+                    f"mit-can: {self._label[j]}: {count} consecutive replies "
                     f"missed (watchdog, max_missed = {self.settings.max_missed})",
                     motor_id=self.motor_ids[j], joint=j,
                 )
@@ -380,8 +537,8 @@ class MitCanDriver(Driver):
             raise DriverFault(
                 f"mit-can: {self._window_missed} of {self._window_ticks * self.joints} replies "
                 f"in {self._window_ticks} ticks missed their deadline (late or lost; "
-                f"max_late_fraction = {mc.max_late_fraction:g} of {mc.late_window} ticks): "
-                "the state is stale on too many ticks"
+                f"max_late_fraction = {mc.max_late_fraction:g} of {mc.late_window} ticks) "
+                f"on {self._where}: the state is stale on too many ticks"
             )
         if self._window_ticks >= self.settings.late_window:
             self._window_ticks = self._window_missed = 0
@@ -421,13 +578,11 @@ class MitCanDriver(Driver):
             tau_ff = np.where(lost, zero, tau_ff)
         self._drain_late()
         try:
-            self._packer.pack(q_ref, qd_ref, kp, kd, tau_ff)
+            self._pack(q_ref, qd_ref, kp, kd, tau_ff)
         except ValueError:
-            self._packer.pack(self._q, np.zeros(self.joints), np.zeros(self.joints),
-                              self.damping_kd, np.zeros(self.joints))
-        for j, msg in enumerate(self._messages):
-            self._got[j] = False
-            self._send(msg)
+            self._pack(self._q, np.zeros(self.joints), np.zeros(self.joints),
+                       self.damping_kd, np.zeros(self.joints))
+        self._send_all()
         self._collect(self.settings.reply_timeout_us * 1e-6)
         self._count_replies()
         for j, count in enumerate(self._consecutive):
@@ -436,68 +591,103 @@ class MitCanDriver(Driver):
 
     # -- bus work ---------------------------------------------------------------------------
 
-    def _send(self, msg: can.Message) -> None:
-        assert self._bus is not None
+    def _bus_of(self, j: int) -> _Bus:
+        for b in self._buses:
+            if j < b.stop:
+                return b
+        raise IndexError(j)
+
+    def _send(self, b: _Bus, msg: can.Message) -> None:
+        assert b.bus is not None
         try:
-            self._bus.send(msg, timeout=0.01)
+            b.bus.send(msg, timeout=0.01)
         except (can.CanError, OSError, ValueError) as exc:
             raise DriverFault(
-                f"mit-can: cannot send to motor {msg.arbitration_id} on {self._where}: {exc}",
+                f"mit-can: cannot send to motor {msg.arbitration_id} on {b.name}: {exc}",
                 motor_id=msg.arbitration_id,
             ) from exc
 
     def _exchange(self, frames: list[bytes], timeout: float) -> set[int]:
-        """Send one frame to each motor and collect replies; the joints that answered."""
+        """Send one frame to each motor (every bus's, then collect replies); the joints that
+        answered."""
         got = self._got
-        for j, data in enumerate(frames):
-            got[j] = False
-            msg = can.Message(arbitration_id=self.motor_ids[j], data=data, is_extended_id=False)
-            self._send(msg)
+        for b in self._buses:
+            for k, m in enumerate(b.motor_ids):
+                got[b.start + k] = False
+                msg = can.Message(arbitration_id=m, data=frames[b.start + k],
+                                  is_extended_id=False)
+                self._send(b, msg)
         self._collect(timeout)
         return {j for j in range(self.joints) if got[j]}
 
     def _collect(self, timeout: float) -> None:
-        """Take replies until every motor answered or the deadline (see the module docstring)."""
-        bus = self._bus
-        assert bus is not None
+        """Take replies until every motor answered or the deadline (see the module docstring).
+
+        One bus waiting (the only one, or the last with replies due) is waited on in
+        ``recv``; several are drained in turn without blocking, then waited on together with
+        ``select`` where every bus has a descriptor (socketcan), else by a short ``recv`` on
+        the first of them (``POLL_S``), so no bus waits behind another for long."""
         got = self._got
+        buses = self._buses
         deadline = time.perf_counter() + timeout
         deadline_stamp = time.time() + timeout  # python-can's receive timestamps' clock
         while not all(got):
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 break
-            msg = self._recv(bus, remaining)
-            if msg is None:
-                break
-            self._take(msg)
+            pending = [b for b in buses if not all(got[b.joints])] if len(buses) > 1 else buses
+            if len(pending) == 1:
+                b = pending[0]
+                msg = self._recv(b, remaining)
+                if msg is None:
+                    break
+                self._take(b, msg)
+                continue
+            took = False
+            for b in pending:
+                while (msg := self._recv(b, 0.0)) is not None:
+                    self._take(b, msg)
+                    took = True
+            if took:
+                continue
+            if self._selectable:
+                try:
+                    select.select([b.fd for b in pending], [], [], remaining)
+                except (OSError, ValueError) as exc:
+                    raise DriverFault(f"mit-can: cannot wait on {self._where}: {exc}") from exc
+            else:
+                b = pending[0]
+                msg = self._recv(b, min(remaining, POLL_S))
+                if msg is not None:
+                    self._take(b, msg)
         # Then what is already queued, without waiting: a reply stamped before the deadline
         # came in time and only the host was late to read it (a stall of this process, not
         # of the bus); one stamped after it is late (used as state, not counted for the
         # tick); and behind a stale reply a fresh one may wait: the newest wins.
-        while (msg := self._recv(bus, 0.0)) is not None:
-            in_time = not msg.timestamp or msg.timestamp <= deadline_stamp
-            if self._take(msg, counts=in_time) and not in_time:
-                self._late += 1
+        for b in buses:
+            while (msg := self._recv(b, 0.0)) is not None:
+                in_time = not msg.timestamp or msg.timestamp <= deadline_stamp
+                if self._take(b, msg, counts=in_time) and not in_time:
+                    self._late += 1
 
     def _drain_late(self) -> None:
-        bus = self._bus
-        assert bus is not None
-        while (msg := self._recv(bus, 0.0)) is not None:
-            if self._take(msg):
-                self._late += 1
+        for b in self._buses:
+            while (msg := self._recv(b, 0.0)) is not None:
+                if self._take(b, msg):
+                    self._late += 1
 
-    def _recv(self, bus: can.BusABC, timeout: float) -> can.Message | None:
+    def _recv(self, b: _Bus, timeout: float) -> can.Message | None:
         """``bus.recv``, with python-can's and the OS's errors (an interface gone down) as a
         ``DriverFault`` naming the bus."""
+        assert b.bus is not None
         try:
-            return bus.recv(timeout=timeout)
+            return b.bus.recv(timeout=timeout)
         except (can.CanError, OSError, ValueError) as exc:
-            raise DriverFault(f"mit-can: cannot receive on {self._where}: {exc}") from exc
+            raise DriverFault(f"mit-can: cannot receive on {b.name}: {exc}") from exc
 
-    def _take(self, msg: can.Message, *, counts: bool = True) -> bool:
-        """Use one received frame; True if it was one of our motors' replies. ``counts``:
-        the reply answers this tick (else it only updates the state)."""
+    def _take(self, b: _Bus, msg: can.Message, *, counts: bool = True) -> bool:
+        """Use one received frame of bus ``b``; True if it was one of its motors' replies.
+        ``counts``: the reply answers this tick (else it only updates the state)."""
         if (
             msg.arbitration_id != self.settings.host_id
             or msg.is_extended_id
@@ -506,13 +696,14 @@ class MitCanDriver(Driver):
             self._foreign += 1
             return False
         data = msg.data
-        reply = self._unpacker.unpack(data)
+        reply = b.unpacker.unpack(data)
         if reply is None:
             self._malformed += 1
             return False
-        j, p, v, t = reply
+        k, p, v, t = reply
+        j = b.start + k
         if self._seen[j]:
-            # Unwrap: a jump of more than half the range is the counter wrapping.
+            # Unwrap, in motor terms: a jump of more than half the range is the counter wrapping.
             jump = p - self._raw_p[j]
             half = 0.5 * self._span[j]
             if jump > half:
@@ -522,9 +713,8 @@ class MitCanDriver(Driver):
         else:
             self._seen[j] = True
         self._raw_p[j] = p
-        self._q[j] = p + self._turns[j]
-        self._qd[j] = v
-        self._tau[j] = t
+        self._q[j], self._qd[j], self._tau[j] = self.mapping.joint_state(
+            j, p + self._turns[j], v, t)
         if counts:
             self._got[j] = True
         if len(data) == 8 and data[7]:
@@ -535,7 +725,7 @@ class MitCanDriver(Driver):
         for j, code in enumerate(self._error):
             if code:
                 raise DriverFault(
-                    f"mit-can: motor {self.motor_ids[j]}: {error_reason(code)}",
+                    f"mit-can: {self._label[j]}: {error_reason(code)}",
                     motor_id=self.motor_ids[j], joint=j, code=code,
                 )
 
@@ -553,25 +743,59 @@ class MitCanDriver(Driver):
 
 
 def check_settings(mc: MitCanConfig, ranges: list[MotorRanges], joints: int) -> None:
-    """Checks of the driver's own table the bus cannot make: one motor per joint, unique ids.
+    """Checks of the driver's own table the bus cannot make: one motor per joint, ids unique
+    on each bus (the same id may be on two buses), the mapping one entry per joint.
 
     Whether the learner's and the reset's gains fit the motors is the runtime's check, against
     ``capabilities()``.
     """
-    ids = list(mc.motor_ids)
+    ids = mc.all_motor_ids()
+    key = "driver.mit_can.buses[].motor_ids" if mc.buses else "driver.mit_can.motor_ids"
     if len(ids) != joints:
+        on = f" over {len(mc.buses)} buses" if mc.buses else ""
         raise ConfigError(
-            f"driver.mit_can.motor_ids: needs one entry per joint ({joints}), got {len(ids)}"
+            f"{key}: needs one entry per joint ({joints}), got {len(ids)}{on}"
         )
     if len(ranges) != joints:
         raise ConfigError(
             f"driver.mit_can.models: needs one entry per joint ({joints}), got {len(ranges)}"
         )
-    if len(set(ids)) != len(ids):
-        raise ConfigError(f"driver.mit_can.motor_ids: must be unique, got {ids}")
-    if len({m & 0xFF for m in ids}) != len(ids):
-        raise ConfigError(
-            "driver.mit_can.motor_ids: replies carry the id's low byte only; these collide"
-        )
-    if mc.host_id in ids:
-        raise ConfigError(f"driver.mit_can.host_id: {mc.host_id} is also a motor id")
+    for name in ("direction", "zero_offset", "gear_ratio"):
+        if getattr(mc, name) and len(getattr(mc, name)) != joints:
+            raise ConfigError(
+                f"driver.mit_can.{name}: needs one entry per joint ({joints}), "
+                f"got {len(getattr(mc, name))}"
+            )
+    for i, bus in enumerate(mc.bus_list()):
+        where = f"driver.mit_can.buses[{i}].motor_ids" if mc.buses else "driver.mit_can.motor_ids"
+        on = bus.motor_ids
+        if not on:
+            raise ConfigError(f"{where}: a bus needs at least one motor")
+        if len(set(on)) != len(on):
+            raise ConfigError(f"{where}: must be unique on a bus, got {list(on)}")
+        if len({m & 0xFF for m in on}) != len(on):
+            raise ConfigError(
+                f"{where}: replies carry the id's low byte only; these collide"
+            )
+        if mc.host_id in on:
+            raise ConfigError(f"driver.mit_can.host_id: {mc.host_id} is also a motor id")
+
+
+def check_positions(
+    mc: MitCanConfig, ranges: list[MotorRanges], mapping: JointMapping, arm: ArmDescription
+) -> None:
+    """Each joint's position limits, through its mapping, within what its motor's position
+    field carries (a command beyond it would be clamped: the joint could not get there)."""
+    lo = np.asarray(arm.limits.position_min, float)
+    hi = np.asarray(arm.limits.position_max, float)
+    for j, r in enumerate(ranges):
+        if mapping.identity:
+            break
+        ends = sorted(float(mapping.times_gear[j] * (x - mapping.zero_offset[j]))
+                      for x in (lo[j], hi[j]))
+        if ends[0] < r.p_min - 1e-9 or ends[1] > r.p_max + 1e-9:
+            raise ConfigError(
+                f"driver.mit_can.gear_ratio[{j}]: joint {arm.joint_names[j]}'s limits "
+                f"[{lo[j]:g}, {hi[j]:g}] rad are [{ends[0]:.3g}, {ends[1]:.3g}] rad at motor "
+                f"{mc.models[j]}, whose position field carries [{r.p_min:g}, {r.p_max:g}]"
+            )

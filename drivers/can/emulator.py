@@ -56,6 +56,7 @@ import can
 import numpy as np
 
 from drivers.can.config import EmulatorFaults, MitCanConfig
+from drivers.can.mapping import JointMapping
 from drivers.can.mit import (
     COMMAND_LENGTH,
     ENTER_MOTOR_MODE,
@@ -153,6 +154,126 @@ class RotorPlant:
 
     def close(self) -> None:
         pass
+
+
+class SharedArm:
+    """One plant (the arm, in joint terms) behind the motors of several buses, each motor geared
+    to its joint (``drivers.can.mapping``: the driver's mapping the other way round).
+
+    Each bus's ``MotorEmulator`` drives a ``BusView`` of it: the view turns its motors' law into
+    the joints' (``p``, ``v``, ``kp``, ``kd``, ``t`` of the motor to ``q_ref``, ``qd_ref``,
+    ``kp``, ``kd``, ``tau_ff`` of the joint, the motor's torque range times the gear as the
+    plant's clamp) and the joints' state into its motors'. In lockstep the arm advances one
+    period when every bus has given its motors' commands, then each bus answers with the state
+    after the step (``submit``); in real time, when every bus's clock has ticked once.
+
+    ``joints_of[b]`` is the slice of joints bus ``b`` drives (the driver's joint order: the
+    buses' motors in turn). The plant is closed when every view is.
+    """
+
+    def __init__(
+        self, plant: Plant, mapping: JointMapping, joints_of: Sequence[slice], *, mode: str
+    ) -> None:
+        self.plant = plant
+        self.mapping = mapping
+        self.mode = mode
+        self.period = float(plant.period)
+        n = mapping.joints
+        self._command = np.zeros((5, n))
+        self._q = np.zeros(n)
+        self._qd = np.zeros(n)
+        self._tau = np.zeros(n)
+        plant.read(self._q, self._qd, self._tau)
+        self._lock = threading.Lock()  # the plant and the buffers
+        self._ready: set[int] = set()
+        self._members: dict[int, MotorEmulator] = {}
+        self.views = [BusView(self, b, s) for b, s in enumerate(joints_of)]
+        self._open = len(self.views)
+        self.ticks = 0
+
+    @property
+    def closed(self) -> bool:
+        return self._open <= 0
+
+    def _store(self, b: int, p: np.ndarray, v: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+               t: np.ndarray) -> None:
+        with self._lock:
+            self.mapping.to_joint_command(p, v, kp, kd, t, self._command, self.views[b].joints)
+            if self.mode == "realtime":
+                self._ready.add(b)
+                if len(self._ready) == len(self.views):
+                    self._step()
+
+    def _step(self) -> None:
+        self._ready.clear()
+        c = self._command
+        self.plant.step(c[0], c[1], c[2], c[3], c[4])
+        self.plant.read(self._q, self._qd, self._tau)
+        self.ticks += 1
+
+    def submit(self, b: int, emulator: MotorEmulator) -> None:
+        """Lockstep: bus ``b``'s motors all have this tick's command; when every bus's have,
+        the arm steps and every bus's emulator answers (outside this lock: the emulators' own
+        locks are never taken while it is held)."""
+        with self._lock:
+            self._members[b] = emulator
+            self._ready.add(b)
+            if len(self._ready) < len(self.views):
+                return
+            self._step()
+            members = [self._members[i] for i in sorted(self._members)]
+        for member in members:
+            member._stepped()
+
+    def _read(self, b: int, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        with self._lock:
+            self.mapping.to_motor_state(self._q, self._qd, self._tau, q, qd, tau,
+                                        self.views[b].joints)
+
+    def _reset(self, b: int, q_m: np.ndarray, qd_m: np.ndarray) -> None:
+        with self._lock:
+            s = self.views[b].joints
+            self._q[s] = self.mapping.to_joint_position(q_m, s)
+            self._qd[s] = qd_m * self.mapping.per_gear[s]
+            self.plant.reset_state(self._q.copy(), self._qd.copy())
+            self.plant.read(self._q, self._qd, self._tau)
+
+    def _close(self) -> None:
+        with self._lock:
+            self._open -= 1
+            if self._open == 0:
+                self.plant.close()
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of the arm's ``(q, qd, tau)`` in joint terms, as of the last step."""
+        with self._lock:
+            return self._q.copy(), self._qd.copy(), self._tau.copy()
+
+
+class BusView:
+    """The part of a ``SharedArm`` one bus's motors drive: a ``Plant`` in motor terms."""
+
+    def __init__(self, arm: SharedArm, index: int, joints: slice) -> None:
+        self.arm = arm
+        self.index = index
+        self.joints = joints
+        self.period = arm.period
+
+    def reset_state(self, q: np.ndarray, qd: np.ndarray) -> None:
+        self.arm._reset(self.index, np.asarray(q, float), np.asarray(qd, float))
+
+    def step(self, q_ref: np.ndarray, qd_ref: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+             tau_ff: np.ndarray) -> None:
+        self.arm._store(self.index, q_ref, qd_ref, kp, kd, tau_ff)
+
+    def submit(self, emulator: MotorEmulator) -> None:
+        self.arm.submit(self.index, emulator)
+
+    def read(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
+        self.arm._read(self.index, q, qd, tau)
+
+    def close(self) -> None:
+        self.arm._close()
 
 
 @dataclass
@@ -264,6 +385,10 @@ class MotorEmulator:
 
         self.stats = EmulatorStats()
         self._handled = 0
+        # One bus's view of an arm whose motors are on several buses (SharedArm): in lockstep
+        # the arm steps when every bus has its commands, then each bus answers.
+        self._view = plant if isinstance(plant, BusView) else None
+        self._submit = False
         self._cond = threading.Condition()
         if faults.error_motor:
             self.set_error(faults.error_motor, faults.error_code, after_ticks=faults.error_after)
@@ -483,6 +608,10 @@ class MotorEmulator:
                 self.stats.frames += 1
                 self._handled += 1
                 self._cond.notify_all()
+        if self._submit:
+            self._submit = False
+            assert self._view is not None
+            self._view.submit(self)
 
     def _on_motor_frame(self, j: int, data: bytes, now: float) -> None:
         if len(data) != COMMAND_LENGTH:
@@ -512,21 +641,44 @@ class MotorEmulator:
             return
         self._received[j] += 1
         if all(self._received):
-            self._advance()
-            for held in self._held:
-                self._send(held)
-            self._held.clear()
-            for k, count in enumerate(self._received):
-                for _ in range(count):
-                    self._reply(k)
-                self._received[k] = 0
+            if self._view is None:
+                self._advance()
+                self._reply_tick()
+            else:
+                # The arm steps when every bus's motors have their command (SharedArm.submit,
+                # called by _on_frame once this emulator's lock is released).
+                self._command_plant()
+                self._submit = True
+
+    def _reply_tick(self) -> None:
+        """Lockstep, after the plant's step: the held replies, then one per command received."""
+        for held in self._held:
+            self._send(held)
+        self._held.clear()
+        for k, count in enumerate(self._received):
+            for _ in range(count):
+                self._reply(k)
+            self._received[k] = 0
+
+    def _stepped(self) -> None:
+        """Lockstep on a shared arm: the arm stepped; read it and answer (SharedArm.submit)."""
+        with self._cond:
+            self._read_plant()
+            self._reply_tick()
+            self._cond.notify_all()
 
     def _advance(self) -> None:
         """One plant period with every motor's present command (zero outside motor mode)."""
+        self._command_plant()
+        self._read_plant()
+
+    def _command_plant(self) -> None:
         active = self._active
         np.multiply(self._command, self._mode_mask(), out=active)
         np.add(active[0], self._zero_offset, out=self._q_ref)
         self.plant.step(self._q_ref, active[1], active[2], active[3], active[4])
+
+    def _read_plant(self) -> None:
         self.plant.read(self._q, self._qd, self._tau)
         self.stats.ticks += 1
         for j, (tick, code) in list(self._error_at.items()):
@@ -607,6 +759,47 @@ class MotorEmulator:
             assert self.bus is not None
             self.bus.send(msg, timeout=0.1)
         self.stats.replies += 1
+
+
+def bus_faults(settings: MitCanConfig, b: int) -> EmulatorFaults | None:
+    """The faults bus ``b`` (from 0) injects: ``faults`` if its ``bus`` is 0 or ``b + 1``."""
+    faults = settings.faults
+    return faults if faults.bus in (0, b + 1) else None
+
+
+def shared_arm(settings: MitCanConfig, plant: Plant, *, mode: str | None = None) -> SharedArm:
+    """The arm behind every bus of ``settings``, with its joint mapping (``SharedArm``)."""
+    joints_of, start = [], 0
+    for bus in settings.bus_list():
+        joints_of.append(slice(start, start + len(bus.motor_ids)))
+        start += len(bus.motor_ids)
+    mapping = JointMapping.of(settings, start)
+    return SharedArm(plant, mapping, joints_of, mode=mode or settings.emulator_mode)
+
+
+def bus_emulator_for(
+    settings: MitCanConfig,
+    arm: SharedArm,
+    b: int,
+    bus: can.BusABC | None,
+    *,
+    mode: str | None = None,
+) -> MotorEmulator:
+    """The emulator of bus ``b`` (from 0) of ``settings``: its motors, in front of ``arm``."""
+    config = settings.bus_list()[b]
+    joints = arm.views[b].joints
+    return MotorEmulator(
+        bus,
+        config.motor_ids,
+        settings.motor_ranges()[joints],
+        arm.views[b],
+        mode=mode or settings.emulator_mode,
+        host_id=settings.host_id,
+        reply_length=settings.reply_length,
+        command_timeout_s=settings.command_timeout_ms / 1000.0,
+        faults=bus_faults(settings, b),
+        temperature_c=settings.temperature_c,
+    )
 
 
 def emulator_for(

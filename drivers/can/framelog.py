@@ -25,9 +25,9 @@ from typing import Any, TextIO
 
 import can
 
-# Queue items: a frame (timestamp, id, data, is_rx, is_extended, is_error, is_remote, dlc), a
-# file to rotate to, or None (stop).
-_Frame = tuple[float, int, bytes, bool, bool, bool, bool, int]
+# Queue items: a frame (timestamp, id, data, is_rx, is_extended, is_error, is_remote, dlc,
+# channel), a file to rotate to, or None (stop).
+_Frame = tuple[float, int, bytes, bool, bool, bool, bool, int, str]
 
 # python-can's writers that take an open text file, by the suffix ``can.Logger`` knows them by.
 WRITERS: dict[str, Any] = {
@@ -61,17 +61,24 @@ class FrameLog:
         self._thread = threading.Thread(target=self._run, name="malc-frame-log", daemon=True)
         self._thread.start()
 
-    def record(self, msg: can.Message, is_rx: bool, timestamp: float | None = None) -> None:
+    def record(
+        self,
+        msg: can.Message,
+        is_rx: bool,
+        timestamp: float | None = None,
+        channel: str | None = None,
+    ) -> None:
         """Queue one frame; its data is copied, so the caller may reuse the message.
 
         ``timestamp``: when it went out (a sent frame; default now); a received frame keeps the
-        bus's own time stamp."""
+        bus's own time stamp. ``channel``: the bus it was on (default the log's ``channel``):
+        an arm on several buses records them all in one log, each frame with its channel."""
         if timestamp is None:
             timestamp = msg.timestamp if is_rx and msg.timestamp else time.time()
         self._queue.put((
             timestamp,
             msg.arbitration_id, bytes(msg.data), is_rx, msg.is_extended_id,
-            msg.is_error_frame, msg.is_remote_frame, msg.dlc,
+            msg.is_error_frame, msg.is_remote_frame, msg.dlc, channel or self.channel,
         ))
 
     def rotate(self, file: TextIO, name: str) -> None:
@@ -102,12 +109,12 @@ class FrameLog:
                     continue
                 if writer is None:
                     continue  # frames before the first file, or after a fault
-                t, arbitration_id, data, is_rx, extended, error, remote, dlc = item
+                t, arbitration_id, data, is_rx, extended, error, remote, dlc, channel = item
                 try:
                     writer.on_message_received(can.Message(
                         timestamp=t, arbitration_id=arbitration_id, data=data, is_rx=is_rx,
                         is_extended_id=extended, is_error_frame=error, is_remote_frame=remote,
-                        dlc=dlc, channel=self.channel,
+                        dlc=dlc, channel=channel,
                     ))
                     self.frames += 1
                 except (OSError, ValueError) as exc:
@@ -141,27 +148,36 @@ def _writer_for(file: TextIO, name: str, channel: str) -> Any:
 
 
 class RecordingBus(can.BusABC):
-    """A python-can bus that passes everything to ``bus`` and records it in ``log``."""
+    """A python-can bus that passes everything to ``bus`` and records it in ``log``, as frames
+    of ``channel`` (default the log's)."""
 
-    def __init__(self, bus: can.BusABC, log: FrameLog, **kwargs: Any) -> None:
+    def __init__(
+        self, bus: can.BusABC, log: FrameLog, channel: str | None = None, **kwargs: Any
+    ) -> None:
         self.bus = bus
         self.log = log
+        # candump's line is split on blanks: a channel name must not contain any.
+        self.log_channel = "_".join(str(channel).split()) if channel else log.channel
         super().__init__(channel=getattr(bus, "channel_info", log.channel), **kwargs)
         self.channel_info = f"recording {getattr(bus, 'channel_info', log.channel)}"
+
+    def fileno(self) -> int:
+        return int(self.bus.fileno())
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         # Stamped before it goes: a bus that answers at once (the emulator in lockstep) stamps
         # its reply inside send, and the log must show the command first.
         sent_at = time.time()
         self.bus.send(msg, timeout)
-        self.log.record(msg, is_rx=False, timestamp=sent_at)  # only what the bus took
+        self.log.record(msg, is_rx=False, timestamp=sent_at,
+                        channel=self.log_channel)  # only what the bus took
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         # Everything the inner bus delivers (after its own filters) is recorded; filters set on
         # this bus are python-can's software filters, applied after (False: not yet filtered).
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self.log.record(msg, is_rx=True)
+            self.log.record(msg, is_rx=True, channel=self.log_channel)
         return msg, False
 
     def shutdown(self) -> None:

@@ -72,7 +72,14 @@ def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
         flags = ", ".join(f"--{key}" for key in bus)
         raise BadInput(f"{flags}: only for the mit-can driver (driver.name is "
                        f"{config.driver.name!r})")
-    return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()})
+    import dataclasses
+
+    from drivers.can.driver import with_bus_override
+
+    mc = with_bus_override(config.driver.settings, **bus)  # several buses: see its docstring
+    if not mc.buses:
+        return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()})
+    return config.replace(**{"driver.mit_can.buses": [dataclasses.asdict(b) for b in mc.buses]})
 
 
 def new_run_id(root: Path, arm: str) -> str:
