@@ -113,6 +113,7 @@ def start_emulator(
     afresh when the driver opens its buses again); the settings for the driver: the same, on
     interface ``malc-emulator``."""
     import dataclasses
+    import functools
     import threading
 
     from drivers.can.emulator import SharedArm, bus_emulator_for, shared_arm
@@ -133,7 +134,7 @@ def start_emulator(
             return bus_emulator_for(mc, current[0], b, None)
 
     for b, bus in enumerate(mc.bus_list()):
-        serve(bus.channel, lambda b=b: member(b))
+        serve(bus.channel, functools.partial(member, b))
     if not mc.buses:
         return dataclasses.replace(mc, interface="malc-emulator")
     buses = [dataclasses.replace(bus, interface="malc-emulator") for bus in mc.buses]

@@ -115,12 +115,12 @@ def resolve_bus(mc: MitCanConfig) -> MitCanConfig:
         _resolve_one(mc, bus, f"driver.mit_can.buses[{i}]", f"{DEFAULT_CHANNEL[:-1]}{i}")
         for i, bus in enumerate(mc.buses)
     ]
-    names = [bus.name for bus in buses]
+    names = [(bus.interface, bus.channel) for bus in buses]
     for i, name in enumerate(names):
         if name in names[:i]:
             raise ConfigError(
-                f"driver.mit_can.buses[{i}]: {name} is also bus {names.index(name)}; "
-                "each bus needs its own channel"
+                f"driver.mit_can.buses[{i}].channel: {name[1]} is also bus "
+                f"{names.index(name)}'s; each bus needs its own channel"
             )
     return dataclasses.replace(mc, buses=buses)
 
@@ -768,16 +768,16 @@ def check_settings(mc: MitCanConfig, ranges: list[MotorRanges], joints: int) -> 
             )
     for i, bus in enumerate(mc.bus_list()):
         where = f"driver.mit_can.buses[{i}].motor_ids" if mc.buses else "driver.mit_can.motor_ids"
-        on = bus.motor_ids
-        if not on:
+        on_bus = list(bus.motor_ids)
+        if not on_bus:
             raise ConfigError(f"{where}: a bus needs at least one motor")
-        if len(set(on)) != len(on):
-            raise ConfigError(f"{where}: must be unique on a bus, got {list(on)}")
-        if len({m & 0xFF for m in on}) != len(on):
+        if len(set(on_bus)) != len(on_bus):
+            raise ConfigError(f"{where}: must be unique on a bus, got {on_bus}")
+        if len({m & 0xFF for m in on_bus}) != len(on_bus):
             raise ConfigError(
                 f"{where}: replies carry the id's low byte only; these collide"
             )
-        if mc.host_id in on:
+        if mc.host_id in on_bus:
             raise ConfigError(f"driver.mit_can.host_id: {mc.host_id} is also a motor id")
 
 

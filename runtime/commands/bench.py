@@ -109,7 +109,11 @@ def format_verdicts(verdicts: list[dict[str, Any]]) -> str:
 def _can(seconds: float) -> dict[str, Any]:
     from runtime.bench_can import bench_can
 
-    return {f"motors_{n}": bench_can(n, seconds) for n in (2, 6)}
+    # One after the other in one run: 2 and 6 motors on one bus, the 7-joint arm's 7 motors on
+    # two (4 + 3, iiwa-can-emulated's layout).
+    results = {f"motors_{n}": bench_can(n, seconds) for n in (2, 6)}
+    results["motors_7_buses_2"] = bench_can(7, seconds, buses=2)
+    return results
 
 
 def format_section(name: str, data: object, indent: str = "  ") -> str:

@@ -1,4 +1,4 @@
-"""``malc emulate [CONFIG] [--interface NAME --channel NAME]``: the arm's motors on a CAN bus.
+"""``malc emulate [CONFIG] [--interface NAME --channel NAME]``: the arm's motors on CAN buses.
 
 Runs the motor emulator (``drivers.can.emulator``) in real time as its own process, the arm's
 PyBullet physics behind it, until SIGINT or SIGTERM; a ``malc run`` with the ``mit-can`` driver
@@ -10,7 +10,12 @@ Setting up vcan on Linux::
 
     sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
 
-A bus that cannot be opened is a one-line error, exit 2.
+A config with several buses (``[[driver.mit_can.buses]]``) is served on all of them at once,
+one arm behind every bus (``drivers.can.emulator.SharedArm``), each motor geared to its joint
+as the config's mapping says. Each bus is its table's interface and channel when it names a
+real interface, else ``socketcan`` on ``vcan0``, ``vcan1``, ... in the buses' order;
+``--interface`` and ``--bitrate`` apply to every bus, and ``--channel``, which names one bus,
+is refused (exit 2). A bus that cannot be opened is a one-line error, exit 2.
 """
 
 from __future__ import annotations
@@ -69,6 +74,33 @@ def bus_of(
             int(found.get("bitrate") or DEFAULT_BITRATE))
 
 
+def buses_of(
+    config: RunConfig, interface: str | None, channel: str | None, bitrate: int | None = None
+) -> list[tuple[str, str, int]]:
+    """The interface, channel and bit rate of every bus to emulate on: ``bus_of``'s for a
+    one-bus config; with several buses, each bus's own when it names a bus other processes can
+    reach, else ``socketcan`` on ``vcan<i>`` (module docstring)."""
+    from drivers.can.config import DEFAULT_BITRATE
+
+    mc = can_settings(config)
+    if not mc.buses:
+        return [bus_of(config, interface, channel, bitrate)]
+    if channel is not None:
+        raise BadInput(
+            f"emulate: --channel: the config has {len(mc.buses)} buses "
+            "([[driver.mit_can.buses]]); name each bus's channel there"
+        )
+    found = []
+    for i, bus in enumerate(mc.buses):
+        named = bus.interface not in ("", "virtual")
+        found.append((
+            interface or (bus.interface if named else DEFAULT_INTERFACE),
+            bus.channel if named and bus.channel else f"{DEFAULT_CHANNEL[:-1]}{i}",
+            int(bitrate or bus.bitrate or DEFAULT_BITRATE),
+        ))
+    return found
+
+
 def serve(
     config: RunConfig,
     interface: str,
@@ -78,37 +110,71 @@ def serve(
     on_ready: Any = None,
     bitrate: int | None = None,
 ) -> dict[str, int]:
-    """Emulate the config's motors on ``interface:channel`` in real time until ``stop`` is set.
+    """Emulate the config's motors on ``interface:channel`` in real time until ``stop`` is set
+    (a one-bus config; ``serve_buses`` for several). Returns the emulator's counters.
+    ``on_ready(emulator)`` is called once it answers."""
+    mc = can_settings(config)
+    stats = serve_buses(config, [(interface, channel, bitrate or mc.bitrate or 0)], stop,
+                        on_ready=(lambda emulators: on_ready(emulators[0])) if on_ready else None)
+    return stats[0]
 
-    Returns the emulator's counters. ``on_ready(emulator)`` is called once it answers.
+
+def serve_buses(
+    config: RunConfig,
+    buses: list[tuple[str, str, int]],
+    stop: threading.Event,
+    *,
+    on_ready: Any = None,
+) -> list[dict[str, int]]:
+    """Emulate the config's motors on ``buses`` (``(interface, channel, bitrate)`` per bus, in
+    the config's bus order) in real time until ``stop`` is set, one arm behind all of them.
+
+    Returns each bus's emulator's counters. ``on_ready(emulators)`` is called once they answer.
     """
     import can
 
-    from drivers.can.emulator import emulator_for
+    from drivers.can.emulator import bus_emulator_for, shared_arm
 
     mc = can_settings(config)
-    mc.motor_ranges()  # model names and overrides checked before the bus is touched
+    mc.motor_ranges()  # model names and overrides checked before a bus is touched
+    if len(buses) != len(mc.bus_list()):
+        raise BadInput(f"emulate: {len(buses)} buses given, the config has {len(mc.bus_list())}")
+    opened: list[can.BusABC] = []
     try:
-        bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate or mc.bitrate or None)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise BadInput(f"emulate: cannot open CAN bus {interface}:{channel}: {exc}") from exc
-    try:
-        emulator = emulator_for(mc, emulator_plant(config, mc)(), bus, mode="realtime")
+        for interface, channel, bitrate in buses:
+            try:
+                opened.append(can.Bus(interface=interface, channel=channel,
+                                      bitrate=bitrate or None))
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise BadInput(
+                    f"emulate: cannot open CAN bus {interface}:{channel}: {exc}"
+                ) from exc
+        arm = shared_arm(mc, emulator_plant(config, mc)(), mode="realtime")
     except BaseException:
-        bus.shutdown()
+        for bus in opened:
+            bus.shutdown()
         raise
-    with emulator:
+    emulators = []
+    try:
+        for b, bus in enumerate(opened):
+            emulators.append(bus_emulator_for(mc, arm, b, bus, mode="realtime").start())
         if on_ready is not None:
-            on_ready(emulator)
+            on_ready(emulators)
         while not stop.wait(0.2):
-            if not emulator.alive:
-                raise BadInput(f"emulate: the emulator stopped: {emulator.error!r}")
-    return dict(vars(emulator.stats))
+            for emulator in emulators:
+                if not emulator.alive:
+                    raise BadInput(f"emulate: the emulator stopped: {emulator.error!r}")
+    finally:
+        for emulator in emulators:
+            emulator.stop()
+        for bus in opened[len(emulators):]:
+            bus.shutdown()
+    return [dict(vars(emulator.stats)) for emulator in emulators]
 
 
 def main(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    interface, channel, bitrate = bus_of(config, args.interface, args.channel, args.bitrate)
+    buses = buses_of(config, args.interface, args.channel, args.bitrate)
     stop = threading.Event()
     stopped_by: list[int] = []
 
@@ -119,20 +185,24 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     mc = can_settings(config)
-    motors = ", ".join(f"{m} ({model})" for m, model in zip(mc.motor_ids, mc.models, strict=True))
+    models = iter(mc.models)
+    described = []
+    for (interface, channel, _), bus in zip(buses, mc.bus_list(), strict=True):
+        motors = ", ".join(f"{m} ({next(models, '?')})" for m in bus.motor_ids)
+        described.append(f"motors {motors} on {interface}:{channel}")
 
-    def ready(emulator: object) -> None:
+    def ready(emulators: object) -> None:
         print(
-            f"malc emulate: motors {motors} on {interface}:{channel}, replies on "
+            f"malc emulate: {'; '.join(described)}, replies on "
             f"0x{mc.host_id:03X}, real time at {config.loop.rate_hz:g} Hz; Ctrl-C to stop",
             file=sys.stderr,
             flush=True,
         )
 
-    stats = serve(config, interface, channel, stop, on_ready=ready, bitrate=bitrate)
+    stats = serve_buses(config, buses, stop, on_ready=ready)
     print(
-        f"malc emulate: stopped after {stats['ticks']} ticks, {stats['frames']} frames, "
-        f"{stats['replies']} replies",
+        f"malc emulate: stopped after {stats[0]['ticks']} ticks, "
+        f"{sum(s['frames'] for s in stats)} frames, {sum(s['replies'] for s in stats)} replies",
         file=sys.stderr,
     )
     return EXIT_INTERRUPTED if stopped_by else EXIT_OK
