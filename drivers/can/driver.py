@@ -1,14 +1,22 @@
-"""The ``mit-can`` driver: MIT-protocol motors on a CAN bus through python-can.
+"""The ``mit-can`` driver: MIT-protocol motors on one or several CAN buses through python-can.
 
-One motor per joint (``[driver.mit_can]``: ``motor_ids``, ``models``), on any python-can
-interface: ``socketcan`` on hardware, ``malc-emulator`` for the in-process motor emulator
+One motor per joint (``[driver.mit_can]``: ``motor_ids``, ``models``; or ``buses``, each with its
+motors, the joints being the buses' motors in order), on any python-can interface:
+``socketcan`` on hardware, ``malc-emulator`` for the in-process motor emulator
 (``drivers.can.emulator_bus``: a python-can bus of its own, which whoever runs the emulator
-starts; the driver only opens the bus its settings name).
+starts; the driver only opens the buses its settings name). Each joint's motor is mapped to it
+by a direction, a zero offset and a gear ratio (``drivers.can.mapping``): commands are turned
+into the motors' terms before packing, replies into the joints' after unpacking, so everything
+above the driver (and ``capabilities()``) is in joint terms; unwrapping is in motor terms.
 
 Per tick (``write``): stale frames already queued are taken in first (late replies update the
-state but do not count for this tick), every joint's command goes out, then replies are
-collected until every motor has answered or the deadline ``reply_timeout_us`` after sending
-(and, past the deadline, what is already queued: a host stall does not make a reply late).
+state but do not count for this tick), every joint's command goes out on every bus, then
+replies are collected from all the buses until every motor has answered or the deadline
+``reply_timeout_us`` after sending (and, past the deadline, what is already queued: a host
+stall does not make a reply late). With several buses none waits behind another: each is
+drained in turn, then all are waited on with ``select`` where every bus has a descriptor
+(socketcan), else one with replies due for at most ``POLL_S``. Faults name the motor and its
+bus (``motor 3 on socketcan:can1``).
 A motor that did not answer is a missed reply (``missed_replies``); its last state is kept.
 More than ``max_missed`` consecutive misses of one motor is a ``DriverFault`` (watchdog), and
 so is a share of missed replies above ``max_late_fraction`` within ``late_window`` ticks (the
