@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dbc.add_argument("config", nargs="?", metavar="CONFIG",
                      help="TOML file or packaged config name (default: default)")
+    dbc.add_argument("--bus", type=int, metavar="N",
+                     help="with several buses: the DBC of bus N (1, 2, ...; the same ids may "
+                     "be on two buses, so one DBC per bus)")
 
     bench = sub.add_parser(
         "bench", help="measure the loop, logging, status and CAN paths",
