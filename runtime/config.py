@@ -25,7 +25,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, get_type_hints
 
 from drivers.base import GRAVITY
 from drivers.settings import describe, parse_section, spec, to_toml, toml_value
@@ -562,15 +562,25 @@ class RunConfig:
         if dataclasses.is_dataclass(driver.settings) and not isinstance(driver.settings, type):
             default = driver_settings(driver.name, None)
             parts.append(to_toml(driver.settings, f"driver.{driver.table}", defaults=default))
+        used = dict(_driver_tables({"name": driver.name}))
         for table, value in driver.tables.items():
-            parts.append(_raw_toml(f"driver.{table}", value))
+            parts.append(_raw_toml(f"driver.{table}", value, used.get(table)))
         return "\n\n".join(parts) + "\n"
 
 
-def _raw_toml(where: str, table: dict[str, Any]) -> str:
-    """A table of another driver as written (not this run's driver: not validated)."""
-    keys = [f"{k} = {toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
-    head = [f"[{where}]", "# not the selected driver's table: kept as written, not checked"]
+def _raw_toml(where: str, table: dict[str, Any], settings_type: Any = None) -> str:
+    """A table of another driver as written (not this run's driver: not validated), or, with
+    ``settings_type``, one the selected driver also reads (the CAN emulator's arm,
+    ``[driver.sim]``): as written too, each key under its field's comment."""
+    fields = {}
+    if settings_type is not None:
+        hints = get_type_hints(settings_type)
+        fields = {f.name: describe(f, hints[f.name]) for f in dataclasses.fields(settings_type)}
+    keys = [f"# {fields.get(k, 'as written')}\n{k} = {toml_value(v)}" if fields
+            else f"{k} = {toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
+    note = ("# read by the selected driver too (the CAN emulator's arm): kept as written"
+            if fields else "# not the selected driver's table: kept as written, not checked")
+    head = [f"[{where}]", note]
     parts = ["\n".join(head + keys)]
     parts += [_raw_toml(f"{where}.{k}", v) for k, v in table.items() if isinstance(v, dict)]
     return "\n\n".join(parts)

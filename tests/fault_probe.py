@@ -213,7 +213,9 @@ def main() -> int:
         return can_disable(self)
 
     MitCanDriver._disable = mit_can_disable
-    advance = emu.MotorEmulator._advance
+    # Every plant step ends in _read_plant (alone, or in _advance), where a faulted controller
+    # stops driving its motor.
+    advance = emu.MotorEmulator._read_plant
 
     def emulator_advance(self):
         before = list(self.motor_mode)
@@ -225,7 +227,7 @@ def main() -> int:
                     "by": "firmware fault", "speed": abs(float(self._qd[j])),
                 })
 
-    emu.MotorEmulator._advance = emulator_advance
+    emu.MotorEmulator._read_plant = emulator_advance
 
     from runtime.cli import main as malc_main
 

@@ -57,6 +57,9 @@ def config_keys(config: RunConfig) -> set[tuple[str, str]]:
     if driver.settings_type is not None:
         table = f"driver.{driver.table_name()}"
         found |= {(where, f.name) for where, f in keys(driver.settings_type, table)}
+    # the other drivers' tables, as written (a mit-can config's [driver.sim]: its emulator's arm)
+    found |= {(f"driver.{table}", key) for table, value in config.driver.tables.items()
+              for key in value}
     return found
 
 
