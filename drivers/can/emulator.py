@@ -1,4 +1,10 @@
-"""The MIT motor firmware's twin: one object per bus plays all of an arm's motors.
+"""The MIT motor firmware's twin: one object per bus plays all of that bus's motors.
+
+An arm whose motors sit on several buses has one ``MotorEmulator`` per bus in front of one
+``SharedArm`` (``shared_arm``, ``bus_emulator_for``): each emulator drives a ``BusView`` of the
+arm in its motors' terms, geared to the joints by the config's mapping the other way round
+(``drivers.can.mapping``), and in lockstep the arm steps when every motor on every bus has its
+tick's command.
 
 ``MotorEmulator`` listens on a python-can bus in its own thread and answers as the firmware of
 PROTOCOL.md does:
