@@ -8,6 +8,8 @@ can's own log reader for the frame log, and ``malc run`` as a subprocess.
 from __future__ import annotations
 
 import io
+import select
+import socket
 import subprocess
 import sys
 import threading
@@ -418,3 +420,107 @@ def test_iiwa_can_emulated_learns_through_seven_motors_on_two_buses(tmp_path):
     assert final["exit_code"] == 0
     assert "malc-emulator:malc-iiwa-can0, malc-emulator:malc-iiwa-can1" in done.stderr
     assert Path(final["log_dir"]).is_dir()
+
+
+# -- waiting on several buses at once (select) ------------------------------------------------
+
+
+class SocketPairBus(can.BusABC):
+    """A python-can bus over one end of a local datagram socket pair: a bus with a descriptor,
+    as socketcan has, for the driver's ``select`` over several buses where no vcan exists.
+    Frames are ``id (4 bytes) | data``; ``channel`` names a pair opened with ``pair``."""
+
+    ends: dict[str, socket.socket] = {}
+
+    @classmethod
+    def pair(cls, name: str) -> str:
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        cls.ends[f"{name}-host"], cls.ends[f"{name}-motors"] = a, b
+        return name
+
+    def __init__(self, channel: str, **kwargs: object) -> None:
+        self.sock = self.ends.pop(str(channel))
+        self.channel_info = f"socket pair {channel}"
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sock.send(msg.arbitration_id.to_bytes(4, "big") + bytes(msg.data))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        ready, _, _ = select.select([self.sock], [], [], timeout)
+        if not ready:
+            return None, False
+        raw = self.sock.recv(64)
+        return can.Message(arbitration_id=int.from_bytes(raw[:4], "big"), data=raw[4:],
+                           is_extended_id=False, timestamp=time.time()), False
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def shutdown(self) -> None:
+        self.sock.close()
+        super().shutdown()
+
+
+def test_buses_with_descriptors_are_waited_on_together(monkeypatch):
+    from drivers.can.emulator import MotorEmulator, RotorPlant
+
+    # Registered as an installed package's can.interface entry point would be (python-can
+    # reads entry points once, at import).
+    monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-pair",
+                        (SocketPairBus.__module__, "SocketPairBus"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES",
+                        can.util.VALID_INTERFACES | {"malc-test-pair"})
+    tag = uuid.uuid4().hex[:8]
+    names = [SocketPairBus.pair(f"a-{tag}"), SocketPairBus.pair(f"b-{tag}")]
+    cfg, _ = two_buses(**{
+        "emulator": False, "reply_timeout_us": 100_000, "enable_timeout_ms": 5_000,
+        "max_missed": 1000, "max_late_fraction": 1.0, "command_timeout_ms": 0})
+    cfg = cfg.replace(**{"driver.mit_can.buses": [
+        {"interface": "malc-test-pair", "channel": f"{n}-host", "motor_ids": [1]}
+        for n in names]})
+    emulators = [
+        MotorEmulator(SocketPairBus(f"{n}-motors"), [1], ["AK80-9"], RotorPlant(1, 0.001),
+                      mode="realtime", command_timeout_s=0.0).start()
+        for n in names
+    ]
+    try:
+        driver = build_driver(cfg)
+        state = JointState.zeros(2)
+        with driver:
+            assert driver._selectable  # both buses have descriptors: one select() over them
+            driver.enable()
+            end = time.monotonic() + 20.0
+            while time.monotonic() < end:
+                driver.write(hold((0.3, -0.2), kp=(20.0, 20.0), kd=(1.0, 1.0)))
+                driver.read(state)
+                if abs(state.q[0] - 0.3) < 0.01 and abs(state.q[1] + 0.2) < 0.01:
+                    break
+                time.sleep(0.001)
+            driver.disable()
+            assert driver.missed_replies == 0
+    finally:
+        for emulator in emulators:
+            emulator.stop()
+    assert abs(state.q[0] - 0.3) < 0.01 and abs(state.q[1] + 0.2) < 0.01, state.q
+
+
+def test_malc_dbc_gives_one_bus_of_several():
+    import cantools
+
+    def dbc(*args):
+        return subprocess.run([sys.executable, "-m", "runtime", "dbc", "iiwa-can-emulated",
+                               *args], capture_output=True, text=True, timeout=60)
+
+    refused = dbc()
+    assert refused.returncode == 2 and refused.stderr.strip().splitlines() == [
+        "malc: error: dbc: the config has 2 buses ([[driver.mit_can.buses]]): pass --bus N for "
+        "one bus's DBC (1, 2, ...)"]
+    second = dbc("--bus", "2")
+    assert second.returncode == 0, second.stderr
+    db = cantools.database.load_string(second.stdout, database_format="dbc")
+    commands = sorted(m.frame_id for m in db.messages if m.name.startswith("Command"))
+    assert commands == [1, 2, 3]  # bus 2's motors: joints 5-7, AK60-6, AK60-6, AK80-6
+    torque = db.get_message_by_frame_id(3).get_signal_by_name("Torque_3")
+    assert (torque.minimum, torque.maximum) == (-12.0, 12.0)  # the AK80-6's own range
+    assert dbc("--bus", "3").returncode == 2
