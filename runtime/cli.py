@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="mit-can: python-can interface, e.g. socketcan (overrides "
                      "driver.mit_can.interface; unset: python-can's own configuration)")
     run.add_argument("--channel", metavar="NAME",
-                     help="mit-can: python-can channel, e.g. can0 (driver.mit_can.channel)")
+                     help="mit-can: python-can channel, e.g. can0 (driver.mit_can.channel; "
+                     "one bus only)")
     run.add_argument("--bitrate", type=int, metavar="BIT/S",
                      help="mit-can: bus bit rate (driver.mit_can.bitrate)")
     run.add_argument("--json", action="store_true",
@@ -200,10 +201,13 @@ def build_parser() -> argparse.ArgumentParser:
         "emulate", help="emulate the arm's MIT motors on a CAN bus",
         description=_wrap(
             "Answer on a CAN bus as the arm's MIT-protocol motors would "
-            "(drivers/can/PROTOCOL.md), the PyBullet arm behind them, until SIGINT or SIGTERM."
+            "(drivers/can/PROTOCOL.md), the PyBullet arm behind them, until SIGINT or SIGTERM. "
+            "A config with several buses is served on all of them, one arm behind every bus "
+            "(--interface and --bitrate apply to each; --channel is refused)."
         ),
-        epilog="example (needs Linux vcan):\n"
-        "  malc emulate can-emulated --interface socketcan --channel vcan0\n",
+        epilog="examples (need Linux vcan):\n"
+        "  malc emulate can-emulated --interface socketcan --channel vcan0\n"
+        "  malc emulate iiwa-can-emulated      # its two buses: socketcan vcan0 and vcan1\n",
     )
     emulate.add_argument("config", nargs="?", metavar="CONFIG",
                          help="TOML file or packaged config name (default: default)")
@@ -212,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "configuration, else socketcan)")
     emulate.add_argument("--channel", metavar="NAME",
                          help="python-can channel (default: the config's, python-can's, "
-                         "else vcan0)")
+                         "else vcan0; one bus only)")
     emulate.add_argument("--bitrate", type=int, metavar="BIT/S",
                          help="bus bit rate (default: the config's, python-can's, else 1000000)")
 
