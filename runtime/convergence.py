@@ -378,18 +378,30 @@ NEAR_ONE = 0.01
 """An ARPACK spectral radius this close to 1 is refined by LAPACK on the whole matrix."""
 
 
+def _start_vector(size: int) -> np.ndarray:
+    """ARPACK's starting vector, the same on every call: without one ARPACK draws it from a
+    generator whose state carries over between calls, so the same check could answer
+    differently in its last digits from one run (or one call) to the next."""
+    return np.random.default_rng(0).standard_normal(size)
+
+
 def spectral_radius(m: LearningMap, exact: bool = False) -> float:
     """``rho(M)``: the largest eigenvalue magnitude.
 
-    ARPACK on the operator finds it in seconds to about 1e-3; where that is not enough to
+    ARPACK on the operator finds it in seconds (to 1e-7 on the default arm; the verdicts count
+    it good to ``ARPACK_MARGIN``); where that is not enough to
     tell (within ``NEAR_ONE`` of 1, or ``exact``) LAPACK computes every eigenvalue of the
     matrix, up to ``DENSE_LIMIT`` unknowns (tens of seconds for two joints over a 1 s trial).
     """
     small = m.size <= SMALL
     rho = math.nan
     if not (small or exact):
-        values = eigs(m.operator(), k=6, which="LM", ncv=min(60, m.size - 1), tol=1e-6,
-                      maxiter=20 * m.size, return_eigenvectors=False)
+        # The largest eigenvalues come in close pairs and clusters (0.52497, 0.52497, 0.52455,
+        # ... on the default arm): six Ritz values to 1e-6 settled up to 2e-3 off the largest;
+        # twenty to 1e-8 in a wider subspace settle to 1e-7, and faster.
+        values = eigs(m.operator(), k=min(20, m.size - 2), which="LM",
+                      ncv=min(120, m.size - 1), tol=1e-8, maxiter=20 * m.size,
+                      v0=_start_vector(m.size), return_eigenvectors=False)
         rho = float(np.abs(values).max())
     if (small or exact or abs(rho - 1.0) < NEAR_ONE) and m.size <= DENSE_LIMIT:
         rho = float(np.abs(np.linalg.eigvals(m.dense())).max())
@@ -401,13 +413,15 @@ def _largest_singular_value(apply: Any, transpose: Any, rows: int, columns: int)
         return float(np.linalg.norm(apply(np.eye(columns)), 2))
     if rows * columns <= DENSE_LIMIT * DENSE_LIMIT:
         matrix = apply(np.eye(columns))
-        return float(svds(matrix, k=1, tol=1e-6, return_singular_vectors=False).max())
+        return float(svds(matrix, k=1, tol=1e-6, v0=_start_vector(min(rows, columns)),
+                          return_singular_vectors=False).max())
     operator = LinearOperator(
         (rows, columns), dtype=float,
         matvec=lambda v: apply(np.asarray(v, dtype=float).reshape(columns, 1)).ravel(),
         rmatvec=lambda v: transpose(np.asarray(v, dtype=float).reshape(rows, 1)).ravel(),
     )
-    return float(svds(operator, k=1, tol=1e-6, return_singular_vectors=False).max())
+    return float(svds(operator, k=1, tol=1e-6, v0=_start_vector(min(rows, columns)),
+                      return_singular_vectors=False).max())
 
 
 def norm(m: LearningMap) -> float:

@@ -67,6 +67,16 @@ def test_the_operator_and_the_matrix_agree(monkeypatch):
     assert convergence.norm(m) == pytest.approx(np.linalg.norm(m.dense(), 2), rel=1e-4)
 
 
+def test_arpack_answers_the_same_every_time_and_as_lapack_does():
+    """``malc check`` gives the same figure on every call (ARPACK's start vector is fixed), and
+    on the default arm's clustered eigenvalues it agrees with LAPACK's far inside its margin."""
+    m, *_ = held_map()
+    assert m.size > convergence.SMALL  # the ARPACK path
+    first = spectral_radius(m)
+    assert spectral_radius(m) == first
+    assert first == pytest.approx(spectral_radius(m, exact=True), abs=1e-6)
+
+
 def test_the_default_law_converges_and_the_papers_law_as_published_does_not():
     config = load_config("default").replace(**SHORT)
     report = check_arm(config, desired_path(config), compare=True)
