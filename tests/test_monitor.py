@@ -30,7 +30,7 @@ from runtime.status.monitor import (
 )
 from runtime.status.publisher import StatusPublisher
 from runtime.status.replay import publish_run
-from runtime.trial import trial_summary
+from runtime.trial import TrialSummary
 
 
 def test_once_json_sees_two_arms_at_once():
@@ -233,8 +233,8 @@ def test_replay_publish_republishes_a_logged_run_at_its_real_pace(tmp_path):
         record.actual_ns[:] = start_ns + np.arange(301) * 1_000_000
         record.progress[0] = 301 if index == 0 else 200  # trial 1 was cut short
         start_ns = int(record.actual_ns[-1]) + 400_000_000
-        summary = trial_summary(record, run_id="r7", arm="arm7", trial=index, law="mac",
-                                tolerance=0.1) if index == 0 else None
+        summary = TrialSummary.of(record, run_id="r7", arm="arm7", trial=index, law="mac",
+                                  tolerance=0.1) if index == 0 else None
         trials.append(TrialLog(path=tmp_path / f"trial-{index:04d}.mcap", trial=index,
                                summary=summary, metadata={}, record=record,
                                recovered=summary is None))
