@@ -1,0 +1,320 @@
+"""What the sequencer records of a run, in process: its stops' accounts, its learning events, and
+the fault a stop request carries.
+
+``runtime/sequencer.py`` is the specification. A stop's account (``Brake``) goes to ``run.json``'s
+``stops`` and is said in one line when the arm was not released at rest or the stop was a
+damped one. A learning event (a fallback to the best plan, a refused plan that stops the run) is
+said (but for a stop, which the run's fault path says), kept in ``run.json``'s
+``learning_events`` and published with the last trial's summary, once. A stop request that is a
+fault (a dead log writer) ends the run with exit 3 and a ``run`` fault in ``run.json``.
+The command line tests (tests/test_learning_runs.py, tests/test_faults.py) see the same through
+a subprocess; these see it where a mutation test can.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import orjson
+import pytest
+
+from runtime.config import RunConfig, load_config
+from runtime.errors import EXIT_SAFETY
+from runtime.hardware import build_driver
+from runtime.learning import make_learner
+from runtime.logs import RunLogger
+from runtime.loop import LockstepClock, Loop
+from runtime import motion
+from runtime.preflight import desired_path, holding_torque, joint_inertia
+from runtime.sequencer import SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
+
+PERIOD_NS = 1_000_000
+
+
+class StatusRecorder:
+    """Stands where ``runtime.status.StatusPublisher`` does; keeps the states published."""
+
+    def __init__(self) -> None:
+        self.states: list[tuple[str, dict | None]] = []
+
+    def publish_state(self, state: str, summary: dict | None = None) -> None:
+        self.states.append((state, summary))
+
+    def start_telemetry(self, record: object) -> None:
+        pass
+
+    def stop_telemetry(self) -> None:
+        pass
+
+
+def sequencer(cfg: RunConfig, driver, **kwargs: object) -> Sequencer:
+    desired = desired_path(cfg)
+    loop = Loop(driver, LockstepClock(start_ns=0), PERIOD_NS,
+                hold_gains=(np.asarray(cfg.reset.kp, float), np.asarray(cfg.reset.kd, float)))
+    return Sequencer(cfg, driver, make_learner(cfg, desired), desired, loop=loop, run_id="test",
+                     **kwargs)
+
+
+def run_logged(tmp_path, cfg: RunConfig, **run_kwargs: object):
+    """One run of ``cfg`` on the lockstep sim with a log, a status and a notice list."""
+    notices: list[str] = []
+    status = StatusRecorder()
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, status=status,
+                            on_notice=notices.append)
+            result = seq.run(seq.learner.first_plan(), **run_kwargs)
+        document = orjson.loads((logger.run_dir / "run.json").read_bytes())
+    return result, document, notices, status
+
+
+# -- a stop's account -----------------------------------------------------------------------
+
+
+def test_a_brake_at_rest_is_described_in_one_line():
+    brake = Brake(why="end of run", ticks=120, duration_s=0.12, speed_before=[0.5, 0.25],
+                  speed_released=[0.0012345, 0.004], position_released=[0.1, 0.2], at_rest=True)
+    assert brake.describe() == (
+        "brake (end of run): released at rest after 0.12 s, fastest joint 0.004 rad/s")
+
+
+def test_a_damped_stop_not_at_rest_names_the_lost_joints_and_the_note():
+    brake = Brake(why="tick 5: motor 2: over-current", ticks=2000, duration_s=2.0,
+                  speed_before=[0.5, None], speed_released=[0.31416, None],
+                  position_released=[0.1, None], at_rest=False, damped=True,
+                  lost_joints=["elbow"], note="elbow lost to the fault")
+    assert brake.describe() == (
+        "damped stop (tick 5: motor 2: over-current): released NOT at rest after 2.00 s, "
+        "fastest joint 0.314 rad/s; lost: elbow (damped); elbow lost to the fault")
+
+
+def test_a_stop_with_no_joint_known_says_its_speed_is_unknown():
+    brake = Brake(why="stop", ticks=10, duration_s=0.01, speed_before=[None, None],
+                  speed_released=[None, None], position_released=[None, None], at_rest=False,
+                  lost_joints=["shoulder", "elbow"])
+    assert brake.describe() == ("brake (stop): released NOT at rest after 0.01 s, fastest joint "
+                                "unknown; lost: shoulder, elbow (damped)")
+
+
+def test_a_stops_record_has_every_field_under_its_name():
+    brake = Brake(why="stop", ticks=7, duration_s=0.007, speed_before=[1.0, 2.0],
+                  speed_released=[0.01, None], position_released=[0.3, None], at_rest=False,
+                  damped=True, lost_joints=["elbow"], note="why not")
+    assert brake.to_dict() == {
+        "why": "stop", "ticks": 7, "duration_s": 0.007, "speed_before": [1.0, 2.0],
+        "speed_released": [0.01, None], "position_released": [0.3, None], "at_rest": False,
+        "damped": True, "lost_joints": ["elbow"], "note": "why not",
+    }
+
+
+# -- learning events ----------------------------------------------------------------------------
+# The default arm holds gravity with about 3 degrees of set-point offset: a drift bound of one
+# degree makes trial 1's learned plan a divergence (tests/test_learning_runs.py).
+
+
+def test_a_refused_plan_that_stops_the_run_is_recorded_published_and_not_said_twice(tmp_path):
+    cfg = load_config("default").replace(**{
+        "learning.max_drift_deg": 1.0, "learning.on_divergence": "stop"})
+    result, document, notices, status = run_logged(tmp_path, cfg)
+    assert result.exit_code == EXIT_SAFETY and result.trials == 1
+    assert result.reason.startswith("learning diverged: the plan for trial 1 has ")
+    (event,) = document["learning_events"]
+    assert (event["trial"], event["event"], event["plan_from_trial"]) == (1, "stop", 0)
+    assert event["reason"] == result.reason
+    assert event["violation"]["what"] == "reference distance from the desired path"
+    assert event["violation"]["high"] == 1.0 and event["violation"]["unit"] == "deg"
+    # A stop is said by the run's own fault path, not as a learning notice.
+    assert not any(text.startswith("trial 1: stop") for text in notices)
+    assert {"trial": 1, "phase": "learning", "reason": result.reason}.items() <= {
+        **document["faults"][-1]}.items()
+    # Published once with the event, then the summary alone (the status repeats its last one).
+    names = [state for state, _ in status.states]
+    k = names.index("learning")
+    (_, with_event), (_, without) = status.states[k + 1], status.states[k + 2]
+    assert names[k + 1:k + 3] == ["learning", "learning"]
+    assert with_event["learning_event"] == {key: event[key] for key in event if key != "time"}
+    assert "learning_event" not in without and without["trial"] == 0
+    assert names[-1] == "aborted" and status.states[-1][1]["abort_reason"] == result.reason
+
+
+def test_a_fallback_to_the_best_plan_is_said_recorded_and_published(tmp_path):
+    cfg = load_config("default").replace(**{"learning.max_drift_deg": 1.0})  # fallback
+    result, document, notices, status = run_logged(
+        tmp_path, cfg, max_trials=3, trials_requested=True, forever=True)
+    assert result.trials == 3
+    events = document["learning_events"]
+    assert [(e["event"], e["trial"], e["plan_from_trial"]) for e in events] == [
+        ("fallback", 1, 0), ("fallback", 2, 0)]
+    fallbacks = [text for text in notices if ": fallback: " in text]
+    assert fallbacks == [f"trial {e['trial']}: fallback: {e['reason']}" for e in events]
+    assert events[0]["reason"].endswith("; trial 1 plays trial 0's plan instead")
+    published = [s["learning_event"] for state, s in status.states
+                 if state == "learning" and s and "learning_event" in s]
+    assert [p["trial"] for p in published] == [1, 2]
+
+
+# -- a stop request that is a fault -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("reason", "recorded"), [("log writer died", "log writer died"),
+                                                ("", "fault")])
+def test_a_fault_on_the_stop_flag_between_trials_exits_3_with_a_run_fault(
+        tmp_path, reason, recorded):
+    # A fault without words is still recorded, as "fault".
+    cfg = load_config("default").replace(**{
+        "arm.plane": "horizontal", "learning.tolerance_deg": 1e-6})
+    notices: list[str] = []
+    status = StatusRecorder()
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, status=status,
+                            on_notice=notices.append)
+            seq.on_trial = lambda summary: seq.stop.set(reason, fault=True)
+            result = seq.run(seq.learner.first_plan())
+        document = orjson.loads((logger.run_dir / "run.json").read_bytes())
+    assert result.exit_code == EXIT_SAFETY and result.converged is False
+    assert result.reason == reason and result.trials == 1 and len(result.summaries) == 1
+    run_faults = [f for f in document["faults"] if f["phase"] == "run"]
+    assert [(f["trial"], f["reason"]) for f in run_faults] == [(0, recorded)]
+    assert status.states[-1] == ("aborted", result.summaries[-1])
+
+
+# -- the settle's integrator gain --------------------------------------------------------------
+
+
+def test_the_settle_gain_is_an_eighth_of_the_hold_stability_bound_per_chunk():
+    cfg = load_config("default")
+    with build_driver(cfg) as driver:
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        inertia = joint_inertia(cfg, seq.desired.start)
+    kd = np.asarray(cfg.reset.kd, float)
+    expected = kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia)
+    assert np.all(expected < 1.0)  # the default arm is well under the cap
+    np.testing.assert_allclose(seq.settle_gain, expected, rtol=1e-12)
+
+
+def test_the_settle_gain_is_capped_at_one_for_a_light_arm():
+    # Light links: kd T / (8 I) above 1 on both joints; more than one would overcorrect.
+    cfg = load_config("default").replace(**{"model.m1": 1e-4, "model.m2": 1e-4})
+    with build_driver(cfg) as driver:
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        inertia = joint_inertia(cfg, seq.desired.start)
+    kd = np.asarray(cfg.reset.kd, float)
+    assert np.all(kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia) > 1.0)
+    assert seq.settle_gain.tolist() == [1.0, 1.0]
+
+
+def test_the_monitors_use_the_configured_envelopes_and_torque_margin():
+    cfg = load_config("default").replace(**{
+        "safety.envelope_deg": 7.0, "safety.reset_envelope_deg": 25.0,
+        "safety.torque_margin": 1.5})
+    with build_driver(cfg) as driver:
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+    torque = np.asarray(cfg.arm.limits.torque, float)
+    assert seq.safety.envelope == pytest.approx(math.radians(7.0))
+    assert seq.reset_safety.envelope == pytest.approx(math.radians(25.0))
+    for monitor in (seq.safety, seq.reset_safety):
+        np.testing.assert_allclose(monitor.tau_max, torque * 1.5 * 1.001)
+        assert monitor.names == tuple(cfg.arm.joints)
+
+
+def test_a_fault_or_stop_that_run_json_cannot_take_is_said_instead(tmp_path):
+    # A settle no arm meets (a millionth of a degree in 20 ms) fails the first reset; run.json
+    # is gone from the run folder by then: the fault is said, with why and the fault's reason.
+    cfg = load_config("default").replace(**{
+        "reset.settle_deg": 1e-6, "reset.settle_timeout": 0.02})
+    notices: list[str] = []
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, on_notice=notices.append)
+            (logger.run_dir / "run.json").unlink()
+            result = seq.run(seq.learner.first_plan())
+    assert result.exit_code == EXIT_SAFETY and result.reason.startswith("trial 0 reset: ")
+    said = [text for text in notices if "cannot record the fault" in text]
+    assert len(said) == 1 and said[0].endswith(": " + result.reason)
+    assert said[0].startswith(str(logger.run_dir / "run.json"))
+    # And the stops after it (the reset's, the end of run's), each said once.
+    assert len([text for text in notices if "cannot record the stop" in text]) == 2
+
+
+# -- the stop: where it holds, what it feeds forward, what it says -----------------------------
+
+
+def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0)):
+    """A brake_and_hold from ``(q0, qd0)`` on the sim arm, with the settle's integrator having
+    found ``bias_offset`` at the start state; every command sent and the stop's record."""
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        seq.hold_bias = holding_torque(cfg, seq.desired.start) + np.asarray(bias_offset)
+        driver.reset_state(np.asarray(q0, float), np.asarray(qd0, float))
+        sent: list[tuple[np.ndarray, ...]] = []
+        hook = driver._write
+        driver._write = lambda *cmd: (sent.append(tuple(np.array(x) for x in cmd)), hook(*cmd))
+        brake = seq.brake_and_hold("test")
+    return sent, brake
+
+
+def test_the_stop_holds_where_the_jerk_limited_brake_ends():
+    cfg = load_config("default")
+    q0, qd0 = np.array([0.3, -0.2]), np.array([0.8, -0.6])
+    _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
+                                    np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
+    sent, brake = recorded_brake(cfg, q0, qd0)
+    assert brake.at_rest and not brake.damped
+    n = q_brake.shape[0]
+    np.testing.assert_array_equal(np.array([c[0] for c in sent[:n]]), q_brake)
+    # Every hold command after the brake: its last sample, at rest.
+    holds = sent[n:]
+    assert holds and all(np.array_equal(c[0], q_brake[-1]) for c in holds)
+    assert all(np.array_equal(c[1], np.zeros(2)) for c in holds)
+
+
+def test_the_stop_feeds_forward_the_models_hold_there_plus_what_the_settle_found():
+    cfg = load_config("default")
+    q0, qd0 = np.array([0.4, 0.3]), np.array([0.2, 0.1])
+    found = np.array([0.7, -0.3])  # what the settle's integrator added at the start state
+    sent, _ = recorded_brake(cfg, q0, qd0, found)
+    expected = holding_torque(cfg, q0) + found
+    assert np.all(np.abs(expected) < np.asarray(cfg.arm.limits.torque))
+    for command in sent:
+        np.testing.assert_allclose(command[4], expected, rtol=0, atol=1e-12)
+
+
+def test_the_stops_feedforward_is_clamped_to_the_torque_limit_each_way():
+    cfg = load_config("default").replace(**{"arm.limits.torque": [5.0, 5.0]})
+    found = np.array([-40.0, 40.0])  # drives the hold torque past the limit each way
+    sent, _ = recorded_brake(cfg, [0.1, 0.1], [0.0, 0.0], found)
+    assert all(np.array_equal(c[4], [-5.0, 5.0]) for c in sent)
+
+
+def test_a_run_records_its_end_of_run_stop_and_says_nothing_of_a_release_at_rest(tmp_path):
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    result, document, notices, _ = run_logged(tmp_path, cfg)
+    assert result.converged
+    (stop,) = document["stops"]
+    assert (stop["trial"], stop["phase"], stop["at_rest"], stop["damped"]) == (
+        result.trials - 1, "end", True, False)
+    assert stop["why"] == "end of run" and stop["ticks"] > 0
+    assert not any("brake" in text or "released" in text for text in notices)
+
+
+def test_a_release_not_at_rest_is_said_at_once_and_recorded(tmp_path):
+    # A trial that leaves a tiny envelope while it moves, and a hold bound of 10 ms: its stop
+    # cannot end at rest. Said at once (the end of run's stop, at rest by then, is not).
+    cfg = load_config("default").replace(**{
+        "safety.envelope_deg": 0.05, "safety.brake_timeout": 0.01})
+    result, document, notices, _ = run_logged(tmp_path, cfg)
+    assert result.exit_code == EXIT_SAFETY and "tracking error" in result.reason
+    trial_stop, end_stop = document["stops"]
+    assert (trial_stop["trial"], trial_stop["phase"]) == (0, "trial")
+    assert not trial_stop["at_rest"] and not trial_stop["damped"]
+    assert trial_stop["why"] == result.reason
+    brake = Brake(**{k: v for k, v in trial_stop.items() if k not in ("time", "trial", "phase")})
+    assert brake.describe() in notices
+    assert brake.describe().startswith(f"brake ({result.reason}): released NOT at rest")
+    assert end_stop["phase"] == "end"
