@@ -318,3 +318,67 @@ def test_a_release_not_at_rest_is_said_at_once_and_recorded(tmp_path):
     assert brake.describe() in notices
     assert brake.describe().startswith(f"brake ({result.reason}): released NOT at rest")
     assert end_stop["phase"] == "end"
+
+
+def test_a_failed_reset_is_braked_and_its_stop_recorded_as_the_resets(tmp_path):
+    cfg = load_config("default").replace(**{
+        "reset.settle_deg": 1e-6, "reset.settle_timeout": 0.02})
+    result, document, _, status = run_logged(tmp_path, cfg)
+    assert result.exit_code == EXIT_SAFETY and result.trials == 0
+    reset_stop, end_stop = document["stops"]
+    assert (reset_stop["trial"], reset_stop["phase"]) == (0, "reset")
+    assert result.reason == f"trial 0 reset: {reset_stop['why']}"
+    assert reset_stop["why"].startswith("did not settle at the start state within 0.02 s")
+    assert end_stop["phase"] == "end"
+    assert [f["phase"] for f in document["faults"]] == ["reset"]
+    assert status.states[-1] == ("aborted", {"aborted": True, "abort_reason": result.reason})
+
+
+def test_each_trials_can_frames_go_to_its_own_file_from_its_reset_on(tmp_path):
+    can_lib = pytest.importorskip("can")
+    from drivers.can.framelog import FrameLog
+
+    cfg = load_config("can-emulated").replace(**{
+        "driver.mit_can.channel": f"test-seqrec-{tmp_path.name}"})
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        driver = build_driver(cfg)
+        frames = FrameLog(cfg.driver.settings.channel)
+        driver.frame_log = frames
+        with driver:
+            driver.enable()
+            logger.record_frames(frames, 0, ".log")
+            seq = sequencer(cfg, driver, logger=logger, on_notice=lambda text: None)
+            result = seq.run(seq.learner.first_plan(), max_trials=2, trials_requested=True)
+        frames.close()
+        run_dir = logger.run_dir
+    assert result.trials == 2
+    names = sorted(p.name for p in run_dir.glob("trial-*.can.log"))
+    assert names == ["trial-0000.can.log", "trial-0001.can.log"]
+    # Trial 1's file starts with its reset: commands to the motors, not the enable sequence.
+    second = list(can_lib.LogReader(run_dir / "trial-0001.can.log"))
+    assert len(second) > 2 * 1000
+    enter = bytes.fromhex("FFFFFFFFFFFFFFFC")
+    assert not any(bytes(m.data) == enter for m in second if not m.is_rx)
+
+
+def test_a_stop_as_the_reset_ends_is_braked_and_recorded_as_stopped(tmp_path):
+    # The signal comes after the settle's last check of the flag: the reset itself succeeded.
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, on_notice=lambda text: None)
+            reset = seq.reset
+
+            def reset_then_signal() -> str | None:
+                failure = reset()
+                seq.stop.set("stopped by SIGINT", 2)
+                return failure
+
+            seq.reset = reset_then_signal
+            result = seq.run(seq.learner.first_plan())
+        document = orjson.loads((logger.run_dir / "run.json").read_bytes())
+    assert result.reason == "stopped by SIGINT" and result.trials == 0
+    reset_stop, end_stop = document["stops"]
+    assert (reset_stop["trial"], reset_stop["phase"], reset_stop["why"]) == (0, "reset", "stopped")
+    assert (end_stop["phase"], end_stop["why"]) == ("end", "end of run: stopped by SIGINT")
