@@ -19,13 +19,13 @@ import numpy as np
 import orjson
 import pytest
 
+from runtime import motion
 from runtime.config import RunConfig, load_config
 from runtime.errors import EXIT_SAFETY
 from runtime.hardware import build_driver
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
 from runtime.loop import LockstepClock, Loop
-from runtime import motion
 from runtime.preflight import desired_path, holding_torque, joint_inertia
 from runtime.sequencer import SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
 
@@ -155,7 +155,7 @@ def test_a_fallback_to_the_best_plan_is_said_recorded_and_published(tmp_path):
     assert [p["trial"] for p in published] == [1, 2]
 
 
-# -- a stop request that is a fault -----------------------------------------------------------------
+# -- a stop request that is a fault ------------------------------------------------------------
 
 
 @pytest.mark.parametrize(("reason", "recorded"), [("log writer died", "log writer died"),
