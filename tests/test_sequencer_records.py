@@ -382,3 +382,22 @@ def test_a_stop_as_the_reset_ends_is_braked_and_recorded_as_stopped(tmp_path):
     reset_stop, end_stop = document["stops"]
     assert (reset_stop["trial"], reset_stop["phase"], reset_stop["why"]) == (0, "reset", "stopped")
     assert (end_stop["phase"], end_stop["why"]) == ("end", "end of run: stopped by SIGINT")
+
+
+def test_a_fault_in_the_converged_trials_log_ends_the_run_as_a_fault_not_converged(tmp_path):
+    # The log writer dies as the converging trial is written: the run stops through the fault
+    # path (exit 3), not as converged.
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+
+        def on_trial(summary: dict) -> None:
+            if summary["converged"]:
+                seq.stop.set("log writer died", fault=True)
+
+        seq.on_trial = on_trial
+        result = seq.run(seq.learner.first_plan())
+    assert result.summaries[-1]["converged"] is True
+    assert result.exit_code == EXIT_SAFETY and result.converged is False
+    assert result.reason == "log writer died"
