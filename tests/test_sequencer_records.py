@@ -136,7 +136,9 @@ def test_a_refused_plan_that_stops_the_run_is_recorded_published_and_not_said_tw
     assert names[k + 1:k + 3] == ["learning", "learning"]
     assert with_event["learning_event"] == {key: event[key] for key in event if key != "time"}
     assert "learning_event" not in without and without["trial"] == 0
-    assert names[-1] == "aborted" and status.states[-1][1]["abort_reason"] == result.reason
+    assert status.states[-1] == ("aborted", {**result.summaries[-1], "aborted": True,
+                                             "abort_reason": result.reason})
+    assert result.converged is False and len(result.summaries) == 1
 
 
 def test_a_fallback_to_the_best_plan_is_said_recorded_and_published(tmp_path):
