@@ -403,3 +403,61 @@ def test_a_fault_in_the_converged_trials_log_ends_the_run_as_a_fault_not_converg
     assert result.summaries[-1]["converged"] is True
     assert result.exit_code == EXIT_SAFETY and result.converged is False
     assert result.reason == "log writer died"
+
+
+class TelemetryRecorder(StatusRecorder):
+    """Also keeps each trial's record as the status telemetry is handed it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.records: list = []
+
+    def start_telemetry(self, record: object) -> None:
+        self.records.append(record)
+
+
+def test_a_trials_summary_carries_its_plans_peaks_and_drift_and_the_error_trend():
+    # Trial 0 complete; trial 1 stopped by a signal at its 300th tick (not complete: no trend).
+    cfg = load_config("default").replace(**{"learning.tolerance_deg": 1e-6})
+    status = TelemetryRecorder()
+    summaries: list[dict] = []
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, status=status, on_trial=summaries.append,
+                        on_notice=lambda text: None)
+        send, ticks = driver.send, [0]
+
+        def send_then_stop(*cmd) -> None:
+            send(*cmd)
+            if len(status.records) == 2 and status.states[-1][0] == "running":
+                ticks[0] += 1
+                if ticks[0] == 300:
+                    seq.stop.set("stopped by SIGTERM", 15)
+
+        driver.send = send_then_stop
+        seq.run(seq.learner.first_plan())
+    assert len(summaries) == 2 and summaries[1]["aborted"]
+    for summary, record in zip(summaries, status.records, strict=True):
+        plan = record.plan
+        assert summary["peak_feedforward"] == np.abs(plan.tau_ff).max(axis=0).tolist()
+        drift = np.abs(plan.q_ref - seq.desired.q).max(axis=0).tolist()
+        assert summary["reference_drift"] == drift and len(drift) == 2
+    assert summaries[0]["error_ratio"] == 1.0  # the first trial is the best so far
+    assert summaries[1]["error_ratio"] is None
+    assert max(summaries[1]["reference_drift"]) > 0  # trial 1 plays a learned plan
+
+
+def test_an_end_of_run_brake_that_fails_is_said_and_the_runs_result_kept():
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    notices: list[str] = []
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=notices.append)
+
+        def sensor_gone(state):
+            raise RuntimeError("sensor gone")
+
+        seq.on_trial = lambda summary: setattr(driver, "read", sensor_gone)
+        result = seq.run(seq.learner.first_plan(), max_trials=1, trials_requested=True)
+    assert result.exit_code == 0 and result.trials == 1
+    assert notices == ["the end-of-run brake failed: RuntimeError: sensor gone"]
