@@ -461,3 +461,34 @@ def test_an_end_of_run_brake_that_fails_is_said_and_the_runs_result_kept():
         result = seq.run(seq.learner.first_plan(), max_trials=1, trials_requested=True)
     assert result.exit_code == 0 and result.trials == 1
     assert notices == ["the end-of-run brake failed: RuntimeError: sensor gone"]
+
+
+def test_a_rollback_after_a_disturbed_trial_is_said_and_recorded_without_a_violation(tmp_path):
+    # From trial 1 on the arm is disturbed (its set-points pushed 0.2 rad off, as a payload
+    # change would): trial 1 is far worse than trial 0, and one such trial is a rollback.
+    cfg = load_config("default").replace(**{
+        "arm.plane": "horizontal", "learning.rollback_after": 1})
+    notices: list[str] = []
+    status = TelemetryRecorder()
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, status=status,
+                            on_notice=notices.append)
+            send = driver.send
+
+            def disturbed(q_ref, *rest) -> None:
+                trial_running = len(status.records) >= 2 and status.states[-1][0] == "running"
+                send(q_ref + 0.2 if trial_running else q_ref, *rest)
+
+            driver.send = disturbed
+            result = seq.run(seq.learner.first_plan(), max_trials=3, trials_requested=True,
+                             forever=True)
+        document = orjson.loads((logger.run_dir / "run.json").read_bytes())
+    assert result.trials == 3
+    (event,) = document["learning_events"]
+    assert {k: v for k, v in event.items() if k != "time"} == {
+        "trial": 2, "event": "rollback", "plan_from_trial": 0, "violation": None,
+        "reason": "1 trials in a row worse than twice trial 0's error: back to its plan"}
+    assert f"trial 2: rollback: {event['reason']}" in notices
+    assert status.records[2].plan.equals(status.records[0].plan)  # trial 0's plan again
