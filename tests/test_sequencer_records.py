@@ -492,3 +492,15 @@ def test_a_rollback_after_a_disturbed_trial_is_said_and_recorded_without_a_viola
         "reason": "1 trials in a row worse than twice trial 0's error: back to its plan"}
     assert f"trial 2: rollback: {event['reason']}" in notices
     assert status.records[2].plan.equals(status.records[0].plan)  # trial 0's plan again
+
+
+def test_an_aborted_trials_file_carries_the_stop_that_followed_it(tmp_path):
+    from runtime.logs.reader import read_trial
+
+    cfg = load_config("default").replace(**{"safety.envelope_deg": 0.05})
+    result, document, _, _ = run_logged(tmp_path, cfg)
+    assert result.exit_code == EXIT_SAFETY
+    (path,) = (tmp_path / "run").glob("trial-0000.mcap")
+    trial_stop = document["stops"][0]
+    assert read_trial(path).brake == {k: v for k, v in trial_stop.items()
+                                      if k not in ("time", "trial", "phase")}
