@@ -1,0 +1,382 @@
+"""The emulator of an arm on several buses (``drivers.can.emulator``): one ``SharedArm`` behind
+a ``MotorEmulator`` per bus, each motor geared to its joint, and how the config builds them.
+
+The emulators serve in process (``connect``: the frames they send are collected here), with
+``RotorPlant`` (independent rotors, a law checked by hand below) behind them, so every number is
+the firmware's and the mapping's, not a physics engine's.
+"""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+import pytest
+
+from drivers.can.config import CanBusConfig, EmulatorFaults, MitCanConfig
+from drivers.can.emulator import (
+    BusView,
+    MotorEmulator,
+    RotorPlant,
+    SharedArm,
+    bus_emulator_for,
+    bus_faults,
+    emulator_for,
+    shared_arm,
+)
+from drivers.can.mapping import JointMapping
+from drivers.can.mit import (
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    pack_command,
+    resolve_model,
+    unpack_reply,
+)
+
+PERIOD = 0.001
+MODELS = ["AK80-9", "AK80-9", "AK10-9"]
+# Joint 0 on bus 0; joints 1 and 2 on bus 1. Every joint mapped differently.
+D, OFF, G = [1, -1, 1], [0.1, -0.2, 0.0], [2.0, 1.0, 3.0]
+
+
+class CountingPlant(RotorPlant):
+    """Rotors that count their steps and closes."""
+
+    def __init__(self, joints: int) -> None:
+        super().__init__(joints, PERIOD, inertia=0.05, torque_limit=100.0, substeps=1)
+        self.steps: list[np.ndarray] = []
+        self.closed = 0
+
+    def step(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:  # type: ignore[override]
+        self.steps.append(np.array([q_ref, qd_ref, kp, kd, tau_ff], float))
+        super().step(q_ref, qd_ref, kp, kd, tau_ff)
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def settings(**over: object) -> MitCanConfig:
+    base: dict[str, object] = dict(
+        buses=[CanBusConfig(channel="a", motor_ids=[1]), CanBusConfig(channel="b",
+                                                                      motor_ids=[1, 2])],
+        models=MODELS, direction=D, zero_offset=OFF, gear_ratio=G,
+    )
+    base.update(over)
+    return MitCanConfig(**base)  # type: ignore[arg-type]
+
+
+class Rig:
+    """Two in-process emulators (buses 0 and 1) in front of one arm; what each sends."""
+
+    def __init__(self, mode: str = "lockstep", **over: object) -> None:
+        self.settings = settings(**over)
+        self.plant = CountingPlant(3)
+        self.arm = shared_arm(self.settings, self.plant, mode=mode)
+        self.sent: list[list[can.Message]] = [[], []]
+        self.emulators = []
+        for b in range(2):
+            emu = bus_emulator_for(self.settings, self.arm, b, None, mode=mode)
+            emu.connect(self.sent[b].append)
+            self.emulators.append(emu.start())
+
+    def send(self, b: int, motor_id: int, data: bytes) -> None:
+        self.emulators[b].handle(can.Message(arbitration_id=motor_id, data=data,
+                                             is_extended_id=False))
+
+    def replies(self, b: int) -> list[tuple[int, float, float, float]]:
+        out = [unpack_reply(bytes(m.data), MODELS[self.joint_of(b, m.data[0])])
+               for m in self.sent[b]]
+        self.sent[b].clear()
+        return out
+
+    @staticmethod
+    def joint_of(b: int, motor_id: int) -> int:
+        return 0 if b == 0 else motor_id
+
+    def stop(self) -> None:
+        for emu in self.emulators:
+            emu.stop()
+
+
+def test_the_arm_steps_once_when_every_motor_on_every_bus_has_its_command():
+    rig = Rig()
+    try:
+        for b, m in ((0, 1), (1, 1), (1, 2)):
+            rig.send(b, m, ENTER_MOTOR_MODE)
+        rig.replies(0), rig.replies(1)
+        commands = {  # motor terms: (p, v, kp, kd, t)
+            (0, 1): (0.5, 0.0, 20.0, 1.0, 0.4),
+            (1, 1): (-0.3, 0.2, 30.0, 0.5, 0.0),
+            (1, 2): (0.9, 0.0, 9.0, 0.9, -0.6),
+        }
+        rig.send(0, 1, pack_command(*commands[(0, 1)], MODELS[0]))
+        assert rig.arm.ticks == 0 and rig.sent == [[], []]  # bus 1 has not commanded yet
+        rig.send(1, 1, pack_command(*commands[(1, 1)], MODELS[1]))
+        assert rig.arm.ticks == 0 and rig.sent == [[], []]  # nor has bus 1's second motor
+        rig.send(1, 2, pack_command(*commands[(1, 2)], MODELS[2]))
+        assert rig.arm.ticks == 1 and len(rig.plant.steps) == 1
+        assert [len(s) for s in rig.sent] == [1, 2]  # then every bus answers its commands
+        assert [e.stats.ticks for e in rig.emulators] == [1, 1]
+        # The plant got the motors' law in joint terms: q_ref = d p / g + o, kp g^2, t d g.
+        step = rig.plant.steps[0]
+        decoded = [rig.emulators[b].command_of(m) for b, m in ((0, 1), (1, 1), (1, 2))]
+        p, v, kp, kd, t = (np.array(x) for x in zip(*decoded, strict=True))
+        d, o, g = np.array(D, float), np.array(OFF), np.array(G)
+        np.testing.assert_allclose(step[0], d * p / g + o)
+        np.testing.assert_allclose(step[1], d * v / g)
+        np.testing.assert_allclose(step[2], kp * g**2)
+        np.testing.assert_allclose(step[3], kd * g**2)
+        np.testing.assert_allclose(step[4], t * d * g)
+        # The replies carry the state after the step, in each motor's terms.
+        q, qd, tau = rig.arm.joint_state()
+        assert np.any(qd != 0.0)
+        replies = {(0, 1): rig.replies(0)[0]}
+        for r in rig.replies(1):
+            replies[(1, r[0])] = r
+        for j, key in enumerate(((0, 1), (1, 1), (1, 2))):
+            ranges = resolve_model(MODELS[j])
+            _, p_m, v_m, t_m = replies[key]
+            assert p_m == pytest.approx(d[j] * g[j] * (q[j] - o[j]), abs=2 * ranges.p_max / 65535)
+            assert v_m == pytest.approx(d[j] * g[j] * qd[j], abs=2 * ranges.v_max / 4095)
+            assert t_m == pytest.approx(d[j] * tau[j] / g[j], abs=2 * ranges.t_max / 4095)
+        # A second tick: again only once all three are in.
+        rig.send(1, 2, pack_command(*commands[(1, 2)], MODELS[2]))
+        rig.send(1, 1, pack_command(*commands[(1, 1)], MODELS[1]))
+        assert rig.arm.ticks == 1
+        rig.send(0, 1, pack_command(*commands[(0, 1)], MODELS[0]))
+        assert rig.arm.ticks == 2
+    finally:
+        rig.stop()
+    assert rig.plant.closed == 1  # closed once, when the last view closed
+
+
+def test_a_joint_state_set_through_one_bus_is_its_motors_positions_and_the_others_stay():
+    rig = Rig()
+    try:
+        rig.emulators[0].set_state([0.0])
+        rig.emulators[1].set_state([0.4, -0.9], [0.5, 1.5])
+        q, qd, _ = rig.arm.joint_state()
+        # bus 1's motors at 0.4 and -0.9 rad: joints d q_m / g + o
+        np.testing.assert_allclose(q, [0.1, -0.4 - 0.2, -0.3])
+        np.testing.assert_allclose(qd, [0.0, -0.5, 0.5])
+        # Each bus reads its own motors' state, in motor terms.
+        q_m, qd_m, _ = rig.emulators[1].plant_state()
+        np.testing.assert_allclose(q_m, [0.4, -0.9])
+        np.testing.assert_allclose(qd_m, [0.5, 1.5])
+        q0, _, _ = rig.emulators[0].plant_state()
+        np.testing.assert_allclose(q0, [0.0])
+        # Setting bus 0's motor leaves bus 1's joints where they are.
+        rig.emulators[0].set_state([0.6])
+        q, _, _ = rig.arm.joint_state()
+        np.testing.assert_allclose(q, [0.4, -0.6, -0.3])
+    finally:
+        rig.stop()
+
+
+def test_in_real_time_the_arm_steps_when_every_bus_clock_ticked_once():
+    plant = CountingPlant(3)
+    mapping = JointMapping(D, OFF, G)
+    arm = SharedArm(plant, mapping, [slice(0, 1), slice(1, 3)], mode="realtime")
+    first, second = arm.views
+    assert isinstance(first, BusView) and first.joints == slice(0, 1) and second.index == 1
+    assert first.period == second.period == PERIOD
+    first.step(np.array([0.2]), np.array([0.0]), np.array([10.0]), np.array([1.0]),
+               np.array([0.0]))
+    first.step(np.array([0.2]), np.array([0.0]), np.array([10.0]), np.array([1.0]),
+               np.array([0.0]))
+    assert arm.ticks == 0 and plant.steps == []  # one bus twice is not every bus
+    second.step(np.array([0.3, 0.6]), np.array([0.1, 0.0]), np.array([4.0, 1.0]),
+                np.array([0.5, 0.1]), np.array([1.0, 2.0]))
+    assert arm.ticks == 1
+    np.testing.assert_allclose(plant.steps[0], [
+        [0.2 / 2 + 0.1, -0.3 - 0.2, 0.2], [0.0, -0.1, 0.0], [40.0, 4.0, 9.0],
+        [4.0, 0.5, 0.9], [0.0, -1.0, 6.0]])
+    second.step(np.array([0.3, 0.6]), np.array([0.1, 0.0]), np.array([4.0, 1.0]),
+                np.array([0.5, 0.1]), np.array([1.0, 2.0]))
+    assert arm.ticks == 1  # the ready set was cleared by the step
+    first.close()
+    assert plant.closed == 0 and not arm.closed
+    second.close()
+    assert plant.closed == 1 and arm.closed
+
+
+def test_each_view_reads_its_own_joints_in_its_motors_terms():
+    plant = CountingPlant(3)
+    plant.reset_state(np.array([0.35, 0.5, -0.2]), np.array([1.0, -2.0, 0.5]))
+    arm = SharedArm(plant, JointMapping(D, OFF, G), [slice(0, 1), slice(1, 3)], mode="lockstep")
+    q, qd, tau = np.zeros(1), np.zeros(1), np.zeros(1)
+    arm.views[0].read(q, qd, tau)
+    np.testing.assert_allclose([q[0], qd[0]], [2.0 * (0.35 - 0.1), 2.0])
+    q2, qd2, tau2 = np.zeros(2), np.zeros(2), np.zeros(2)
+    arm.views[1].read(q2, qd2, tau2)
+    np.testing.assert_allclose(q2, [-(0.5 + 0.2), 3.0 * -0.2])
+    np.testing.assert_allclose(qd2, [2.0, 1.5])
+    # joint_state gives copies: changing them changes nothing
+    state = arm.joint_state()
+    state[0][:] = 99.0
+    assert arm.joint_state()[0][0] == pytest.approx(0.35)
+
+
+def test_the_emulator_of_a_bus_has_its_motors_and_the_config_settings():
+    mc = settings(host_id=5, reply_length=6, command_timeout_ms=40, temperature_c=55,
+                  faults=EmulatorFaults(drop=0.5, bus=2))
+    arm = shared_arm(mc, CountingPlant(3))
+    assert arm.mode == "lockstep" and [v.joints for v in arm.views] == [slice(0, 1),
+                                                                          slice(1, 3)]
+    assert arm.mapping.gear_ratio.tolist() == G and arm.mapping.zero_offset.tolist() == OFF
+    first = bus_emulator_for(mc, arm, 0, None)
+    second = bus_emulator_for(mc, arm, 1, None)
+    assert first.motor_ids == [1] and second.motor_ids == [1, 2]
+    assert first.ranges == [resolve_model("AK80-9")]
+    assert second.ranges == [resolve_model("AK80-9"), resolve_model("AK10-9")]
+    for emu in (first, second):
+        assert emu.mode == "lockstep" and emu.host_id == 5 and emu.reply_length == 6
+        assert emu.command_timeout_s == pytest.approx(0.04) and emu.temperature_c == 55
+    assert first.plant is arm.views[0] and second.plant is arm.views[1]
+    assert first._drop == 0.0 and second._drop == 0.5  # faults only on bus 2 (from 1)
+    real = shared_arm(mc, CountingPlant(3), mode="realtime")
+    assert real.mode == "realtime"
+    assert bus_emulator_for(mc, real, 1, None, mode="realtime").mode == "realtime"
+    assert shared_arm(settings(emulator_mode="realtime"), CountingPlant(3)).mode == "realtime"
+
+
+@pytest.mark.parametrize(("bus", "injecting"), [(0, [True, True, True]),
+                                                (1, [True, False, False]),
+                                                (3, [False, False, True])])
+def test_faults_are_injected_on_the_bus_they_name_or_on_every_bus(bus, injecting):
+    faults = EmulatorFaults(drop=0.1, bus=bus)
+    mc = MitCanConfig(buses=[CanBusConfig(motor_ids=[1])] * 3, models=["AK80-9"] * 3,
+                      faults=faults)
+    got = [bus_faults(mc, b) for b in range(3)]
+    assert [f is faults for f in got] == injecting
+    assert all(f is None for f, on in zip(got, injecting, strict=True) if not on)
+
+
+def test_emulator_for_closes_the_plant_it_cannot_emulate():
+    plant = CountingPlant(2)
+    with pytest.raises(ValueError, match="mode must be one of"):
+        emulator_for(MitCanConfig(), plant, None, mode="sometimes")
+    assert plant.closed == 1
+    plant = CountingPlant(2)
+    emu = emulator_for(MitCanConfig(host_id=3, temperature_c=41), plant, None)
+    assert emu.motor_ids == [1, 2] and emu.host_id == 3 and emu.temperature_c == 41
+    assert plant.closed == 0
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"mode": "fast"}, r"^mode must be one of \('lockstep', 'realtime'\), got 'fast'$"),
+    ({"reply_length": 7}, r"^reply_length must be 6 or 8, got 7$"),
+    ({"motor_ids": [1, 1]}, r"^one model per motor, and motor ids must be unique$"),
+    ({"motor_ids": [1]}, r"^one model per motor"),
+])
+def test_a_malformed_emulator_is_refused(kwargs, message):
+    args = {"motor_ids": [1, 2], **kwargs}
+    ids = args.pop("motor_ids")
+    with pytest.raises(ValueError, match=message):
+        MotorEmulator(None, ids, ["AK80-9", "AK80-9"], RotorPlant(2, PERIOD), **args)
+
+
+def test_an_emulator_on_a_bus_of_its_own_cannot_also_serve_in_process():
+    bus = can.Bus(interface="virtual", channel="spec-own-bus")
+    emu = MotorEmulator(bus, [1], ["AK80-9"], RotorPlant(1, PERIOD))
+    try:
+        with pytest.raises(ValueError, match="answers on a bus of its own"):
+            emu.connect(lambda msg: None)
+    finally:
+        emu.stop()
+
+
+def test_in_process_lockstep_is_alive_from_start_to_stop():
+    plant = CountingPlant(1)
+    emu = MotorEmulator(None, [1], ["AK80-9"], plant)
+    sent: list[can.Message] = []
+    emu.connect(sent.append)
+    assert not emu.alive
+    assert emu.start() is emu and emu.alive and emu._thread is None  # no thread in lockstep
+    emu.handle(can.Message(arbitration_id=1, data=ENTER_MOTOR_MODE, is_extended_id=False))
+    assert emu.handled == 1 and emu.wait_handled(1, 0.01) and not emu.wait_handled(2, 0.01)
+    assert len(sent) == 1 and emu.stats.replies == 1 and emu.stats.specials == 1
+    emu.stop()
+    assert not emu.alive and plant.closed == 1
+    emu.stop()  # twice is fine
+
+
+def test_exit_motor_mode_forgets_the_command_and_a_faulted_motor_stops_driving():
+    plant = CountingPlant(2)
+    emu = MotorEmulator(None, [1, 2], ["AK80-9", "AK80-9"], plant)
+    sent: list[can.Message] = []
+    emu.connect(sent.append)
+    emu.start()
+    try:
+        for m in (1, 2):
+            emu.handle(can.Message(arbitration_id=m, data=ENTER_MOTOR_MODE, is_extended_id=False))
+        frame = pack_command(0.5, 0.0, 10.0, 1.0, 0.2, "AK80-9")
+        emu.set_error(2, 7, after_ticks=2)
+        for _ in range(3):
+            for m in (1, 2):
+                emu.handle(can.Message(arbitration_id=m, data=frame, is_extended_id=False))
+        assert emu.stats.ticks == 3
+        # motor 2 faulted at the second tick: out of motor mode, its command forgotten
+        assert not emu.in_motor_mode(2) and emu.command_of(2) == (0.0,) * 5
+        assert emu.in_motor_mode(1) and emu.command_of(1)[0] == pytest.approx(0.5, abs=1e-3)
+        assert plant.steps[-1][2][1] == 0.0 and plant.steps[-1][2][0] > 0  # kp: 0 for motor 2
+        assert [m.data[7] for m in sent[-2:]] == [0, 7]
+        emu.handle(can.Message(arbitration_id=1, data=EXIT_MOTOR_MODE, is_extended_id=False))
+        assert not emu.in_motor_mode(1) and emu.command_of(1) == (0.0,) * 5
+    finally:
+        emu.stop()
+
+
+def test_fault_fractions_change_at_run_time_and_silence_lifts():
+    emu = MotorEmulator(None, [1], ["AK80-9"], RotorPlant(1, PERIOD),
+                        faults=EmulatorFaults(seed=3))
+    sent: list[can.Message] = []
+    emu.connect(sent.append)
+    emu.start()
+    frame = pack_command(0.0, 0.0, 0.0, 0.0, 0.0, "AK80-9")
+
+    def ticks(n: int) -> None:
+        for _ in range(n):
+            emu.handle(can.Message(arbitration_id=1, data=frame, is_extended_id=False))
+
+    try:
+        emu.set_faults(drop=1.0)
+        ticks(5)
+        assert sent == [] and emu.stats.dropped == 5
+        emu.set_faults(drop=0.0, corrupt=1.0)
+        ticks(5)
+        assert len(sent) == 5 and emu.stats.corrupted == 5
+        assert all(len(m.data) < 8 or m.data[0] != 1 for m in sent)
+        sent.clear()
+        emu.set_faults(corrupt=0.0, delay=1.0)
+        ticks(3)  # lockstep: each delayed reply goes out at the next tick, ahead of its own
+        assert emu.stats.delayed == 3 and len(sent) == 2
+        emu.set_faults(delay=0.0)
+        ticks(1)
+        assert len(sent) == 4 and emu.stats.delayed == 3
+        sent.clear()
+        emu.set_silent()  # every motor
+        ticks(2)
+        assert sent == [] and emu.stats.silenced == 2
+        emu.set_silent(1, silent=False)
+        ticks(1)
+        assert len(sent) == 1
+    finally:
+        emu.stop()
+
+
+def test_rotor_plant_follows_its_law_and_clamps_at_its_limit():
+    plant = RotorPlant(2, 0.01, inertia=0.5, torque_limit=[1.0, 100.0], substeps=2)
+    plant.reset_state(np.array([0.0, 1.0]), np.array([0.0, 0.0]))
+    plant.step(np.array([10.0, 1.0]), np.zeros(2), np.array([10.0, 0.0]), np.zeros(2),
+               np.array([0.0, 3.0]))
+    q, qd, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    plant.read(q, qd, tau)
+    dt = 0.005
+    # Joint 0: 100 N m asked, 1 N m given (clamped); joint 1: 3 N m feedforward.
+    np.testing.assert_allclose(tau, [1.0, 3.0])
+    np.testing.assert_allclose(qd, [2 * dt * 1.0 / 0.5, 2 * dt * 3.0 / 0.5])
+    np.testing.assert_allclose(q, [dt * dt * 2.0 * (1 + 2), 1.0 + dt * dt * 6.0 * (1 + 2)])
+    plant.reset_state(np.array([0.5, 0.5]), np.array([0.0, 0.0]))
+    plant.read(q, qd, tau)
+    np.testing.assert_allclose(np.concatenate([q, qd, tau]), [0.5, 0.5, 0, 0, 0, 0])
+    plant.close()
