@@ -11,10 +11,12 @@ from __future__ import annotations
 import can
 import pytest
 
+from drivers.base import JointState
 from drivers.can.config import CanBusConfig, MitCanConfig
 from drivers.can.driver import open_bus, python_can_config, resolve_bus, with_bus_override
 from drivers.can.emulator_bus import EmulatorBus
 from drivers.can.framelog import FrameLog, RecordingBus
+from drivers.can.mit import pack_command, pack_reply
 from drivers.errors import BadInput, ConfigError, DriverFault
 from runtime.hardware import build_driver
 from tests.test_can_buses import MAPPED, hold, two_buses
@@ -308,10 +310,185 @@ def test_after_a_fault_on_one_bus_the_other_bus_motor_is_still_commanded():
     finally:
         for tap in taps:
             tap.shutdown()
-    from drivers.can.mit import pack_command
-
     # bus 1's motor: the command written; bus 2's (lost): damping at its own position
     assert sent[0] == [pack_command(0.25, 0.0, 30.0, 2.0, 0.0, "AK10-9")]
     damping = float(driver.damping_kd[1])
     assert len(sent[1]) == 1 and sent[1][0][3:] == pack_command(
         0.0, 0.0, 0.0, damping, 0.0, "AK80-9")[3:]
+
+
+def test_a_malformed_python_can_configuration_file_is_one_line_naming_the_bus(canless):
+    from pathlib import Path
+
+    (Path.home() / ".canrc").write_text(
+        "[default]\ninterface = virtual\nchannel = rc0\nport = abc\n")
+    with pytest.raises(BadInput) as error:
+        resolve_bus(MitCanConfig(emulator=False))
+    assert str(error.value) == (
+        "driver.mit_can: python-can's configuration: Port config must be a number!")
+    with pytest.raises(BadInput, match=r"^driver.mit_can.buses\[0\]: python-can's "
+                                       r"configuration: Port config must be a number!$"):
+        resolve_bus(real(CanBusConfig("virtual", "a", 0, [1]), CanBusConfig("", "", 0, [2])))
+
+
+# -- enable: any of the three rounds answered counts ------------------------------------------
+
+
+@pytest.mark.parametrize("answered", [(0,), (1,), (2,), (0, 2), ()])
+def test_enable_needs_each_motor_to_answer_one_of_its_three_rounds(answered):
+    cfg, channels = two_buses()
+    driver = build_driver(cfg)
+    with driver:
+        second = driver.emulators[1]
+        handle = second.handle
+        calls = [0]
+
+        def only_some_rounds(msg: can.Message) -> None:
+            second.set_silent(1, silent=calls[0] < 3 and calls[0] not in answered)
+            calls[0] += 1
+            handle(msg)
+
+        second.handle = only_some_rounds  # type: ignore[method-assign]
+        if answered:
+            driver.enable()
+            assert driver.fault is None
+            driver.write(hold((0.0, 0.0)))
+            assert driver.missed_replies == 0
+            driver.disable()
+            return
+        with pytest.raises(DriverFault) as fault:
+            driver.enable()
+    assert str(fault.value) == (
+        f"mit-can: motor 1 (id 0x001) on malc-emulator:{channels[1]} does not answer")
+
+
+# -- after a fault: the degraded mode ---------------------------------------------------------
+
+
+def frames_of(taps: list[can.Bus]) -> list[list[bytes]]:
+    return [[bytes(m.data) for m in iter(lambda t=t: t.recv(0.0), None)
+             if m.arbitration_id == 1] for t in taps]
+
+
+def test_the_motors_lost_at_a_fault_are_those_past_the_watchdog_not_those_at_it():
+    cfg, _ = two_buses(**{"max_missed": 3, "max_late_fraction": 1.0})
+    driver = build_driver(cfg)
+    with driver:
+        driver.enable()
+        first, second = driver.emulators
+        first.set_silent(1)
+        driver.write(hold((0.0, 0.0)))
+        second.set_silent(1)  # one tick later: at the watchdog's limit when the first is past
+        with pytest.raises(DriverFault, match=r"^mit-can: motor 1 on malc-emulator:bus-a-"):
+            for _ in range(3):
+                driver.write(hold((0.0, 0.0)))
+        assert driver.lost_joints == (0,)
+        # In the degraded mode the second joins once past the limit, not at it.
+        driver.write(hold((0.0, 0.0)))
+        assert driver.lost_joints == (0, 1)
+        driver.disable()
+
+
+def test_in_the_degraded_mode_a_motor_at_the_watchdogs_limit_is_not_yet_lost():
+    cfg, _ = two_buses(**{"max_missed": 2, "max_late_fraction": 1.0})
+    driver = build_driver(cfg)
+    with driver:
+        driver.enable()
+        first, second = driver.emulators
+        first.set_silent(1)
+        with pytest.raises(DriverFault):
+            for _ in range(3):
+                driver.write(hold((0.0, 0.0)))
+        assert driver.lost_joints == (0,)
+        second.set_silent(1)
+        for _ in range(2):
+            driver.write(hold((0.0, 0.0)))  # 2 missed in a row: at max_missed
+        assert driver.lost_joints == (0,)
+        driver.write(hold((0.0, 0.0)))  # 3: past it
+        assert driver.lost_joints == (0, 1)
+        driver.disable()
+
+
+def test_in_the_degraded_mode_a_motor_reporting_an_error_is_lost_at_once_without_raising():
+    cfg, channels = two_buses(**{"max_missed": 2, "max_late_fraction": 1.0})
+    driver = build_driver(cfg)
+    taps = [can.Bus(interface="virtual", channel=c) for c in channels]
+    try:
+        with driver:
+            driver.enable()
+            first, second = driver.emulators
+            first.set_silent(1)
+            with pytest.raises(DriverFault):
+                for _ in range(3):
+                    driver.write(hold((0.0, 0.0)))
+            second.set_error(1, 2)
+            driver.write(hold((0.0, 0.3)))  # the error comes back in this tick's reply
+            assert driver.lost_joints == (0, 1)
+            frames_of(taps)
+            driver.write(hold((0.0, 0.3)))
+            sent = frames_of(taps)
+            driver.disable()
+    finally:
+        for tap in taps:
+            tap.shutdown()
+    damping = float(driver.damping_kd[1])
+    assert sent[1][0][3:] == pack_command(0.0, 0.0, 0.0, damping, 0.0, "AK80-9")[3:]
+
+
+def test_a_command_not_finite_after_a_fault_damps_every_motor_where_it_is():
+    cfg, channels = two_buses(MAPPED, **{"max_missed": 2, "max_late_fraction": 1.0})
+    driver = build_driver(cfg)
+    taps = [can.Bus(interface="virtual", channel=c) for c in channels]
+    state = JointState.zeros(2)
+    try:
+        with driver:
+            driver.enable()
+            for _ in range(300):
+                driver.write(hold((0.3, 0.4)))
+            driver.emulators[1].set_silent(1)
+            with pytest.raises(DriverFault):
+                for _ in range(3):
+                    driver.write(hold((0.3, 0.4)))
+            driver.emulators[1].set_silent(1, silent=False)
+            driver.read(state)
+            frames_of(taps)
+            bad = hold((float("nan"), 0.4))
+            driver.write(bad)  # no raise in the degraded mode
+            sent = frames_of(taps)
+            driver.disable()
+    finally:
+        for tap in taps:
+            tap.shutdown()
+    # Both motors: hold where the joint is, no stiffness, damping only (motor terms).
+    models = ("AK10-9", "AK80-9")
+    motor_q = [state.q[0], -2.0 * (state.q[1] - 0.1)]  # MAPPED: d -1, g 2, offset 0.1
+    gains = [1.0, 0.25]
+    for b in range(2):
+        kd = float(driver.damping_kd[b]) * gains[b]
+        assert sent[b] == [pack_command(motor_q[b], 0.0, 0.0, kd, 0.0, models[b])], b
+
+
+def test_a_reply_queued_before_a_tick_is_a_late_reply_that_updates_the_state():
+    cfg, channels = two_buses()
+    driver = build_driver(cfg)
+    node = can.Bus(interface="virtual", channel=channels[0])
+    state = JointState.zeros(2)
+    try:
+        with driver:
+            driver.enable()
+            driver.write(hold((0.0, 0.0)))
+            assert driver.late_replies == 0
+            node.send(can.Message(arbitration_id=0, data=pack_reply(1, 0.7, 0.0, 0.0, "AK10-9"),
+                                  is_extended_id=False))
+            driver.write(hold((0.0, 0.0)))
+            assert driver.late_replies == 1 and driver.missed_replies == 0
+            for _ in range(2):
+                node.send(can.Message(arbitration_id=0, data=pack_reply(
+                    1, 0.7, 0.0, 0.0, "AK10-9"), is_extended_id=False))
+            driver.write(hold((0.0, 0.0)))
+            assert driver.late_replies == 3
+            driver.read(state)
+            driver.disable()
+    finally:
+        node.shutdown()
+    assert abs(state.q[0]) < 0.01  # the tick's own reply, after the late ones, wins
