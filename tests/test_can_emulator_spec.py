@@ -8,6 +8,8 @@ the firmware's and the mapping's, not a physics engine's.
 
 from __future__ import annotations
 
+import time
+
 import can
 import numpy as np
 import pytest
@@ -380,3 +382,107 @@ def test_rotor_plant_follows_its_law_and_clamps_at_its_limit():
     plant.read(q, qd, tau)
     np.testing.assert_allclose(np.concatenate([q, qd, tau]), [0.5, 0.5, 0, 0, 0, 0])
     plant.close()
+
+
+# -- one emulator, in process: what goes out on the wire ---------------------------------------
+
+
+def in_process(**kwargs: object) -> tuple[MotorEmulator, list[can.Message]]:
+    args: dict[str, object] = {"motor_ids": [1, 2], "models": ["AK80-9", "AK10-9"]}
+    args.update(kwargs)
+    ids, models = args.pop("motor_ids"), args.pop("models")
+    emu = MotorEmulator(None, ids, models, RotorPlant(len(ids), PERIOD),  # type: ignore[arg-type]
+                        **args)  # type: ignore[arg-type]
+    sent: list[can.Message] = []
+    emu.connect(sent.append)
+    emu.start()
+    return emu, sent
+
+
+def frame(motor_id: int, data: bytes, **kwargs: object) -> can.Message:
+    return can.Message(arbitration_id=motor_id, data=data, is_extended_id=False, **kwargs)
+
+
+def test_replies_are_on_the_host_id_six_bytes_or_eight_with_temperature_and_error():
+    emu, sent = in_process(host_id=0x10, temperature_c=47)
+    try:
+        emu.handle(frame(2, ENTER_MOTOR_MODE))
+        reply = sent[-1]
+        assert reply.arbitration_id == 0x10 and not reply.is_extended_id
+        assert len(reply.data) == 8 and reply.data[0] == 2
+        assert reply.data[6] == 47 and reply.data[7] == 0
+    finally:
+        emu.stop()
+    emu, sent = in_process(reply_length=6)
+    try:
+        emu.handle(frame(1, ENTER_MOTOR_MODE))
+        assert len(sent[-1].data) == 6 and sent[-1].data[0] == 1
+    finally:
+        emu.stop()
+
+
+def test_frames_not_for_its_motors_or_not_data_frames_are_not_answered_nor_counted():
+    emu, sent = in_process()
+    try:
+        emu.handle(frame(3, ENTER_MOTOR_MODE))  # another motor
+        emu.handle(can.Message(arbitration_id=1, data=ENTER_MOTOR_MODE, is_extended_id=True))
+        emu.handle(frame(1, b"", is_remote_frame=True))
+        emu.handle(frame(1, ENTER_MOTOR_MODE, is_error_frame=True))
+        assert sent == [] and emu.stats.frames == 0 and emu.handled == 0
+        emu.handle(frame(1, ENTER_MOTOR_MODE[:7]))  # one of ours, the wrong length
+        assert sent == [] and emu.stats.frames == 1 and emu.stats.ignored == 1
+        assert emu.handled == 1 and not emu.in_motor_mode(1)
+        emu.handle(frame(1, ENTER_MOTOR_MODE))
+        assert len(sent) == 1 and emu.stats.frames == 2 and emu.stats.ignored == 1
+        assert emu.last_frame == {1: ENTER_MOTOR_MODE}
+    finally:
+        emu.stop()
+
+
+def test_a_corrupted_reply_is_short_or_routed_to_no_motor_of_this_bus():
+    emu, sent = in_process(motor_ids=[1, 2], faults=EmulatorFaults(corrupt=1.0, seed=5))
+    try:
+        for _ in range(40):
+            emu.handle(frame(1, ENTER_MOTOR_MODE))
+        short = [m for m in sent if len(m.data) < 8]
+        routed = [m for m in sent if len(m.data) == 8]
+        assert len(sent) == 40 == emu.stats.corrupted
+        assert short and routed
+        assert all(1 <= len(m.data) <= 5 for m in short)
+        assert {m.data[0] for m in routed} == {3}  # the lowest id no motor of this bus has
+    finally:
+        emu.stop()
+
+
+def test_the_zero_position_frame_makes_the_present_position_read_zero():
+    from drivers.can.mit import ZERO_POSITION
+
+    emu, sent = in_process()
+    try:
+        emu.set_state([1.5, -0.5])
+        emu.handle(frame(1, ZERO_POSITION))
+        assert unpack_reply(bytes(sent[-1].data), "AK80-9")[1] == pytest.approx(0.0, abs=1e-3)
+        emu.handle(frame(2, ENTER_MOTOR_MODE))
+        assert unpack_reply(bytes(sent[-1].data), "AK10-9")[1] == pytest.approx(-0.5, abs=1e-3)
+    finally:
+        emu.stop()
+
+
+def test_in_process_real_time_advances_on_its_own_clock_and_times_out_a_stale_command():
+    emu, sent = in_process(mode="realtime", command_timeout_s=0.02)
+    try:
+        assert emu.alive and emu._thread is not None
+        for m in (1, 2):
+            emu.handle(frame(m, ENTER_MOTOR_MODE))
+        emu.handle(frame(1, pack_command(1.0, 0.0, 20.0, 1.0, 0.0, "AK80-9")))
+        assert len(sent) == 3  # answered at once in real time
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and emu.stats.timeouts == 0:
+            time.sleep(0.01)
+        assert emu.stats.ticks > 10
+        # Only motor 1 had a command to forget: motor 2's zero command is no timeout.
+        assert emu.stats.timeouts == 1
+        assert emu.command_of(1) == (0.0,) * 5 and emu.in_motor_mode(1)
+    finally:
+        emu.stop()
+    assert not emu.alive
