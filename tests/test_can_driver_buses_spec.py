@@ -8,10 +8,14 @@ traffic), the emulator bus (``malc-emulator``) with one arm behind both buses.
 
 from __future__ import annotations
 
+import time
+import uuid
+
 import can
+import numpy as np
 import pytest
 
-from drivers.base import JointState
+from drivers.base import JointCommand, JointState
 from drivers.can.config import CanBusConfig, MitCanConfig
 from drivers.can.driver import open_bus, python_can_config, resolve_bus, with_bus_override
 from drivers.can.emulator_bus import EmulatorBus
@@ -492,3 +496,179 @@ def test_a_reply_queued_before_a_tick_is_a_late_reply_that_updates_the_state():
     finally:
         node.shutdown()
     assert abs(state.q[0]) < 0.01  # the tick's own reply, after the late ones, wins
+
+
+# -- enable, disable and sending, named per bus ------------------------------------------------
+
+
+def ids_3_and_5(**mit_can: object) -> tuple[object, list[str]]:
+    cfg, channels = two_buses(**mit_can)
+    return cfg.replace(**{"driver.mit_can.buses": [
+        {"channel": channels[0], "motor_ids": [3]},
+        {"channel": channels[1], "motor_ids": [5]}]}), channels
+
+
+def test_enable_names_every_silent_motor_and_the_fault_carries_the_first():
+    cfg, channels = ids_3_and_5(faults={"silent": [5], "bus": 2})
+    with pytest.raises(DriverFault) as fault, build_driver(cfg) as driver:
+        driver.enable()
+    assert (fault.value.motor_id, fault.value.joint) == (5, 1)
+    cfg, channels = ids_3_and_5(faults={"silent": [3, 5]})
+    with pytest.raises(DriverFault) as fault, build_driver(cfg) as driver:
+        driver.enable()
+    assert str(fault.value) == (
+        f"mit-can: motor 3 (id 0x003) on malc-emulator:{channels[0]}, motor 5 (id 0x005) on "
+        f"malc-emulator:{channels[1]} does not answer")
+    assert (fault.value.motor_id, fault.value.joint) == (3, 0)
+
+
+def iiwa(**mit_can: object):
+    from runtime.config import load_config
+
+    tag = uuid.uuid4().hex[:8]
+    cfg = load_config("iiwa-can-emulated")
+    buses = [{"channel": f"iiwa-{b}-{tag}", "motor_ids": list(bus.motor_ids)}
+             for b, bus in enumerate(cfg.driver.settings.buses)]
+    changes = {"driver.mit_can.buses": buses, "safety.damping_kd": [
+        1.0, 2.0, 3.0, 4.0, 0.5, 1.5, 2.5]}
+    changes.update({f"driver.mit_can.{k}": v for k, v in mit_can.items()})
+    return cfg.replace(**changes), [b["channel"] for b in buses]
+
+
+def test_disable_sends_each_motor_its_own_damping_on_a_bus_of_several_motors():
+    from drivers.can.mit import EXIT_MOTOR_MODE
+
+    cfg, channels = iiwa()
+    taps = [can.Bus(interface="virtual", channel=c) for c in channels]
+    try:
+        with build_driver(cfg) as driver:
+            driver.enable()
+            for t in taps:
+                list(iter(lambda t=t: t.recv(0.0), None))
+            driver.disable()
+            seen = [[m for m in iter(lambda t=t: t.recv(0.0), None) if m.arbitration_id != 0]
+                    for t in taps]
+            ranges, kd = driver.ranges, driver.damping_kd * driver.mapping.gain  # motor terms
+    finally:
+        for tap in taps:
+            tap.shutdown()
+    start = 0
+    for b, frames in enumerate(seen):
+        ids = list(cfg.driver.settings.buses[b].motor_ids)
+        damp = [(m, pack_command(0, 0, 0, float(kd[start + k]), 0, ranges[start + k]))
+                for k, m in enumerate(ids)]
+        exit_ = [(m, EXIT_MOTOR_MODE) for m in ids]
+        zero = [(m, pack_command(0, 0, 0, 0, 0, ranges[start + k])) for k, m in enumerate(ids)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in frames] == damp + exit_ + zero, b
+        start += len(ids)
+    assert len({f for _, f in damp}) == 3  # each of the second bus's motors its own
+
+
+def test_enable_again_after_a_run_finds_a_motor_that_went_silent_on_the_second_bus():
+    cfg, channels = iiwa()
+    with build_driver(cfg) as driver:
+        driver.enable()
+        command = JointCommand(*(np.zeros(7) for _ in range(2)), np.full(7, 50.0),
+                               np.full(7, 2.0), np.zeros(7))
+        for _ in range(3):
+            driver.write(command)
+        driver.disable()
+        driver.emulators[1].set_silent(2)  # joint 5
+        with pytest.raises(DriverFault) as fault:
+            driver.enable()
+    assert str(fault.value) == (
+        f"mit-can: motor 2 (id 0x002) on malc-emulator:{channels[1]} does not answer")
+    assert fault.value.joint == 5
+
+
+def test_a_frame_the_bus_cannot_send_is_a_fault_naming_the_motor_and_its_bus():
+    cfg, channels = ids_3_and_5()
+    with build_driver(cfg) as driver:
+        driver.enable()
+        driver.emulators[1].error = RuntimeError("gone")
+        with pytest.raises(DriverFault) as fault:
+            driver.write(hold((0.0, 0.0)))
+        driver.emulators[1].error = None
+        driver.disable()
+    assert str(fault.value) == (
+        f"mit-can: cannot send to motor 5 on malc-emulator:{channels[1]}: the motor emulator "
+        "failed: RuntimeError('gone')")
+    assert fault.value.motor_id == 5
+    assert isinstance(fault.value.__cause__, can.CanOperationError)
+
+
+def test_a_bus_whose_queue_stays_full_costs_a_send_at_most_ten_milliseconds():
+    cfg, channels = ids_3_and_5()
+    waits: list[float | None] = []
+
+    def full(msg: can.Message, timeout: float | None = None) -> None:
+        # python-can's contract: wait up to timeout (None: forever) for room, then raise.
+        waits.append(timeout)
+        time.sleep(2.0 if timeout is None else min(timeout, 2.0))
+        raise can.CanOperationError("Transmit buffer full")
+
+    with build_driver(cfg) as driver:
+        driver.enable()
+        bus = driver.can_buses[0]
+        bus.send = full  # type: ignore[method-assign]
+        start = time.monotonic()
+        with pytest.raises(DriverFault, match=r"Transmit buffer full"):
+            driver.write(hold((0.0, 0.0)))
+        spent = time.monotonic() - start
+        del bus.send
+        driver.disable()
+    assert waits == [0.01] and spent < 0.5
+
+
+def test_disable_sends_every_round_even_when_one_fails_and_raises_that_rounds_fault():
+    cfg, channels = ids_3_and_5()
+    with build_driver(cfg) as driver:
+        driver.enable()
+        bus = driver.can_buses[1]
+        real_send = bus.send
+        sent: list[bytes] = []
+
+        def first_fails(msg: can.Message, timeout: float | None = None) -> None:
+            if not sent:
+                sent.append(b"")
+                raise can.CanOperationError("bus off")
+            sent.append(bytes(msg.data))
+            real_send(msg, timeout=timeout)
+
+        bus.send = first_fails  # type: ignore[method-assign]
+        with pytest.raises(DriverFault) as fault:
+            driver.disable()
+    from drivers.can.mit import EXIT_MOTOR_MODE
+
+    assert str(fault.value) == (
+        f"mit-can: cannot send to motor 5 on malc-emulator:{channels[1]}: bus off")
+    assert sent[1:3] == [EXIT_MOTOR_MODE, pack_command(0, 0, 0, 0, 0, "AK80-9")]
+
+
+def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
+    # Real time, bus 2's replies 20 ms late (within the deadline): once bus 1's motor has
+    # answered, the driver waits on bus 2 alone, not polling bus 1 again and again.
+    cfg, _ = two_buses(**{"emulator_mode": "realtime", "reply_timeout_us": 100_000,
+                          "enable_timeout_ms": 1000, "max_late_fraction": 1.0,
+                          "command_timeout_ms": 0,
+                          "faults": {"delay": 1.0, "delay_us": 20_000, "bus": 2}})
+    cfg = cfg.replace(**{"loop.clock": "realtime"})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        time.sleep(0.05)
+        driver.write(hold((0.0, 0.0)))  # takes in what enable left late
+        bus = driver.can_buses[0]
+        calls = [0]
+        real_recv = bus.recv
+
+        def counted(timeout: float | None = None) -> can.Message | None:
+            calls[0] += 1
+            return real_recv(timeout=timeout)
+
+        bus.recv = counted  # type: ignore[method-assign]
+        driver.write(hold((0.0, 0.0)))
+        del bus.recv
+        missed = driver.missed_replies
+        driver.disable()
+    assert calls[0] <= 6, calls  # drained before, taken, drained after: not polled for 20 ms
+    assert missed <= 1
