@@ -261,7 +261,24 @@ def test_emulator_for_closes_the_plant_it_cannot_emulate():
     plant = CountingPlant(2)
     emu = emulator_for(MitCanConfig(host_id=3, temperature_c=41), plant, None)
     assert emu.motor_ids == [1, 2] and emu.host_id == 3 and emu.temperature_c == 41
+    assert emu.mode == "lockstep" and emu.reply_length == 8
+    assert emu.command_timeout_s == pytest.approx(0.1)
     assert plant.closed == 0
+    mc = MitCanConfig(motor_ids=[4, 6], models=["AK10-9", "AK80-9"], reply_length=6,
+                      command_timeout_ms=40, emulator_mode="realtime",
+                      faults=EmulatorFaults(drop=1.0))
+    emu = emulator_for(mc, CountingPlant(2), None, mode="lockstep")
+    assert emu.motor_ids == [4, 6] and emu.ranges == [resolve_model("AK10-9"),
+                                                      resolve_model("AK80-9")]
+    assert emu.mode == "lockstep" and emu.reply_length == 6
+    assert emu.command_timeout_s == pytest.approx(0.04)
+    assert emulator_for(mc, CountingPlant(2), None).mode == "realtime"
+    sent: list[can.Message] = []
+    emu.connect(sent.append)
+    emu.start()
+    emu.handle(can.Message(arbitration_id=4, data=ENTER_MOTOR_MODE, is_extended_id=False))
+    emu.stop()
+    assert sent == [] and emu.stats.dropped == 1  # the config's faults are injected
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
@@ -281,7 +298,7 @@ def test_an_emulator_on_a_bus_of_its_own_cannot_also_serve_in_process():
     bus = can.Bus(interface="virtual", channel="spec-own-bus")
     emu = MotorEmulator(bus, [1], ["AK80-9"], RotorPlant(1, PERIOD))
     try:
-        with pytest.raises(ValueError, match="answers on a bus of its own"):
+        with pytest.raises(ValueError, match=r"^this emulator answers on a bus of its own$"):
             emu.connect(lambda msg: None)
     finally:
         emu.stop()
@@ -486,3 +503,21 @@ def test_in_process_real_time_advances_on_its_own_clock_and_times_out_a_stale_co
     finally:
         emu.stop()
     assert not emu.alive
+
+
+def test_rotor_plant_damps_towards_a_velocity_and_clamps_both_ways():
+    plant = RotorPlant(2, 0.004)
+    assert plant.joints == 2 and plant.substeps == 4  # defaults: 0.01 kg m^2, 18 N m
+    plant.reset_state(np.zeros(2), np.array([0.0, 1.0]))
+    plant.step(np.zeros(2), np.array([2.0, 0.0]), np.zeros(2), np.array([1.0, 1.0]),
+               np.array([0.0, -100.0]))
+    q, qd, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    plant.read(q, qd, tau)
+    # Joint 0: kd (2 - qd) pulls it up; joint 1: -100 N m clamped to -18 at every substep.
+    dt, inertia = 0.001, 0.01
+    v0 = 0.0
+    for _ in range(4):
+        v0 += (2.0 - v0) * dt / inertia
+    assert qd[0] == pytest.approx(v0)
+    assert tau[1] == pytest.approx(-18.0)
+    assert qd[1] == pytest.approx(1.0 - 4 * 18.0 * dt / inertia)
