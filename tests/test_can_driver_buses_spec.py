@@ -672,3 +672,81 @@ def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
         driver.disable()
     assert calls[0] <= 6, calls  # drained before, taken, drained after: not polled for 20 ms
     assert missed <= 1
+
+
+# -- the driver's own checks, message by message -----------------------------------------------
+
+
+def arm2(lo=(-1.0, -2.0), hi=(1.0, 2.0), damping: tuple[float, ...] = ()):
+    from drivers.base import ArmDescription, JointLimits
+
+    limits = JointLimits(np.array(lo), np.array(hi), np.array([5.0, 5.0]),
+                         np.array([10.0, 10.0]))
+    return ArmDescription(("shoulder", "elbow"), limits, 0.001, damping=damping)
+
+
+@pytest.mark.parametrize(("mit_can", "message"), [
+    ({"motor_ids": [1, 2, 3]},
+     "driver.mit_can.motor_ids: needs one entry per joint (2), got 3"),
+    ({"models": ["AK80-9"]}, "driver.mit_can.models: needs one entry per joint (2), got 1"),
+    ({"direction": [1]}, "driver.mit_can.direction: needs one entry per joint (2), got 1"),
+    ({"zero_offset": [0.0, 0.0, 0.0]},
+     "driver.mit_can.zero_offset: needs one entry per joint (2), got 3"),
+    ({"gear_ratio": [2.0]}, "driver.mit_can.gear_ratio: needs one entry per joint (2), got 1"),
+    ({"motor_ids": [4, 4]}, "driver.mit_can.motor_ids: must be unique on a bus, got [4, 4]"),
+    ({"motor_ids": [0x102, 0x202]},
+     "driver.mit_can.motor_ids: replies carry the id's low byte only; these collide"),
+    ({"motor_ids": [1, 2], "host_id": 2}, "driver.mit_can.host_id: 2 is also a motor id"),
+    ({"buses": [CanBusConfig("virtual", "a", 0, [1, 2]), CanBusConfig("virtual", "b", 0, [])]},
+     "driver.mit_can.buses[1].motor_ids: a bus needs at least one motor"),
+    ({"buses": [CanBusConfig("virtual", "a", 0, [1]), CanBusConfig("virtual", "b", 0, [7])],
+      "host_id": 7}, "driver.mit_can.host_id: 7 is also a motor id"),
+])
+def test_the_drivers_settings_are_checked_one_line_each(mit_can, message):
+    from drivers.can.driver import MitCanDriver
+
+    settings = MitCanConfig(**{"models": ["AK80-9", "AK80-9"], **mit_can})
+    with pytest.raises(ConfigError) as error:
+        MitCanDriver(arm2(), settings)
+    assert str(error.value) == message
+
+
+def test_a_joints_limits_through_its_gear_must_fit_its_motors_position_field():
+    from drivers.can.driver import MitCanDriver
+
+    # AK80-9 carries [-12.5, 12.5] rad; elbow at gear 5, offset 0.5, reversed: limits -2 and 2
+    # are motor -12.5 and 7.5: exactly at the end, which fits.
+    fits = MitCanConfig(models=["AK80-9", "AK80-9"], gear_ratio=[1.0, 5.0],
+                        zero_offset=[0.0, 0.5], direction=[1, -1])
+    MitCanDriver(arm2(), fits)
+    with pytest.raises(ConfigError) as error:
+        MitCanDriver(arm2(lo=(-1.0, -2.02)), fits)  # 0.02 rad more, at the joint
+    assert str(error.value) == (
+        "driver.mit_can.gear_ratio[1]: joint elbow's limits [-2.02, 2] rad are [-7.5, 12.6] "
+        "rad at motor AK80-9, whose position field carries [-12.5, 12.5]")
+    with pytest.raises(ConfigError, match=r"^driver.mit_can.gear_ratio\[1\]: joint elbow's "
+                                          r"limits \[-2, 3.1\] rad are \[-13, 12.5\] rad"):
+        MitCanDriver(arm2(hi=(1.0, 3.1)), fits)
+    # the first joint is checked as well, whatever the second
+    with pytest.raises(ConfigError, match=r"^driver.mit_can.gear_ratio\[0\]: joint shoulder's"):
+        MitCanDriver(arm2(lo=(-7.0, -2.0)), MitCanConfig(
+            models=["AK80-9", "AK80-9"], gear_ratio=[2.0, 1.0]))
+    # without a mapping the limits are the controller's business: nothing is refused here
+    MitCanDriver(arm2(lo=(-20.0, -20.0), hi=(20.0, 20.0)), MitCanConfig(
+        models=["AK80-9", "AK80-9"]))
+
+
+def test_damping_is_one_positive_value_per_joint_capped_at_what_the_motor_can_send():
+    from drivers.can.driver import MitCanDriver
+    from drivers.can.mit import resolve_model
+
+    settings = MitCanConfig(models=["AK80-9", "AK80-9"], gear_ratio=[1.0, 2.0])
+    driver = MitCanDriver(arm2(damping=(2.0, 1000.0)), settings)
+    kd_max = resolve_model("AK80-9").kd_max
+    assert driver.damping_kd.tolist() == [2.0, kd_max * 4]  # joint terms: the motor's * g^2
+    default = MitCanDriver(arm2(), settings)
+    assert default.damping_kd.tolist() == [1.0, 1.0]
+    for bad in ((1.0,), (1.0, 0.0), (1.0, -1.0), (1.0, 1.0, 1.0)):
+        with pytest.raises(ConfigError) as error:
+            MitCanDriver(arm2(damping=bad), settings)
+        assert str(error.value) == "mit-can: damping_kd needs one value > 0 per joint"
