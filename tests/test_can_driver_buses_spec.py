@@ -657,20 +657,25 @@ def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
         driver.enable()
         time.sleep(0.05)
         driver.write(hold((0.0, 0.0)))  # takes in what enable left late
-        bus = driver.can_buses[0]
-        calls = [0]
-        real_recv = bus.recv
+        calls = [0, 0]
 
-        def counted(timeout: float | None = None) -> can.Message | None:
-            calls[0] += 1
-            return real_recv(timeout=timeout)
+        def counting(b: int, real_recv):
+            def counted(timeout: float | None = None) -> can.Message | None:
+                calls[b] += 1
+                return real_recv(timeout=timeout)
+            return counted
 
-        bus.recv = counted  # type: ignore[method-assign]
+        buses = driver.can_buses
+        for b, bus in enumerate(buses):
+            bus.recv = counting(b, bus.recv)  # type: ignore[method-assign]
         driver.write(hold((0.0, 0.0)))
-        del bus.recv
+        for bus in buses:
+            del bus.recv
         missed = driver.missed_replies
         driver.disable()
-    assert calls[0] <= 6, calls  # drained before, taken, drained after: not polled for 20 ms
+    # Bus 1: drained before, its reply taken, drained after; bus 2 waited on in one recv (or a
+    # few), not polled every 100 us for 20 ms.
+    assert calls[0] <= 6 and calls[1] <= 8, calls
     assert missed <= 1
 
 
@@ -750,3 +755,25 @@ def test_damping_is_one_positive_value_per_joint_capped_at_what_the_motor_can_se
         with pytest.raises(ConfigError) as error:
             MitCanDriver(arm2(damping=bad), settings)
         assert str(error.value) == "mit-can: damping_kd needs one value > 0 per joint"
+
+
+def test_a_reply_that_came_in_time_is_not_missed_when_the_host_read_it_late():
+    # A stall of this process (not of the bus): the wait for the reply returns only after the
+    # deadline, empty-handed, though the reply has been queued since before it. It was in time.
+    cfg, _ = two_buses(**{"max_missed": 1000})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        bus = driver.can_buses[1]
+        real_recv = bus.recv
+
+        def stalled(timeout: float | None = None) -> can.Message | None:
+            if timeout:
+                time.sleep(timeout + 0.002)
+                return None
+            return real_recv(timeout=timeout)
+
+        bus.recv = stalled  # type: ignore[method-assign]
+        driver.write(hold((0.0, 0.0)))
+        del bus.recv
+        assert driver.missed_replies == 0 and driver.late_replies == 0
+        driver.disable()
