@@ -760,10 +760,17 @@ def test_damping_is_one_positive_value_per_joint_capped_at_what_the_motor_can_se
 def test_a_reply_that_came_in_time_is_not_missed_when_the_host_read_it_late():
     # A stall of this process (not of the bus): the wait for the reply returns only after the
     # deadline, empty-handed, though the reply has been queued since before it. It was in time.
-    cfg, _ = two_buses(**{"max_missed": 1000})
+    from runtime.config import load_config
+
+    for cfg in (load_config("can-emulated").replace(**{  # one bus, and each of two
+                "driver.mit_can.channel": f"stall-{uuid.uuid4().hex[:8]}"}), two_buses()[0]):
+        reads_late(cfg)
+
+
+def reads_late(cfg) -> None:
     with build_driver(cfg) as driver:
         driver.enable()
-        bus = driver.can_buses[1]
+        bus = driver.can_buses[-1]
         real_recv = bus.recv
 
         def stalled(timeout: float | None = None) -> can.Message | None:
