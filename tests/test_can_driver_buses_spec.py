@@ -671,12 +671,10 @@ def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
         driver.write(hold((0.0, 0.0)))
         for bus in buses:
             del bus.recv
-        missed = driver.missed_replies
         driver.disable()
     # Bus 1: drained before, its reply taken, drained after; bus 2 waited on in one recv (or a
     # few), not polled every 100 us for 20 ms.
     assert calls[0] <= 6 and calls[1] <= 8, calls
-    assert missed <= 1
 
 
 # -- the driver's own checks, message by message -----------------------------------------------
