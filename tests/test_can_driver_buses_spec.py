@@ -12,6 +12,7 @@ import time
 import uuid
 
 import can
+import can.interfaces.virtual
 import numpy as np
 import pytest
 
@@ -287,7 +288,7 @@ def test_other_nodes_frames_on_a_bus_are_foreign_and_not_replies():
                                   is_extended_id=False))  # on the reply id, for no motor
             driver.write(hold((0.0, 0.0)))
             assert driver.foreign_frames == 2 and driver.malformed_frames == 1
-            assert driver.missed_replies == 0
+            assert driver.missed_replies == 0 and driver.late_replies == 0  # nor late replies
             driver.disable()
     finally:
         node.shutdown()
@@ -782,3 +783,47 @@ def reads_late(cfg) -> None:
         del bus.recv
         assert driver.missed_replies == 0 and driver.late_replies == 0
         driver.disable()
+
+
+class FilteringVirtualBus(can.interfaces.virtual.VirtualBus):
+    """python-can's virtual bus, as a bus that filters natively (socketcan's kernel filters)
+    would present itself: it has its own ``_apply_filters``; python-can applies the filters."""
+
+    applied: list[object] = []
+
+    def _apply_filters(self, filters) -> None:  # type: ignore[no-untyped-def]
+        FilteringVirtualBus.applied.append(filters)
+
+
+def test_a_bus_that_filters_natively_is_asked_for_the_replies_only(monkeypatch):
+    from drivers.can.emulator import MotorEmulator, RotorPlant
+    from runtime.config import load_config
+
+    monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-filtering",
+                        (__name__, "FilteringVirtualBus"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES",
+                        can.util.VALID_INTERFACES | {"malc-test-filtering"})
+    FilteringVirtualBus.applied = []
+    name = f"filtering-{uuid.uuid4().hex[:8]}"
+    cfg = load_config("can-emulated").replace(**{
+        "driver.mit_can.emulator": False, "driver.mit_can.interface": "malc-test-filtering",
+        "driver.mit_can.channel": name, "driver.mit_can.host_id": 0x20,
+        "driver.mit_can.reply_timeout_us": 100_000, "driver.mit_can.enable_timeout_ms": 5_000,
+        "driver.mit_can.max_missed": 1000, "driver.mit_can.max_late_fraction": 1.0})
+    motors = MotorEmulator(can.Bus(interface="virtual", channel=name), [1, 2],
+                           ["AK10-9", "AK80-9"], RotorPlant(2, 0.001), host_id=0x20).start()
+    node = can.Bus(interface="virtual", channel=name)
+    try:
+        with build_driver(cfg) as driver:
+            # (python-can's own constructor applies "no filters" first)
+            assert [f for f in FilteringVirtualBus.applied if f is not None] == [
+                [{"can_id": 0x20, "can_mask": 0x7FF, "extended": False}]]
+            driver.enable()
+            node.send(can.Message(arbitration_id=0x321, data=bytes(8), is_extended_id=False))
+            driver.write(hold((0.0, 0.0)))
+            # The other node's frame never reached the driver; the replies did.
+            assert driver.foreign_frames == 0 and driver.missed_replies == 0
+            driver.disable()
+    finally:
+        node.shutdown()
+        motors.stop()
