@@ -521,3 +521,19 @@ def test_rotor_plant_damps_towards_a_velocity_and_clamps_both_ways():
     assert qd[0] == pytest.approx(v0)
     assert tau[1] == pytest.approx(-18.0)
     assert qd[1] == pytest.approx(1.0 - 4 * 18.0 * dt / inertia)
+
+
+def test_the_emulators_thread_is_a_daemon_named_for_its_bus():
+    # A daemon: an emulator left running does not keep the process alive; named for where it
+    # answers, so a thread listing (py-spy, faulthandler) says which emulator it is.
+    bus = can.Bus(interface="virtual", channel="spec-thread-bus")
+    own = MotorEmulator(bus, [1], ["AK80-9"], RotorPlant(1, PERIOD)).start()
+    real_time, _ = in_process(mode="realtime", command_timeout_s=0)
+    try:
+        assert own._thread is not None and own._thread.daemon
+        assert own._thread.name == "mit-emulator-Virtual bus channel spec-thread-bus"
+        assert real_time._thread is not None and real_time._thread.daemon
+        assert real_time._thread.name == "mit-emulator-in process"
+    finally:
+        own.stop()
+        real_time.stop()
