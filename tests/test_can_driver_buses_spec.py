@@ -827,3 +827,26 @@ def test_a_bus_that_filters_natively_is_asked_for_the_replies_only(monkeypatch):
     finally:
         node.shutdown()
         motors.stop()
+
+
+def test_a_bus_that_cannot_be_closed_is_named_and_the_other_buses_are_closed_all_the_same():
+    cfg, channels = two_buses()
+    driver = build_driver(cfg)
+    driver.open()
+    first, second = driver.can_buses
+    emulators = driver.emulators
+    real_shutdown = first.shutdown
+
+    def fails() -> None:
+        raise can.CanOperationError("interface gone")
+
+    first.shutdown = fails  # type: ignore[method-assign]
+    try:
+        with pytest.raises(DriverFault) as fault:
+            driver.close()
+        assert str(fault.value) == (
+            f"mit-can: cannot close CAN bus malc-emulator:{channels[0]}: interface gone")
+        assert driver.can_buses == (None, None)
+        assert not emulators[1].alive  # the second bus was shut down, its emulator stopped
+    finally:
+        real_shutdown()
