@@ -790,6 +790,11 @@ class FilteringVirtualBus(can.interfaces.virtual.VirtualBus):
     would present itself: it has its own ``_apply_filters``; python-can applies the filters."""
 
     applied: list[object] = []
+    bitrates: list[object] = []
+
+    def __init__(self, channel=None, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        FilteringVirtualBus.bitrates.append(kwargs.get("bitrate"))
+        super().__init__(channel=channel, **kwargs)
 
     def _apply_filters(self, filters) -> None:  # type: ignore[no-untyped-def]
         FilteringVirtualBus.applied.append(filters)
@@ -850,3 +855,14 @@ def test_a_bus_that_cannot_be_closed_is_named_and_the_other_buses_are_closed_all
         assert not emulators[1].alive  # the second bus was shut down, its emulator stopped
     finally:
         real_shutdown()
+
+
+def test_open_bus_hands_python_can_the_bit_rate(monkeypatch):
+    monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-filtering",
+                        (__name__, "FilteringVirtualBus"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES",
+                        can.util.VALID_INTERFACES | {"malc-test-filtering"})
+    FilteringVirtualBus.bitrates = []
+    bus = open_bus(CanBusConfig("malc-test-filtering", "rate", 500_000, [1]))
+    bus.shutdown()
+    assert FilteringVirtualBus.bitrates == [500_000]

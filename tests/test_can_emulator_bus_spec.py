@@ -161,3 +161,19 @@ def test_an_emulator_that_cannot_start_leaves_no_bus_open():
         assert tap.recv(timeout=0.0) is None
     finally:
         tap.shutdown()
+
+
+def test_recv_without_a_timeout_waits_until_a_frame_comes():
+    import threading
+
+    name, _, _ = serve_two()
+    tap = can.Bus(interface="virtual", channel=name)
+    try:
+        with can.Bus(interface="malc-emulator", channel=name) as bus:
+            later = threading.Timer(0.05, lambda: tap.send(msg(0x123, b"\x07")))
+            later.start()
+            got = bus.recv()  # no timeout: blocks until the other node's frame
+            later.join()
+            assert got is not None and got.arbitration_id == 0x123
+    finally:
+        tap.shutdown()
