@@ -723,6 +723,9 @@ def test_a_joints_limits_through_its_gear_must_fit_its_motors_position_field():
     fits = MitCanConfig(models=["AK80-9", "AK80-9"], gear_ratio=[1.0, 5.0],
                         zero_offset=[0.0, 0.5], direction=[1, -1])
     MitCanDriver(arm2(), fits)
+    # and the lower end exactly at the field's end: direction +1, limit -2 is motor -12.5
+    MitCanDriver(arm2(), MitCanConfig(models=["AK80-9", "AK80-9"], gear_ratio=[1.0, 5.0],
+                                      zero_offset=[0.0, 0.5]))
     with pytest.raises(ConfigError) as error:
         MitCanDriver(arm2(lo=(-1.0, -2.02)), fits)  # 0.02 rad more, at the joint
     assert str(error.value) == (
