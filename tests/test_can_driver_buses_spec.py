@@ -803,14 +803,19 @@ class FilteringVirtualBus(can.interfaces.virtual.VirtualBus):
         FilteringVirtualBus.applied.append(filters)
 
 
-def test_a_bus_that_filters_natively_is_asked_for_the_replies_only(monkeypatch):
-    from drivers.can.emulator import MotorEmulator, RotorPlant
-    from runtime.config import load_config
-
+def register_filtering_bus(monkeypatch) -> None:
+    """python-can opens ``FilteringVirtualBus`` as interface ``malc-test-filtering``."""
     monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-filtering",
                         (__name__, "FilteringVirtualBus"))
     monkeypatch.setattr(can.util, "VALID_INTERFACES",
                         can.util.VALID_INTERFACES | {"malc-test-filtering"})
+
+
+def test_a_bus_that_filters_natively_is_asked_for_the_replies_only(monkeypatch):
+    from drivers.can.emulator import MotorEmulator, RotorPlant
+    from runtime.config import load_config
+
+    register_filtering_bus(monkeypatch)
     FilteringVirtualBus.applied = []
     name = f"filtering-{uuid.uuid4().hex[:8]}"
     cfg = load_config("can-emulated").replace(**{
@@ -861,10 +866,7 @@ def test_a_bus_that_cannot_be_closed_is_named_and_the_other_buses_are_closed_all
 
 
 def test_open_bus_hands_python_can_the_bit_rate(monkeypatch):
-    monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-filtering",
-                        (__name__, "FilteringVirtualBus"))
-    monkeypatch.setattr(can.util, "VALID_INTERFACES",
-                        can.util.VALID_INTERFACES | {"malc-test-filtering"})
+    register_filtering_bus(monkeypatch)
     FilteringVirtualBus.bitrates = []
     bus = open_bus(CanBusConfig("malc-test-filtering", "rate", 500_000, [1]))
     bus.shutdown()

@@ -56,8 +56,9 @@ def sequencer(cfg: RunConfig, driver, **kwargs: object) -> Sequencer:
                      **kwargs)
 
 
-def run_logged(tmp_path, cfg: RunConfig, **run_kwargs: object):
-    """One run of ``cfg`` on the lockstep sim with a log, a status and a notice list."""
+def run_logged(tmp_path, cfg: RunConfig, setup=None, **run_kwargs: object):
+    """One run of ``cfg`` on the lockstep sim with a log, a status and a notice list;
+    ``setup(sequencer)`` before it starts."""
     notices: list[str] = []
     status = StatusRecorder()
     with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
@@ -65,6 +66,8 @@ def run_logged(tmp_path, cfg: RunConfig, **run_kwargs: object):
             driver.enable()
             seq = sequencer(cfg, driver, logger=logger, status=status,
                             on_notice=notices.append)
+            if setup is not None:
+                setup(seq)
             result = seq.run(seq.learner.first_plan(), **run_kwargs)
         document = orjson.loads((logger.run_dir / "run.json").read_bytes())
     return result, document, notices, status
@@ -167,16 +170,11 @@ def test_a_fault_on_the_stop_flag_between_trials_exits_3_with_a_run_fault(
     # A fault without words is still recorded, as "fault".
     cfg = load_config("default").replace(**{
         "arm.plane": "horizontal", "learning.tolerance_deg": 1e-6})
-    notices: list[str] = []
-    status = StatusRecorder()
-    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
-        with build_driver(cfg) as driver:
-            driver.enable()
-            seq = sequencer(cfg, driver, logger=logger, status=status,
-                            on_notice=notices.append)
-            seq.on_trial = lambda summary: seq.stop.set(reason, fault=True)
-            result = seq.run(seq.learner.first_plan())
-        document = orjson.loads((logger.run_dir / "run.json").read_bytes())
+
+    def fault_after_the_trial(seq: Sequencer) -> None:
+        seq.on_trial = lambda summary: seq.stop.set(reason, fault=True)
+
+    result, document, notices, status = run_logged(tmp_path, cfg, fault_after_the_trial)
     assert result.exit_code == EXIT_SAFETY and result.converged is False
     assert result.reason == reason and result.trials == 1 and len(result.summaries) == 1
     run_faults = [f for f in document["faults"] if f["phase"] == "run"]
