@@ -502,3 +502,72 @@ def test_an_aborted_trials_file_carries_the_stop_that_followed_it(tmp_path):
     trial_stop = document["stops"][0]
     assert read_trial(path).brake == {k: v for k, v in trial_stop.items()
                                       if k not in ("time", "trial", "phase")}
+
+
+# -- a trial's end: the tool's path error, a writer that dies as the trial is written ----------
+
+
+def test_a_cartesian_trials_summary_carries_the_tools_path_error_in_millimetres():
+    # The figure is the largest distance of the tool from the desired path by forward
+    # kinematics of the trial's measured positions (runtime.cartesian.ToolPathError).
+    from runtime.cartesian import ToolPathError
+
+    cfg = load_config("iiwa-circle")
+    status = TelemetryRecorder()
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, status=status, on_notice=lambda text: None)
+        result = seq.run(seq.learner.first_plan(), max_trials=1, trials_requested=True)
+    (summary,), (record,) = result.summaries, status.records
+    tool_error = ToolPathError(cfg, seq.desired)
+    try:
+        expected = tool_error(record.q[: record.ticks_done])
+    finally:
+        tool_error.close()
+    assert record.complete and 0.0 < expected < 100.0
+    assert summary["tool_error_mm"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_joint_space_trials_summary_has_no_tool_error():
+    cfg = load_config("default").replace(**{"learning.tolerance_deg": 1e-6})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        result = seq.run(seq.learner.first_plan(), max_trials=1, trials_requested=True)
+    assert "tool_error_mm" not in result.summaries[0]  # a field with no value is left out
+
+
+class WriterKiller(StatusRecorder):
+    """Kills the run's log writer (SIGKILL, by its PID) as the trial's last tick is played:
+    the sequencer finds it dead when it writes the trial (``end_trial``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.logger: RunLogger | None = None
+
+    def stop_telemetry(self) -> None:
+        import os
+        import signal
+
+        assert self.logger is not None and self.logger.writer_pid is not None
+        pid = self.logger.writer_pid
+        os.kill(pid, signal.SIGKILL)
+        self.logger._proc.wait()  # dead before the sequencer goes on
+
+
+def test_a_writer_dead_as_the_trial_is_written_stops_the_run_as_a_fault_with_its_reason(
+        tmp_path):
+    # The logger is given no fault callback: the only way the run learns of the death is
+    # end_trial's LogWriterError, which must stop it as a fault (exit 3) with that error's text.
+    cfg = load_config("default").replace(**{
+        "arm.plane": "horizontal", "learning.tolerance_deg": 1e-6})
+    status = WriterKiller()
+    with RunLogger(tmp_path, "run", cfg, list(cfg.arm.joints)) as logger:
+        status.logger = logger
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver, logger=logger, status=status,
+                            on_notice=lambda text: None)
+            result = seq.run(seq.learner.first_plan(), max_trials=5, trials_requested=True)
+    assert result.exit_code == EXIT_SAFETY and result.trials == 1 and not result.converged
+    assert result.reason.startswith("log writer") and "end_trial(0)" in result.reason
