@@ -171,9 +171,51 @@ def test_recv_without_a_timeout_waits_until_a_frame_comes():
     try:
         with can.Bus(interface="malc-emulator", channel=name) as bus:
             later = threading.Timer(0.05, lambda: tap.send(msg(0x123, b"\x07")))
+            start = time.monotonic()
             later.start()
             got = bus.recv()  # no timeout: blocks until the other node's frame
+            waited = time.monotonic() - start
             later.join()
             assert got is not None and got.arbitration_id == 0x123
+            # polled every millisecond: the frame is not left waiting (a loaded host's bound)
+            assert waited < 0.5
+    finally:
+        tap.shutdown()
+
+
+def test_a_frame_from_another_node_ends_a_timed_recv_when_it_comes_not_at_the_timeout():
+    import threading
+
+    name, _, _ = serve_two()
+    tap = can.Bus(interface="virtual", channel=name)
+    try:
+        with can.Bus(interface="malc-emulator", channel=name) as bus:
+            later = threading.Timer(0.05, lambda: tap.send(msg(0x124, b"\x08")))
+            start = time.monotonic()
+            later.start()
+            got = bus.recv(timeout=5.0)
+            waited = time.monotonic() - start
+            later.join()
+            assert got is not None and got.arbitration_id == 0x124
+            assert waited < 1.0
+    finally:
+        tap.shutdown()
+
+
+def test_a_bus_with_filters_gets_only_the_frames_they_admit():
+    # The bus filters nothing itself: python-can's recv applies the filters to every frame,
+    # the emulator's replies and other nodes' frames alike.
+    name, _, _ = serve_two()
+    tap = can.Bus(interface="virtual", channel=name)
+    try:
+        with can.Bus(interface="malc-emulator", channel=name,
+                     can_filters=[{"can_id": 0x555, "can_mask": 0x7FF}]) as bus:
+            bus.send(msg(1, ENTER_MOTOR_MODE))  # its reply (id 0) is queued, not admitted
+            assert bus.recv(timeout=0.02) is None
+            tap.send(msg(0x123, b"\x01"))
+            tap.send(msg(0x555, b"\x02"))
+            got = bus.recv(timeout=1.0)
+            assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x555, b"\x02")
+            assert bus.recv(timeout=0.02) is None
     finally:
         tap.shutdown()
