@@ -565,7 +565,11 @@ def test_disable_sends_each_motor_its_own_damping_on_a_bus_of_several_motors():
     assert len({f for _, f in damp}) == 3  # each of the second bus's motors its own
 
 
-def test_enable_again_after_a_run_finds_a_motor_that_went_silent_on_the_second_bus():
+@pytest.mark.parametrize(("bus", "joint"), [(0, 1), (1, 5)])
+def test_enable_again_after_a_run_finds_a_motor_that_went_silent(bus, joint):
+    # Motor id 2 of either bus: joint 1 (4 motors on bus 1) or joint 5 (3 on bus 2). Every
+    # joint's answer is forgotten before each round, not only some joints' (the ticks before
+    # left every joint answered).
     cfg, channels = iiwa()
     with build_driver(cfg) as driver:
         driver.enable()
@@ -574,12 +578,12 @@ def test_enable_again_after_a_run_finds_a_motor_that_went_silent_on_the_second_b
         for _ in range(3):
             driver.write(command)
         driver.disable()
-        driver.emulators[1].set_silent(2)  # joint 5
+        driver.emulators[bus].set_silent(2)
         with pytest.raises(DriverFault) as fault:
             driver.enable()
     assert str(fault.value) == (
-        f"mit-can: motor 2 (id 0x002) on malc-emulator:{channels[1]} does not answer")
-    assert fault.value.joint == 5
+        f"mit-can: motor 2 (id 0x002) on malc-emulator:{channels[bus]} does not answer")
+    assert fault.value.joint == joint
 
 
 def test_a_frame_the_bus_cannot_send_is_a_fault_naming_the_motor_and_its_bus():
@@ -871,3 +875,102 @@ def test_open_bus_hands_python_can_the_bit_rate(monkeypatch):
     bus = open_bus(CanBusConfig("malc-test-filtering", "rate", 500_000, [1]))
     bus.shutdown()
     assert FilteringVirtualBus.bitrates == [500_000]
+
+
+# -- waiting for replies in real time ------------------------------------------------------------
+
+
+def realtime_buses(delay: float, delay_us: int, **mit_can: object):
+    """Two buses, real-time emulators, a fraction ``delay`` of replies ``delay_us`` late, a
+    deadline of 100 ms (far beyond those delays, so a loaded host cannot make them late)."""
+    cfg, channels = two_buses(**{
+        "emulator_mode": "realtime", "reply_timeout_us": 100_000, "enable_timeout_ms": 1000,
+        "max_late_fraction": 1.0, "command_timeout_ms": 0,
+        "faults": {"delay": delay, "delay_us": delay_us, "seed": 3}, **mit_can})
+    return cfg.replace(**{"loop.clock": "realtime"}), channels
+
+
+def test_replies_in_time_on_two_buses_are_taken_though_the_host_woke_after_the_deadline():
+    # Both buses' replies come 5 ms after the commands; the host's wait on the first bus
+    # returns only after the deadline (a stall of this process). The replies queued by then
+    # were stamped in time: taken, neither missed nor late.
+    cfg, _ = realtime_buses(1.0, 5_000)
+    with build_driver(cfg) as driver:
+        driver.enable()
+        time.sleep(0.02)
+        driver.write(hold((0.0, 0.0)))  # takes in what enable left
+        missed, late = driver.missed_replies, driver.late_replies
+        bus = driver.can_buses[0]
+        real_recv = bus.recv
+
+        def stalled(timeout: float | None = None) -> can.Message | None:
+            if timeout:
+                time.sleep(0.15)  # past the 100 ms deadline
+                return None
+            return real_recv(timeout=timeout)
+
+        bus.recv = stalled  # type: ignore[method-assign]
+        driver.write(hold((0.0, 0.0)))
+        del bus.recv
+        assert (driver.missed_replies, driver.late_replies) == (missed, late)
+        driver.disable()
+
+
+def test_on_one_bus_every_motors_reply_is_waited_for_not_only_the_first():
+    # One bus, two motors, half the replies 5 ms late (seeded): in a tick where one motor's
+    # reply is at once and the other's late, the driver waits for the late one too.
+    from runtime.config import load_config
+
+    cfg = load_config("can-emulated").replace(**{
+        "driver.mit_can.channel": f"wait-{uuid.uuid4().hex[:8]}",
+        "driver.mit_can.emulator_mode": "realtime", "loop.clock": "realtime",
+        "driver.mit_can.reply_timeout_us": 100_000, "driver.mit_can.enable_timeout_ms": 1000,
+        "driver.mit_can.max_late_fraction": 1.0, "driver.mit_can.command_timeout_ms": 0,
+        "driver.mit_can.faults": {"delay": 0.5, "delay_us": 5_000, "seed": 3},
+        "arm.plane": "horizontal"})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        time.sleep(0.02)
+        driver.write(hold((0.0, 0.0)))
+        missed, late = driver.missed_replies, driver.late_replies
+        delayed = driver.emulator.stats.delayed
+        for _ in range(20):
+            driver.write(hold((0.0, 0.0)))
+        delayed = driver.emulator.stats.delayed - delayed
+        assert 0 < delayed < 40  # some replies at once, some late, in the same ticks
+        assert (driver.missed_replies, driver.late_replies) == (missed, late)
+        driver.disable()
+
+
+def test_buses_that_all_wait_are_polled_with_a_short_wait_not_spun_on():
+    # Every reply 50 ms late on both buses: while both wait, the driver drains each without
+    # blocking, then waits POLL_S on the first; the second bus is asked once per such round,
+    # so at most 50 ms / POLL_S times (500), where a loop without the wait asks thousands of
+    # times and holds a core.
+    from drivers.can.driver import POLL_S
+
+    cfg, _ = realtime_buses(1.0, 50_000)
+    with build_driver(cfg) as driver:
+        driver.enable()
+        time.sleep(0.06)
+        driver.write(hold((0.0, 0.0)))  # takes in what enable left late
+        calls = [0, 0]
+
+        def counting(b: int, real_recv):
+            def counted(timeout: float | None = None) -> can.Message | None:
+                calls[b] += 1
+                return real_recv(timeout=timeout)
+            return counted
+
+        buses = driver.can_buses
+        for b, bus in enumerate(buses):
+            bus.recv = counting(b, bus.recv)  # type: ignore[method-assign]
+        missed = driver.missed_replies
+        start = time.monotonic()
+        driver.write(hold((0.0, 0.0)))
+        waited = time.monotonic() - start
+        for bus in buses:
+            del bus.recv
+        assert driver.missed_replies == missed and waited >= 0.045
+        driver.disable()
+    assert calls[1] <= waited / POLL_S + 10, (calls, waited)
