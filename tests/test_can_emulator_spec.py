@@ -8,6 +8,8 @@ the firmware's and the mapping's, not a physics engine's.
 
 from __future__ import annotations
 
+import math
+import threading
 import time
 
 import can
@@ -537,3 +539,144 @@ def test_the_emulators_thread_is_a_daemon_named_for_its_bus():
     finally:
         own.stop()
         real_time.stop()
+
+
+# -- errors set now or after ticks, waiting for frames handled ----------------------------------
+
+
+def test_an_error_set_now_is_in_the_next_reply_and_one_after_a_tick_waits_for_that_tick():
+    emu, sent = in_process(models=["AK80-9", "AK80-9"])
+    try:
+        emu.set_error(1, 5)  # now (after_ticks=0 is the default)
+        emu.set_error(2, 6, after_ticks=1)
+        for m in (1, 2):
+            emu.handle(frame(m, ENTER_MOTOR_MODE))
+        assert emu.stats.ticks == 0 and [m.data[7] for m in sent] == [5, 0]
+        command = pack_command(0.0, 0.0, 0.0, 0.0, 0.0, "AK80-9")
+        for m in (1, 2):
+            emu.handle(frame(m, command))
+        assert emu.stats.ticks == 1 and [m.data[7] for m in sent[-2:]] == [5, 6]
+    finally:
+        emu.stop()
+
+
+def test_wait_handled_returns_when_the_frame_is_handled_not_before():
+    bus = can.Bus(interface="virtual", channel="spec-wait-handled")
+    host = can.Bus(interface="virtual", channel="spec-wait-handled")
+    emu = MotorEmulator(bus, [1], ["AK80-9"], RotorPlant(1, PERIOD)).start()
+    later = threading.Timer(0.05, lambda: host.send(frame(1, ENTER_MOTOR_MODE)))
+    try:
+        start = time.monotonic()
+        later.start()
+        assert emu.wait_handled(1, timeout=0.9)  # under a second: every part of it waited
+        assert emu.handled == 1 and 0.04 < time.monotonic() - start < 0.9
+        assert not emu.wait_handled(2, timeout=0.05)  # nothing more comes
+    finally:
+        later.join()
+        emu.stop()
+        host.shutdown()
+
+
+# -- the real-time clock, on a simulated clock ------------------------------------------------
+
+
+class SimulatedTime:
+    """Stands for ``time`` in ``drivers.can.emulator``: a clock that moves only when the
+    emulator's clock thread sleeps, so its schedule is exact and the same on any host. The
+    first sleep that starts at ``stall_at`` or later lasts ``stall_s`` longer (the host stalls
+    the thread). Frames are handed in (``emu.handle``) at set instants while the thread sleeps
+    through them, as another thread's frames come in on a real host. At ``until`` the clock
+    stops moving, ``done`` is set, and the thread idles in real sleeps until stopped."""
+
+    def __init__(self, until: float, stall_at: float = math.inf, stall_s: float = 0.0,
+                 events: list | None = None) -> None:
+        self.now, self.until = 0.0, until
+        self.stall_at, self.stall_s = stall_at, stall_s
+        self.events = sorted(events or [], key=lambda e: e[0])
+        self.done = threading.Event()
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        if self.now >= self.until:
+            self.done.set()
+            time.sleep(0.001)
+            return
+        if self.now >= self.stall_at:
+            dt, self.stall_at = dt + self.stall_s, math.inf
+        target = self.now + dt
+        while self.events and self.events[0][0] <= target:
+            at, action = self.events.pop(0)
+            self.now = max(self.now, at)
+            action()
+        self.now = target
+
+
+class TimedPlant(RotorPlant):
+    """Rotors that note the simulated time of each step, us."""
+
+    def __init__(self, sim: SimulatedTime) -> None:
+        super().__init__(1, PERIOD)
+        self.sim = sim
+        self.times_us: list[int] = []
+
+    def step(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:  # type: ignore[override]
+        super().step(q_ref, qd_ref, kp, kd, tau_ff)
+        self.times_us.append(round(self.sim.now * 1e6))
+
+
+def simulated_clock(monkeypatch, until: float, stall_at: float = math.inf, stall_s: float = 0.0,
+                    frames_at: tuple[float, ...] = (), **kwargs: object):
+    """An in-process real-time emulator on ``SimulatedTime`` run to ``until``, with an
+    ENTER_MOTOR_MODE frame at each of ``frames_at``; its plant, and the replies sent, each with
+    its simulated time (us)."""
+    import drivers.can.emulator as emulator_module
+
+    sim = SimulatedTime(until, stall_at, stall_s)
+    monkeypatch.setattr(emulator_module, "time", sim)
+    plant = TimedPlant(sim)
+    emu = MotorEmulator(None, [1], ["AK80-9"], plant, mode="realtime", command_timeout_s=0,
+                        **kwargs)  # type: ignore[arg-type]
+    sent: list[tuple[int, can.Message]] = []
+    emu.connect(lambda msg: sent.append((round(sim.now * 1e6), msg)))
+    sim.events = [(at, lambda: emu.handle(frame(1, ENTER_MOTOR_MODE))) for at in frames_at]
+    emu.start()
+    try:
+        assert sim.done.wait(10.0), "the simulated clock stopped moving (a thread that spins)"
+        assert emu.error is None
+    finally:
+        emu.stop()
+    return plant, sent
+
+
+def ms(*steps: int) -> list[int]:
+    return [1000 * k for k in steps]
+
+
+def test_the_clock_steps_the_plant_once_a_period_from_a_period_after_start(monkeypatch):
+    plant, _ = simulated_clock(monkeypatch, 0.0205)  # the last sleep ends at 21 ms
+    assert plant.times_us == ms(*range(1, 22))
+
+
+def test_a_stall_shorter_than_ten_periods_is_made_up_at_once(monkeypatch):
+    # The sleep after step 10 ends 5 ms late, at 16 ms: steps 11 to 16 are due and run at
+    # once; step 17 on time.
+    plant, _ = simulated_clock(monkeypatch, 0.0205, stall_at=0.010, stall_s=0.005)
+    assert plant.times_us == ms(*range(1, 11)) + [16000] * 6 + ms(*range(17, 22))
+
+
+def test_a_longer_stall_is_not_made_up_the_clock_goes_on_from_where_it_is(monkeypatch):
+    # The sleep after step 10 ends 100 ms late, at 111 ms: one step then, then one a period
+    # from there, no burst of a hundred.
+    plant, _ = simulated_clock(monkeypatch, 0.1135, stall_at=0.010, stall_s=0.100)
+    assert plant.times_us == ms(*range(1, 11)) + ms(111, 112, 113, 114)
+
+
+def test_a_delayed_reply_is_sent_at_its_time_between_plant_steps(monkeypatch):
+    # A frame at 2.5 ms, its reply delayed 1.3 ms: sent at 3.8 ms, not at the 4 ms step. The
+    # frame's arrival does not wake the sleeping clock (it comes from another thread).
+    faults = EmulatorFaults(delay=1.0, delay_us=1300)
+    _, sent = simulated_clock(monkeypatch, 0.0055, frames_at=(0.0025,), faults=faults)
+    assert [at for at, _ in sent] == [3800]
+    assert sent[0][1].data[0] == 1
