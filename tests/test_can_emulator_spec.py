@@ -626,9 +626,47 @@ class TimedPlant(RotorPlant):
         self.times_us.append(round(self.sim.now * 1e6))
 
 
-def simulated_clock(monkeypatch, until: float, stall_at: float = math.inf, stall_s: float = 0.0,
-                    frames_at: tuple[float, ...] = (), **kwargs: object):
-    """An in-process real-time emulator on ``SimulatedTime`` run to ``until``, with an
+class SimulatedBus:
+    """A CAN bus on ``SimulatedTime`` for an emulator that reads a bus of its own (the thread
+    of ``malc emulate``): ``recv`` waits simulated time and ends at a frame's instant with an
+    ENTER_MOTOR_MODE frame; what the emulator sends is noted with its time (us)."""
+
+    channel_info = "simulated bus"
+
+    def __init__(self, sim: SimulatedTime, frames_at: tuple[float, ...]) -> None:
+        self.sim, self.frames = sim, sorted(frames_at)
+        self.sent: list[tuple[int, can.Message]] = []
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        sim = self.sim
+        if sim.now >= sim.until:
+            sim.done.set()
+            time.sleep(0.001)
+            return None
+        dt = timeout or 0.0
+        if sim.now >= sim.stall_at:
+            dt, sim.stall_at = dt + sim.stall_s, math.inf
+        target = sim.now + dt
+        if self.frames and self.frames[0] <= target:
+            sim.now = max(sim.now, self.frames.pop(0))
+            return frame(1, ENTER_MOTOR_MODE)
+        sim.now = target
+        return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append((round(self.sim.now * 1e6), msg))
+
+    def shutdown(self) -> None:
+        pass
+
+
+WHERE = ["in process", "on its own bus"]
+
+
+def simulated_clock(monkeypatch, where: str, until: float, stall_at: float = math.inf,
+                    stall_s: float = 0.0, frames_at: tuple[float, ...] = (), **kwargs: object):
+    """A real-time emulator on ``SimulatedTime`` run to ``until``, in process (its clock
+    thread; frames handed in) or on a bus of its own (its reading thread), with an
     ENTER_MOTOR_MODE frame at each of ``frames_at``; its plant, and the replies sent, each with
     its simulated time (us)."""
     import drivers.can.emulator as emulator_module
@@ -636,11 +674,15 @@ def simulated_clock(monkeypatch, until: float, stall_at: float = math.inf, stall
     sim = SimulatedTime(until, stall_at, stall_s)
     monkeypatch.setattr(emulator_module, "time", sim)
     plant = TimedPlant(sim)
-    emu = MotorEmulator(None, [1], ["AK80-9"], plant, mode="realtime", command_timeout_s=0,
-                        **kwargs)  # type: ignore[arg-type]
-    sent: list[tuple[int, can.Message]] = []
-    emu.connect(lambda msg: sent.append((round(sim.now * 1e6), msg)))
-    sim.events = [(at, lambda: emu.handle(frame(1, ENTER_MOTOR_MODE))) for at in frames_at]
+    bus = SimulatedBus(sim, frames_at) if where == "on its own bus" else None
+    emu = MotorEmulator(bus, [1], ["AK80-9"], plant, mode="realtime",  # type: ignore[arg-type]
+                        command_timeout_s=0, **kwargs)  # type: ignore[arg-type]
+    if bus is None:
+        sent: list[tuple[int, can.Message]] = []
+        emu.connect(lambda msg: sent.append((round(sim.now * 1e6), msg)))
+        sim.events = [(at, lambda: emu.handle(frame(1, ENTER_MOTOR_MODE))) for at in frames_at]
+    else:
+        sent = bus.sent
     emu.start()
     try:
         assert sim.done.wait(10.0), "the simulated clock stopped moving (a thread that spins)"
@@ -654,29 +696,34 @@ def ms(*steps: int) -> list[int]:
     return [1000 * k for k in steps]
 
 
-def test_the_clock_steps_the_plant_once_a_period_from_a_period_after_start(monkeypatch):
-    plant, _ = simulated_clock(monkeypatch, 0.0205)  # the last sleep ends at 21 ms
+@pytest.mark.parametrize("where", WHERE)
+def test_the_clock_steps_the_plant_once_a_period_from_a_period_after_start(monkeypatch, where):
+    plant, _ = simulated_clock(monkeypatch, where, 0.0205)  # the last sleep ends at 21 ms
     assert plant.times_us == ms(*range(1, 22))
 
 
-def test_a_stall_shorter_than_ten_periods_is_made_up_at_once(monkeypatch):
+@pytest.mark.parametrize("where", WHERE)
+def test_a_stall_shorter_than_ten_periods_is_made_up_at_once(monkeypatch, where):
     # The sleep after step 10 ends 5 ms late, at 16 ms: steps 11 to 16 are due and run at
     # once; step 17 on time.
-    plant, _ = simulated_clock(monkeypatch, 0.0205, stall_at=0.010, stall_s=0.005)
+    plant, _ = simulated_clock(monkeypatch, where, 0.0205, stall_at=0.010, stall_s=0.005)
     assert plant.times_us == ms(*range(1, 11)) + [16000] * 6 + ms(*range(17, 22))
 
 
-def test_a_longer_stall_is_not_made_up_the_clock_goes_on_from_where_it_is(monkeypatch):
+@pytest.mark.parametrize("where", WHERE)
+def test_a_longer_stall_is_not_made_up_the_clock_goes_on_from_where_it_is(monkeypatch, where):
     # The sleep after step 10 ends 100 ms late, at 111 ms: one step then, then one a period
     # from there, no burst of a hundred.
-    plant, _ = simulated_clock(monkeypatch, 0.1135, stall_at=0.010, stall_s=0.100)
+    plant, _ = simulated_clock(monkeypatch, where, 0.1135, stall_at=0.010, stall_s=0.100)
     assert plant.times_us == ms(*range(1, 11)) + ms(111, 112, 113, 114)
 
 
-def test_a_delayed_reply_is_sent_at_its_time_between_plant_steps(monkeypatch):
-    # A frame at 2.5 ms, its reply delayed 1.3 ms: sent at 3.8 ms, not at the 4 ms step. The
-    # frame's arrival does not wake the sleeping clock (it comes from another thread).
+@pytest.mark.parametrize("where", WHERE)
+def test_a_delayed_reply_is_sent_at_its_time_between_plant_steps(monkeypatch, where):
+    # A frame at 2.5 ms, its reply delayed 1.3 ms: sent at 3.8 ms, not at the 4 ms step (in
+    # process the frame's arrival does not wake the sleeping clock: it comes from another
+    # thread; on its own bus it ends the thread's wait).
     faults = EmulatorFaults(delay=1.0, delay_us=1300)
-    _, sent = simulated_clock(monkeypatch, 0.0055, frames_at=(0.0025,), faults=faults)
+    _, sent = simulated_clock(monkeypatch, where, 0.0055, frames_at=(0.0025,), faults=faults)
     assert [at for at, _ in sent] == [3800]
     assert sent[0][1].data[0] == 1
