@@ -8,8 +8,10 @@ traffic), the emulator bus (``malc-emulator``) with one arm behind both buses.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import uuid
+from collections.abc import Iterator
 
 import can
 import can.interfaces.virtual
@@ -650,32 +652,47 @@ def test_disable_sends_every_round_even_when_one_fails_and_raises_that_rounds_fa
     assert sent[1:3] == [EXIT_MOTOR_MODE, pack_command(0, 0, 0, 0, 0, "AK80-9")]
 
 
+def realtime_buses(delay: float, delay_us: int, bus: int = 0):
+    """Two buses, real-time emulators, a fraction ``delay`` of replies ``delay_us`` late (on
+    ``bus``, 0: both), a deadline of 100 ms (far beyond those delays, so a loaded host cannot
+    make them late)."""
+    cfg, channels = two_buses(**{
+        "emulator_mode": "realtime", "reply_timeout_us": 100_000, "enable_timeout_ms": 1000,
+        "max_late_fraction": 1.0, "command_timeout_ms": 0,
+        "faults": {"delay": delay, "delay_us": delay_us, "seed": 3, "bus": bus}})
+    return cfg.replace(**{"loop.clock": "realtime"}), channels
+
+
+@contextlib.contextmanager
+def counted_recvs(driver) -> Iterator[list[int]]:
+    """Each of the driver's buses' ``recv`` calls while inside, counted per bus."""
+    calls = [0] * len(driver.can_buses)
+
+    def counting(b: int, real_recv):
+        def counted(timeout: float | None = None) -> can.Message | None:
+            calls[b] += 1
+            return real_recv(timeout=timeout)
+        return counted
+
+    for b, bus in enumerate(driver.can_buses):
+        bus.recv = counting(b, bus.recv)
+    try:
+        yield calls
+    finally:
+        for bus in driver.can_buses:
+            del bus.recv
+
+
 def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
     # Real time, bus 2's replies 20 ms late (within the deadline): once bus 1's motor has
     # answered, the driver waits on bus 2 alone, not polling bus 1 again and again.
-    cfg, _ = two_buses(**{"emulator_mode": "realtime", "reply_timeout_us": 100_000,
-                          "enable_timeout_ms": 1000, "max_late_fraction": 1.0,
-                          "command_timeout_ms": 0,
-                          "faults": {"delay": 1.0, "delay_us": 20_000, "bus": 2}})
-    cfg = cfg.replace(**{"loop.clock": "realtime"})
+    cfg, _ = realtime_buses(1.0, 20_000, bus=2)
     with build_driver(cfg) as driver:
         driver.enable()
         time.sleep(0.05)
         driver.write(hold((0.0, 0.0)))  # takes in what enable left late
-        calls = [0, 0]
-
-        def counting(b: int, real_recv):
-            def counted(timeout: float | None = None) -> can.Message | None:
-                calls[b] += 1
-                return real_recv(timeout=timeout)
-            return counted
-
-        buses = driver.can_buses
-        for b, bus in enumerate(buses):
-            bus.recv = counting(b, bus.recv)  # type: ignore[method-assign]
-        driver.write(hold((0.0, 0.0)))
-        for bus in buses:
-            del bus.recv
+        with counted_recvs(driver) as calls:
+            driver.write(hold((0.0, 0.0)))
         driver.disable()
     # Bus 1: drained before, its reply taken, drained after; bus 2 waited on in one recv (or a
     # few), not polled every 100 us for 20 ms.
@@ -880,16 +897,6 @@ def test_open_bus_hands_python_can_the_bit_rate(monkeypatch):
 # -- waiting for replies in real time ------------------------------------------------------------
 
 
-def realtime_buses(delay: float, delay_us: int, **mit_can: object):
-    """Two buses, real-time emulators, a fraction ``delay`` of replies ``delay_us`` late, a
-    deadline of 100 ms (far beyond those delays, so a loaded host cannot make them late)."""
-    cfg, channels = two_buses(**{
-        "emulator_mode": "realtime", "reply_timeout_us": 100_000, "enable_timeout_ms": 1000,
-        "max_late_fraction": 1.0, "command_timeout_ms": 0,
-        "faults": {"delay": delay, "delay_us": delay_us, "seed": 3}, **mit_can})
-    return cfg.replace(**{"loop.clock": "realtime"}), channels
-
-
 def test_replies_in_time_on_two_buses_are_taken_though_the_host_woke_after_the_deadline():
     # Both buses' replies come 5 ms after the commands; the host's wait on the first bus
     # returns only after the deadline (a stall of this process). The replies queued by then
@@ -954,23 +961,11 @@ def test_buses_that_all_wait_are_polled_with_a_short_wait_not_spun_on():
         driver.enable()
         time.sleep(0.06)
         driver.write(hold((0.0, 0.0)))  # takes in what enable left late
-        calls = [0, 0]
-
-        def counting(b: int, real_recv):
-            def counted(timeout: float | None = None) -> can.Message | None:
-                calls[b] += 1
-                return real_recv(timeout=timeout)
-            return counted
-
-        buses = driver.can_buses
-        for b, bus in enumerate(buses):
-            bus.recv = counting(b, bus.recv)  # type: ignore[method-assign]
         missed = driver.missed_replies
-        start = time.monotonic()
-        driver.write(hold((0.0, 0.0)))
-        waited = time.monotonic() - start
-        for bus in buses:
-            del bus.recv
+        with counted_recvs(driver) as calls:
+            start = time.monotonic()
+            driver.write(hold((0.0, 0.0)))
+            waited = time.monotonic() - start
         assert driver.missed_replies == missed and waited >= 0.045
         driver.disable()
     assert calls[1] <= waited / POLL_S + 10, (calls, waited)

@@ -163,7 +163,11 @@ def test_an_emulator_that_cannot_start_leaves_no_bus_open():
         tap.shutdown()
 
 
-def test_recv_without_a_timeout_waits_until_a_frame_comes():
+@pytest.mark.parametrize("timeout", [None, 5.0])
+def test_recv_waits_for_another_nodes_frame_and_ends_when_it_comes(timeout):
+    # No timeout: recv blocks until the frame; a long one: it ends at the frame, not at the
+    # timeout. Frames from other nodes come on the mirror, polled every millisecond: the
+    # frame is not left waiting (0.5 s: a loaded host's bound).
     import threading
 
     name, _, _ = serve_two()
@@ -173,31 +177,11 @@ def test_recv_without_a_timeout_waits_until_a_frame_comes():
             later = threading.Timer(0.05, lambda: tap.send(msg(0x123, b"\x07")))
             start = time.monotonic()
             later.start()
-            got = bus.recv()  # no timeout: blocks until the other node's frame
+            got = bus.recv(timeout=timeout)
             waited = time.monotonic() - start
             later.join()
             assert got is not None and got.arbitration_id == 0x123
-            # polled every millisecond: the frame is not left waiting (a loaded host's bound)
             assert waited < 0.5
-    finally:
-        tap.shutdown()
-
-
-def test_a_frame_from_another_node_ends_a_timed_recv_when_it_comes_not_at_the_timeout():
-    import threading
-
-    name, _, _ = serve_two()
-    tap = can.Bus(interface="virtual", channel=name)
-    try:
-        with can.Bus(interface="malc-emulator", channel=name) as bus:
-            later = threading.Timer(0.05, lambda: tap.send(msg(0x124, b"\x08")))
-            start = time.monotonic()
-            later.start()
-            got = bus.recv(timeout=5.0)
-            waited = time.monotonic() - start
-            later.join()
-            assert got is not None and got.arbitration_id == 0x124
-            assert waited < 1.0
     finally:
         tap.shutdown()
 
