@@ -27,7 +27,7 @@ from runtime.learning import make_learner
 from runtime.logs import RunLogger
 from runtime.loop import LockstepClock, Loop
 from runtime.preflight import desired_path, holding_torque, joint_inertia
-from runtime.sequencer import SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
+from runtime.sequencer import REST_WINDOW_S, SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
 
 PERIOD_NS = 1_000_000
 
@@ -244,9 +244,14 @@ def test_a_fault_or_stop_that_run_json_cannot_take_is_said_instead(tmp_path):
 # -- the stop: where it holds, what it feeds forward, what it says -----------------------------
 
 
-def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0)):
+def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0), refuse_at: int = 0,
+                   setup=None):
     """A brake_and_hold from ``(q0, qd0)`` on the sim arm, with the settle's integrator having
-    found ``bias_offset`` at the start state; every command sent and the stop's record."""
+    found ``bias_offset`` at the start state (and ``setup(sequencer)`` before it; a driver
+    that refuses the ``refuse_at``-th command, from 1, when given); every command sent and
+    the stop's record."""
+    from runtime.errors import DriverFault
+
     with build_driver(cfg) as driver:
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
@@ -254,7 +259,16 @@ def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0)):
         driver.reset_state(np.asarray(q0, float), np.asarray(qd0, float))
         sent: list[tuple[np.ndarray, ...]] = []
         hook = driver._write
-        driver._write = lambda *cmd: (sent.append(tuple(np.array(x) for x in cmd)), hook(*cmd))
+
+        def write(*cmd) -> None:
+            if len(sent) + 1 == refuse_at:
+                raise DriverFault("sim: motor gone")
+            sent.append(tuple(np.array(x) for x in cmd))
+            hook(*cmd)
+
+        driver._write = write
+        if setup is not None:
+            setup(seq)
         brake = seq.brake_and_hold("test")
     return sent, brake
 
@@ -268,10 +282,48 @@ def test_the_stop_holds_where_the_jerk_limited_brake_ends():
     assert brake.at_rest and not brake.damped
     n = q_brake.shape[0]
     np.testing.assert_array_equal(np.array([c[0] for c in sent[:n]]), q_brake)
-    # Every hold command after the brake: its last sample, at rest.
+    # Every hold command after the brake: its last sample, at rest, held in whole rest windows
+    # (REST_WINDOW_S: the arm must stay under the rest speed for all of one to be let go).
     holds = sent[n:]
     assert holds and all(np.array_equal(c[0], q_brake[-1]) for c in holds)
     assert all(np.array_equal(c[1], np.zeros(2)) for c in holds)
+    window = round(REST_WINDOW_S * cfg.loop.rate_hz)
+    assert window == 50 and len(holds) % window == 0 and brake.ticks == n + len(holds)
+
+
+def test_a_stop_is_called_stop_unless_said_otherwise():
+    cfg = load_config("default")
+    with build_driver(cfg) as driver:
+        driver.enable()
+        assert sequencer(cfg, driver, on_notice=lambda text: None).brake_and_hold().why == "stop"
+
+
+def test_an_escalated_stop_request_damps_at_once_without_the_brake():
+    # Three signals: no ruckig brake, no hold stiffness; damping only, from the first command.
+    cfg = load_config("default")
+
+    def three_signals(seq: Sequencer) -> None:
+        for _ in range(3):
+            seq.stop.set("stopped by SIGINT", 2)
+
+    sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], setup=three_signals)
+    assert brake.damped and sent
+    assert all(np.array_equal(c[2], np.zeros(2)) for c in sent)  # kp = 0 throughout
+
+
+@pytest.mark.parametrize("qd0", [(0.8, -0.6), (0.0, 0.0)])
+def test_a_driver_that_refuses_the_first_hold_command_leaves_the_arm_not_at_rest(qd0):
+    # The brake's commands go out; the first of the hold is refused: the hold played no tick,
+    # so nothing says the arm is at rest, even when it was still (qd0 = 0) and the tick's
+    # reading before the refusal shows it at rest.
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    q0, qd0 = np.array([0.3, -0.2]), np.array(qd0)
+    _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
+                                    np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
+    sent, brake = recorded_brake(cfg, q0, qd0, refuse_at=q_brake.shape[0] + 1)
+    assert len(sent) == q_brake.shape[0]
+    assert not brake.at_rest and not brake.damped
+    assert brake.note == "the driver refused the hold: tick 0: sim: motor gone"
 
 
 def test_the_stop_feeds_forward_the_models_hold_there_plus_what_the_settle_found():
