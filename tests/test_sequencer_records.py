@@ -25,7 +25,7 @@ from runtime.errors import EXIT_SAFETY
 from runtime.hardware import build_driver
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
-from runtime.loop import LockstepClock, Loop
+from runtime.loop import LockstepClock, Loop, RealTimeClock
 from runtime.preflight import desired_path, holding_torque, joint_inertia
 from runtime.sequencer import REST_WINDOW_S, SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
 
@@ -245,11 +245,11 @@ def test_a_fault_or_stop_that_run_json_cannot_take_is_said_instead(tmp_path):
 
 
 def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0), refuse_at: int = 0,
-                   setup=None):
+                   setup=None, escalate_at: int = 0):
     """A brake_and_hold from ``(q0, qd0)`` on the sim arm, with the settle's integrator having
     found ``bias_offset`` at the start state (and ``setup(sequencer)`` before it; a driver
-    that refuses the ``refuse_at``-th command, from 1, when given); every command sent and
-    the stop's record."""
+    that refuses the ``refuse_at``-th command, from 1; signals up to the third as the
+    ``escalate_at``-th is sent); every command sent and the stop's record."""
     from runtime.errors import DriverFault
 
     with build_driver(cfg) as driver:
@@ -264,6 +264,9 @@ def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0), refuse_at: i
             if len(sent) + 1 == refuse_at:
                 raise DriverFault("sim: motor gone")
             sent.append(tuple(np.array(x) for x in cmd))
+            if len(sent) == escalate_at:
+                while not seq.stop.escalation:
+                    seq.stop.set("stopped by SIGINT", 2)
             hook(*cmd)
 
         driver._write = write
@@ -279,7 +282,7 @@ def test_the_stop_holds_where_the_jerk_limited_brake_ends():
     _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
                                     np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
     sent, brake = recorded_brake(cfg, q0, qd0)
-    assert brake.at_rest and not brake.damped
+    assert brake.at_rest and not brake.damped and brake.note is None
     n = q_brake.shape[0]
     np.testing.assert_array_equal(np.array([c[0] for c in sent[:n]]), q_brake)
     # Every hold command after the brake: its last sample, at rest, held in whole rest windows
@@ -324,6 +327,58 @@ def test_a_driver_that_refuses_the_first_hold_command_leaves_the_arm_not_at_rest
     assert len(sent) == q_brake.shape[0]
     assert not brake.at_rest and not brake.damped
     assert brake.note == "the driver refused the hold: tick 0: sim: motor gone"
+
+
+def test_escalation_during_the_brake_cuts_it_short_and_damps():
+    # A stop (one signal) brakes; the third signal as the brake's 10th command goes out ends
+    # the brake at the next tick (the loop's own hold in the tick it stops,
+    # tests/test_loop_endings.py), and damping (kp = 0) follows at once.
+    cfg = load_config("default")
+
+    def one_signal(seq: Sequencer) -> None:
+        seq.stop.set("stopped by SIGINT", 2)
+
+    sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], setup=one_signal,
+                                 escalate_at=10)
+    assert brake.damped
+    stiff = [k for k, c in enumerate(sent) if np.any(c[2] != 0.0)]
+    assert stiff == list(range(11)) and len(sent) > 11
+    assert np.array_equal(sent[10][1], np.zeros(2))  # the hold: no velocity to follow
+
+
+def test_a_hold_that_never_finds_rest_lasts_the_bound_in_whole_windows_then_releases():
+    # A rest speed nothing reaches and a 101 ms bound: three 50 ms windows (the third starts
+    # at 100 ms, inside the bound), then the release, said.
+    cfg = load_config("default").replace(**{
+        "safety.rest_velocity": 1e-12, "safety.brake_timeout": 0.101})
+    q0, qd0 = np.array([0.3, -0.2]), np.array([0.8, -0.6])
+    _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
+                                    np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
+    sent, brake = recorded_brake(cfg, q0, qd0)
+    assert len(sent) == q_brake.shape[0] + 150 == brake.ticks
+    assert not brake.at_rest and not brake.damped
+    assert brake.note == "not at rest after the 0.101 s hold: released at the bound"
+
+
+def test_a_driver_that_refuses_the_brake_leaves_the_arm_not_at_rest():
+    cfg = load_config("default")
+    sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], refuse_at=5)
+    assert len(sent) == 4 and brake.ticks == 4
+    assert not brake.at_rest and not brake.damped
+    assert brake.note == "the driver refused the brake: tick 4: sim: motor gone"
+
+
+def test_a_stops_refused_real_time_request_is_noticed():
+    # The stop asks for real time too (a CPU that does not exist: refused on any host).
+    cfg = load_config("default").replace(**{
+        "loop.clock": "realtime", "loop.cpu": 4096, "loop.realtime_priority": 0})
+    notices: list[str] = []
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=notices.append)
+        seq.loop = Loop(driver, RealTimeClock(), PERIOD_NS)
+        seq.brake_and_hold()
+    assert len(notices) == 1 and notices[0].startswith("CPU affinity refused")
 
 
 def test_the_stop_feeds_forward_the_models_hold_there_plus_what_the_settle_found():
