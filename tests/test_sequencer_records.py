@@ -329,35 +329,41 @@ def test_a_driver_that_refuses_the_first_hold_command_leaves_the_arm_not_at_rest
     assert brake.note == "the driver refused the hold: tick 0: sim: motor gone"
 
 
-def test_escalation_during_the_brake_cuts_it_short_and_damps():
-    # A stop (one signal) brakes; the third signal as the brake's 10th command goes out ends
-    # the brake at the next tick (the loop's own hold in the tick it stops,
-    # tests/test_loop_endings.py), and damping (kp = 0) follows at once.
+@pytest.mark.parametrize("during", ["brake", "hold"])
+def test_escalation_during_the_stop_cuts_it_short_and_damps(during):
+    # A stop (one signal) brakes and holds; the third signal as the 10th command of the brake
+    # (or of the hold) goes out ends it at the next tick (the loop's own hold in the tick it
+    # stops, tests/test_loop_endings.py), and damping (kp = 0) follows at once.
     cfg = load_config("default")
+    q0, qd0 = np.array([0.3, -0.2]), np.array([0.8, -0.6])
+    _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
+                                    np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
+    at = 10 if during == "brake" else q_brake.shape[0] + 10
 
     def one_signal(seq: Sequencer) -> None:
         seq.stop.set("stopped by SIGINT", 2)
 
-    sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], setup=one_signal,
-                                 escalate_at=10)
+    sent, brake = recorded_brake(cfg, q0, qd0, setup=one_signal, escalate_at=at)
     assert brake.damped
     stiff = [k for k, c in enumerate(sent) if np.any(c[2] != 0.0)]
-    assert stiff == list(range(11)) and len(sent) > 11
-    assert np.array_equal(sent[10][1], np.zeros(2))  # the hold: no velocity to follow
+    assert stiff == list(range(at + 1)) and len(sent) > at + 1
+    assert np.array_equal(sent[at][1], np.zeros(2))  # the loop's hold: no velocity to follow
 
 
-def test_a_hold_that_never_finds_rest_lasts_the_bound_in_whole_windows_then_releases():
-    # A rest speed nothing reaches and a 101 ms bound: three 50 ms windows (the third starts
-    # at 100 ms, inside the bound), then the release, said.
+@pytest.mark.parametrize(("bound", "held"), [(0.100, 100), (0.101, 150)])
+def test_a_hold_that_never_finds_rest_lasts_the_bound_in_whole_windows_then_releases(
+        bound, held):
+    # A rest speed nothing reaches: 50 ms windows while the time held is under the bound
+    # (100 ms: two; 101 ms: a third, started at 100 ms), then the release, said.
     cfg = load_config("default").replace(**{
-        "safety.rest_velocity": 1e-12, "safety.brake_timeout": 0.101})
+        "safety.rest_velocity": 1e-12, "safety.brake_timeout": bound})
     q0, qd0 = np.array([0.3, -0.2]), np.array([0.8, -0.6])
     _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
                                     np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
     sent, brake = recorded_brake(cfg, q0, qd0)
-    assert len(sent) == q_brake.shape[0] + 150 == brake.ticks
+    assert len(sent) == q_brake.shape[0] + held == brake.ticks
     assert not brake.at_rest and not brake.damped
-    assert brake.note == "not at rest after the 0.101 s hold: released at the bound"
+    assert brake.note == f"not at rest after the {bound:g} s hold: released at the bound"
 
 
 def test_a_driver_that_refuses_the_brake_leaves_the_arm_not_at_rest():
