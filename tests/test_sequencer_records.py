@@ -292,6 +292,8 @@ def test_the_stop_holds_where_the_jerk_limited_brake_ends():
     assert all(np.array_equal(c[1], np.zeros(2)) for c in holds)
     window = round(REST_WINDOW_S * cfg.loop.rate_hz)
     assert window == 50 and len(holds) % window == 0 and brake.ticks == n + len(holds)
+    # let go at the first window at rest, long before the bound
+    assert len(holds) < cfg.safety.brake_timeout * cfg.loop.rate_hz / 4
 
 
 def test_a_stop_is_called_stop_unless_said_otherwise():
@@ -303,15 +305,26 @@ def test_a_stop_is_called_stop_unless_said_otherwise():
 
 def test_an_escalated_stop_request_damps_at_once_without_the_brake():
     # Three signals: no ruckig brake, no hold stiffness; damping only, from the first command.
-    cfg = load_config("default")
-
-    def three_signals(seq: Sequencer) -> None:
-        for _ in range(3):
-            seq.stop.set("stopped by SIGINT", 2)
-
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
     sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], setup=three_signals)
     assert brake.damped and sent
     assert all(np.array_equal(c[2], np.zeros(2)) for c in sent)  # kp = 0 throughout
+    # No gravity to sink under: let go at the first 50 ms window at rest, before the bound
+    assert brake.at_rest and len(sent) % 50 == 0
+    assert len(sent) < cfg.safety.brake_timeout * cfg.loop.rate_hz / 2
+
+
+def three_signals(seq: Sequencer) -> None:
+    while not seq.stop.escalation:
+        seq.stop.set("stopped by SIGINT", 2)
+
+
+def test_a_driver_that_refuses_the_damped_stop_ends_it_not_at_rest():
+    cfg = load_config("default")
+    sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], refuse_at=5,
+                                 setup=three_signals)
+    assert len(sent) == 4 and brake.ticks == 4 and brake.damped and not brake.at_rest
+    assert brake.note == "the driver refused the damped stop: tick 4: sim: motor gone"
 
 
 @pytest.mark.parametrize("qd0", [(0.8, -0.6), (0.0, 0.0)])
@@ -350,19 +363,21 @@ def test_escalation_during_the_stop_cuts_it_short_and_damps(during):
     assert np.array_equal(sent[at][1], np.zeros(2))  # the loop's hold: no velocity to follow
 
 
+@pytest.mark.parametrize("damped", [False, True])
 @pytest.mark.parametrize(("bound", "held"), [(0.100, 100), (0.101, 150)])
 def test_a_hold_that_never_finds_rest_lasts_the_bound_in_whole_windows_then_releases(
-        bound, held):
+        bound, held, damped):
     # A rest speed nothing reaches: 50 ms windows while the time held is under the bound
-    # (100 ms: two; 101 ms: a third, started at 100 ms), then the release, said.
+    # (100 ms: two; 101 ms: a third, started at 100 ms), then the release, said; the same for
+    # the hold after the brake and for a damped stop (no brake).
     cfg = load_config("default").replace(**{
         "safety.rest_velocity": 1e-12, "safety.brake_timeout": bound})
     q0, qd0 = np.array([0.3, -0.2]), np.array([0.8, -0.6])
     _, q_brake, _, _ = motion.brake(q0, qd0, np.asarray(cfg.safety.brake_acceleration),
                                     np.asarray(cfg.safety.brake_jerk), cfg.loop.rate_hz)
-    sent, brake = recorded_brake(cfg, q0, qd0)
-    assert len(sent) == q_brake.shape[0] + held == brake.ticks
-    assert not brake.at_rest and not brake.damped
+    sent, brake = recorded_brake(cfg, q0, qd0, setup=three_signals if damped else None)
+    assert len(sent) == (0 if damped else q_brake.shape[0]) + held == brake.ticks
+    assert not brake.at_rest and brake.damped == damped
     assert brake.note == f"not at rest after the {bound:g} s hold: released at the bound"
 
 
