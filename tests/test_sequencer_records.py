@@ -699,3 +699,34 @@ def test_a_writer_dead_as_the_trial_is_written_stops_the_run_as_a_fault_with_its
             result = seq.run(seq.learner.first_plan(), max_trials=5, trials_requested=True)
     assert result.exit_code == EXIT_SAFETY and result.trials == 1 and not result.converged
     assert result.reason.startswith("log writer") and "end_trial(0)" in result.reason
+
+
+def test_a_stop_with_a_joint_lost_to_a_motor_fault_names_it_and_holds_the_whole_bound():
+    # mit-can: motor 1 goes silent, the driver faults and loses joint 0 (it damps that motor
+    # from then on); the stop holds the joint it still controls for the whole bound, names
+    # the lost one, and knows nothing of its speed or position.
+    import uuid
+
+    from drivers.base import JointCommand
+    from runtime.errors import DriverFault
+
+    cfg = load_config("can-emulated").replace(**{
+        "driver.mit_can.channel": f"lost-{uuid.uuid4().hex[:8]}", "driver.mit_can.max_missed": 2,
+        "driver.mit_can.max_late_fraction": 1.0, "safety.brake_timeout": 0.1,
+        "arm.plane": "horizontal"})
+    hold = JointCommand(np.zeros(2), np.zeros(2), np.array([50.0, 40.0]), np.array([3.0, 3.0]),
+                        np.zeros(2))
+    with build_driver(cfg) as driver:
+        driver.enable()
+        driver.emulator.set_silent(1)
+        with pytest.raises(DriverFault):
+            for _ in range(3):
+                driver.write(hold)
+        assert driver.lost_joints == (0,)
+        brake = sequencer(cfg, driver, on_notice=lambda text: None).brake_and_hold("fault")
+    name = cfg.arm.joints[0]
+    assert brake.lost_joints == [name] and brake.at_rest and brake.ticks >= 100
+    assert brake.note == (
+        f"{name} lost to the fault: damped for the whole 0.1 s bound, then released")
+    assert brake.speed_released[0] is None and brake.position_released[0] is None
+    assert brake.speed_released[1] is not None
