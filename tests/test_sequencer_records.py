@@ -701,10 +701,11 @@ def test_a_writer_dead_as_the_trial_is_written_stops_the_run_as_a_fault_with_its
     assert result.reason.startswith("log writer") and "end_trial(0)" in result.reason
 
 
-def test_a_stop_with_a_joint_lost_to_a_motor_fault_names_it_and_holds_the_whole_bound():
-    # mit-can: motor 1 goes silent, the driver faults and loses joint 0 (it damps that motor
-    # from then on); the stop holds the joint it still controls for the whole bound, names
-    # the lost one, and knows nothing of its speed or position.
+@pytest.mark.parametrize("silent", [(1,), (1, 2)])
+def test_a_stop_with_joints_lost_to_a_motor_fault_names_them_and_holds_the_whole_bound(silent):
+    # mit-can: motor 1 (or both) goes silent, the driver faults and loses its joint (it damps
+    # that motor from then on); the stop holds what it still controls for the whole bound,
+    # names the lost joints, and knows nothing of their speed or position.
     import uuid
 
     from drivers.base import JointCommand
@@ -718,15 +719,19 @@ def test_a_stop_with_a_joint_lost_to_a_motor_fault_names_it_and_holds_the_whole_
                         np.zeros(2))
     with build_driver(cfg) as driver:
         driver.enable()
-        driver.emulator.set_silent(1)
+        for motor in silent:
+            driver.emulator.set_silent(motor)
         with pytest.raises(DriverFault):
             for _ in range(3):
                 driver.write(hold)
-        assert driver.lost_joints == (0,)
+        lost = tuple(m - 1 for m in silent)
+        assert driver.lost_joints == lost
         brake = sequencer(cfg, driver, on_notice=lambda text: None).brake_and_hold("fault")
-    name = cfg.arm.joints[0]
-    assert brake.lost_joints == [name] and brake.at_rest and brake.ticks >= 100
+    names = [cfg.arm.joints[j] for j in lost]
+    assert brake.lost_joints == names and brake.at_rest and brake.ticks >= 100
     assert brake.note == (
-        f"{name} lost to the fault: damped for the whole 0.1 s bound, then released")
-    assert brake.speed_released[0] is None and brake.position_released[0] is None
-    assert brake.speed_released[1] is not None
+        f"{', '.join(names)} lost to the fault: damped for the whole 0.1 s bound, then released")
+    for j in range(2):
+        known = j not in lost
+        assert (brake.speed_released[j] is not None) == known
+        assert (brake.position_released[j] is not None) == known
