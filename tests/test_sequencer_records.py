@@ -182,6 +182,48 @@ def test_a_fault_on_the_stop_flag_between_trials_exits_3_with_a_run_fault(
     assert status.states[-1] == ("aborted", result.summaries[-1])
 
 
+# -- the settle's judgement -------------------------------------------------------------------
+
+
+def test_the_settle_ends_at_the_first_chunk_whose_last_quarter_is_at_the_start_and_still():
+    # After the reset move, the settle holds in 20 ms chunks and judges each by the mean of
+    # its last quarter (its first ticks carry what the chunk before left moving): the first
+    # chunk whose last quarter is within settle_deg of the start and under settle_velocity
+    # ends it, and no chunk before it passed.
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        start = seq.desired.start
+        driver.reset_state(start + 0.3, np.zeros(2))
+        _, q_move, _, _ = motion.move_to(
+            start + 0.3, np.zeros(2), start, np.asarray(cfg.reset.velocity),
+            np.asarray(cfg.reset.acceleration), np.asarray(cfg.reset.jerk), cfg.loop.rate_hz)
+        states: list[tuple[np.ndarray, np.ndarray]] = []
+        read = driver._read
+
+        def reading(q, qd, tau) -> None:
+            read(q, qd, tau)
+            states.append((q.copy(), qd.copy()))
+
+        driver._read = reading
+        assert seq.reset() is None
+    chunk = round(SETTLE_CHUNK_S * cfg.loop.rate_hz)
+    settle = states[1 + q_move.shape[0]:]  # after the reading the move starts from, and the move
+    assert chunk == 20 and len(settle) % chunk == 0 and len(settle) > 2 * chunk
+    tolerance = math.radians(cfg.reset.settle_deg)
+
+    def settled(k: int) -> bool:
+        tail = settle[k + chunk - chunk // 4: k + chunk]
+        error = start - np.mean([q for q, _ in tail], axis=0)
+        speed = np.abs(np.mean([qd for _, qd in tail], axis=0))
+        return bool(np.all(np.abs(error) <= tolerance)
+                    and np.all(speed <= cfg.reset.settle_velocity))
+
+    verdicts = [settled(k) for k in range(0, len(settle), chunk)]
+    assert verdicts[-1] and not any(verdicts[:-1])
+
+
 # -- the settle's integrator gain --------------------------------------------------------------
 
 
