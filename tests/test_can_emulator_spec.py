@@ -727,3 +727,25 @@ def test_a_delayed_reply_is_sent_at_its_time_between_plant_steps(monkeypatch, wh
     _, sent = simulated_clock(monkeypatch, where, 0.0055, frames_at=(0.0025,), faults=faults)
     assert [at for at, _ in sent] == [3800]
     assert sent[0][1].data[0] == 1
+
+
+class FailingPlant(RotorPlant):
+    """Rotors whose step fails (a physics engine that lost its server)."""
+
+    def step(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:  # type: ignore[override]
+        raise RuntimeError("plant lost")
+
+
+def test_a_failure_in_the_emulators_thread_is_kept_for_the_driver_and_the_thread_ends():
+    emu = MotorEmulator(None, [1], ["AK80-9"], FailingPlant(1, PERIOD), mode="realtime",
+                        command_timeout_s=0)
+    emu.connect(lambda msg: None)
+    emu.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while emu.alive and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not emu.alive
+        assert isinstance(emu.error, RuntimeError) and str(emu.error) == "plant lost"
+    finally:
+        emu.stop()

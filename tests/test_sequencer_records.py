@@ -224,6 +224,23 @@ def test_the_settle_ends_at_the_first_chunk_whose_last_quarter_is_at_the_start_a
     assert verdicts[-1] and not any(verdicts[:-1])
 
 
+def test_a_settle_that_times_out_away_from_zero_says_how_far_from_the_start_it_is():
+    # A start away from 0 (the Cartesian iiwa's), a threshold nothing meets, 60 ms: the reason
+    # gives the largest joint distance from the start, in degrees.
+    cfg = load_config("iiwa-circle").replace(**{
+        "reset.settle_deg": 1e-9, "reset.settle_timeout": 0.06})
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        reason = seq.reset()
+        q = driver.read(seq.state).q.copy()
+    start = seq.desired.start
+    assert np.abs(start).max() > 1.0
+    worst = math.degrees(np.abs(start - q).max())
+    assert reason == (f"did not settle at the start state within 0.06 s (error {worst:.3g} deg, "
+                      "threshold 1e-09 deg)")
+
+
 # -- the settle's integrator gain --------------------------------------------------------------
 
 
