@@ -182,6 +182,27 @@ def test_a_fault_on_the_stop_flag_between_trials_exits_3_with_a_run_fault(
     assert status.states[-1] == ("aborted", result.summaries[-1])
 
 
+# -- before the first trial ---------------------------------------------------------------------
+
+
+def test_a_trial_played_on_its_own_says_its_plan_is_the_learners_first():
+    cfg = load_config("default")
+    with build_driver(cfg) as driver:
+        driver.enable()
+        seq = sequencer(cfg, driver, on_notice=lambda text: None)
+        assert seq.reset() is None
+        _, summary = seq.play_trial(seq.learner.first_plan(), 0)
+    assert (summary["plan_source"], summary["plan_from_trial"]) == ("first", None)
+
+
+def test_a_stop_before_the_first_trial_records_its_end_of_run_stop_for_trial_0(tmp_path):
+    cfg = load_config("default")
+    result, document, _, _ = run_logged(
+        tmp_path, cfg, lambda seq: seq.stop.set("stopped by SIGINT", 2))
+    assert result.trials == 0
+    assert [(s["trial"], s["phase"]) for s in document["stops"]] == [(0, "end")]
+
+
 # -- the settle's judgement -------------------------------------------------------------------
 
 
