@@ -203,3 +203,15 @@ def test_a_bus_with_filters_gets_only_the_frames_they_admit():
             assert bus.recv(timeout=0.02) is None
     finally:
         tap.shutdown()
+
+
+def test_a_recv_that_waits_for_nothing_sleeps_through_its_timeout():
+    # No traffic for 0.3 s: the bus waits on its condition (woken each millisecond to look at
+    # the mirror) and python-can's recv does not call it again and again. A loop that spins
+    # would spend most of the time waited on the CPU; the bound leaves a loaded host room.
+    name, _, _ = serve_two()
+    with can.Bus(interface="malc-emulator", channel=name) as bus:
+        cpu, start = time.process_time(), time.monotonic()
+        assert bus.recv(timeout=0.3) is None
+        cpu, waited = time.process_time() - cpu, time.monotonic() - start
+    assert waited >= 0.3 and cpu < 0.25 * waited, (cpu, waited)
