@@ -664,13 +664,16 @@ def realtime_buses(delay: float, delay_us: int, bus: int = 0):
 
 
 @contextlib.contextmanager
-def counted_recvs(driver) -> Iterator[list[int]]:
-    """Each of the driver's buses' ``recv`` calls while inside, counted per bus."""
+def counted_recvs(driver, waits: list[int] | None = None) -> Iterator[list[int]]:
+    """Each of the driver's buses' ``recv`` calls while inside, counted per bus (and in
+    ``waits``, those that may wait: a timeout other than 0)."""
     calls = [0] * len(driver.can_buses)
 
     def counting(b: int, real_recv):
         def counted(timeout: float | None = None) -> can.Message | None:
             calls[b] += 1
+            if waits is not None and timeout != 0.0:
+                waits[b] += 1
             return real_recv(timeout=timeout)
         return counted
 
@@ -681,6 +684,20 @@ def counted_recvs(driver) -> Iterator[list[int]]:
     finally:
         for bus in driver.can_buses:
             del bus.recv
+
+
+def test_a_tick_whose_replies_are_all_queued_takes_them_without_waiting_on_any_bus():
+    # Lockstep: every reply is queued when the last command has gone out; the driver drains
+    # both buses and is done, with no wait (a wait would cost up to POLL_S every tick).
+    cfg, _ = two_buses()
+    with build_driver(cfg) as driver:
+        driver.enable()
+        driver.write(hold((0.0, 0.0)))
+        waits = [0, 0]
+        with counted_recvs(driver, waits) as calls:
+            driver.write(hold((0.0, 0.0)))
+        assert min(calls) > 0 and waits == [0, 0] and driver.missed_replies == 0
+        driver.disable()
 
 
 def test_a_bus_whose_motors_all_answered_is_not_waited_on_while_another_is():
@@ -969,3 +986,84 @@ def test_buses_that_all_wait_are_polled_with_a_short_wait_not_spun_on():
         assert driver.missed_replies == missed and waited >= 0.045
         driver.disable()
     assert calls[1] <= waited / POLL_S + 10, (calls, waited)
+
+
+# -- buses with a file descriptor: waiting on them together (select) ----------------------------
+
+
+class SelectableEmulatorBus(EmulatorBus):
+    """The emulator bus with a file descriptor, as socketcan has: ``fileno`` is the read end
+    of a pipe nothing writes to (never readable), or of one already closed (``BAD``)."""
+
+    BAD: set[str] = set()
+
+    def __init__(self, channel=None, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        import os
+
+        super().__init__(channel=channel, **kwargs)
+        self._read_end, self._write_end = os.pipe()
+        if str(channel) in SelectableEmulatorBus.BAD:
+            os.close(self._read_end)
+
+    def fileno(self) -> int:
+        return self._read_end
+
+    def shutdown(self) -> None:
+        import os
+
+        for fd in (self._read_end, self._write_end):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        super().shutdown()
+
+
+def selectable_buses(monkeypatch, bad: bool = False):
+    """Two buses of one motor each, each bus a ``SelectableEmulatorBus`` with its own emulator
+    (python-can opens them as interface ``malc-test-selectable``); the config, the channels."""
+    from drivers.can.emulator import MotorEmulator, RotorPlant
+    from drivers.can.emulator_bus import serve
+
+    monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-selectable",
+                        (__name__, "SelectableEmulatorBus"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES",
+                        can.util.VALID_INTERFACES | {"malc-test-selectable"})
+    cfg, channels = two_buses(**{"emulator": False, "max_missed": 1000,
+                                 "max_late_fraction": 1.0})
+    for channel in channels:
+        serve(channel, lambda: MotorEmulator(None, [1], ["AK10-9"], RotorPlant(1, 0.001)))
+    SelectableEmulatorBus.BAD = set(channels) if bad else set()
+    return cfg.replace(**{"driver.mit_can.buses": [
+        {"interface": "malc-test-selectable", "channel": c, "motor_ids": [1]}
+        for c in channels]}), channels
+
+
+def test_buses_with_descriptors_are_waited_on_together_until_the_deadline(monkeypatch):
+    # Both motors silent: nothing to drain, so the driver waits on both descriptors at once,
+    # and no longer than the tick's deadline (600 us): both replies missed, the tick over.
+    cfg, _ = selectable_buses(monkeypatch)
+    with build_driver(cfg) as driver:
+        driver.enable()
+        for bus in driver.can_buses:
+            bus.emulator.set_silent(1)
+        missed = driver.missed_replies
+        start = time.monotonic()
+        driver.write(hold((0.0, 0.0)))
+        took = time.monotonic() - start
+        assert driver.missed_replies == missed + 2
+        assert 0.0006 <= took < 0.5
+        for bus in driver.can_buses:
+            bus.emulator.set_silent(1, silent=False)
+        driver.disable()
+
+
+def test_a_descriptor_select_cannot_wait_on_is_a_fault_naming_the_buses(monkeypatch):
+    # (The motors are silent so that enable's first round waits on the descriptors.)
+    cfg, channels = selectable_buses(monkeypatch, bad=True)
+    with pytest.raises(DriverFault) as fault, build_driver(cfg) as driver:
+        for bus in driver.can_buses:
+            bus.emulator.set_silent(1)
+        driver.enable()
+    where = ", ".join(f"malc-test-selectable:{c}" for c in channels)
+    assert str(fault.value) == f"mit-can: cannot wait on {where}: [Errno 9] Bad file descriptor"
