@@ -374,6 +374,12 @@ def test_the_stop_holds_where_the_jerk_limited_brake_ends():
     assert window == 50 and len(holds) % window == 0 and brake.ticks == n + len(holds)
     # let go at the first window at rest, long before the bound
     assert len(holds) < cfg.safety.brake_timeout * cfg.loop.rate_hz / 4
+    # the account: how fast it went at the start, where and how slowly it was let go
+    assert brake.why == "test" and brake.lost_joints == []
+    assert brake.duration_s == brake.ticks / cfg.loop.rate_hz
+    assert brake.speed_before == pytest.approx(np.abs(qd0).tolist(), abs=1e-9)
+    assert 0.0 <= min(brake.speed_released) <= max(brake.speed_released) <= cfg.safety.rest_velocity
+    assert brake.position_released == pytest.approx(q_brake[-1].tolist(), abs=0.02)
 
 
 def test_a_stop_is_called_stop_unless_said_otherwise():
