@@ -940,6 +940,34 @@ def test_replies_in_time_on_two_buses_are_taken_though_the_host_woke_after_the_d
         driver.disable()
 
 
+def test_replies_that_came_after_the_deadline_and_were_read_late_are_late_not_in_time():
+    # Every reply 120 ms after its command, the deadline 100 ms: each tick misses both and
+    # the next tick takes them in as late (before it sends). Then a tick whose wait returns
+    # only at 300 ms (a stall of this process): its own replies, queued by then but stamped
+    # after the deadline, are late too, not in time: both missed, four late.
+    cfg, _ = realtime_buses(1.0, 120_000)
+    with build_driver(cfg) as driver:
+        driver.enable()
+        time.sleep(0.3)
+        driver.write(hold((0.0, 0.0)))
+        time.sleep(0.3)  # that tick's replies are in by now
+        missed, late = driver.missed_replies, driver.late_replies
+        bus = driver.can_buses[0]
+        real_recv = bus.recv
+
+        def stalled(timeout: float | None = None) -> can.Message | None:
+            if timeout:
+                time.sleep(0.3)
+                return None
+            return real_recv(timeout=timeout)
+
+        bus.recv = stalled  # type: ignore[method-assign]
+        driver.write(hold((0.0, 0.0)))
+        del bus.recv
+        assert (driver.missed_replies - missed, driver.late_replies - late) == (2, 4)
+        driver.disable()
+
+
 def test_on_one_bus_every_motors_reply_is_waited_for_not_only_the_first():
     # One bus, two motors, half the replies 5 ms late (seeded): in a tick where one motor's
     # reply is at once and the other's late, the driver waits for the late one too.
