@@ -914,6 +914,25 @@ def test_open_bus_hands_python_can_the_bit_rate(monkeypatch):
 # -- waiting for replies in real time ------------------------------------------------------------
 
 
+def write_stalled(driver, stall_s: float) -> None:
+    """One tick whose every wait on the first bus returns empty only after ``stall_s`` (a stall
+    of this process, not of the bus); reads without waiting are the bus's own."""
+    bus = driver.can_buses[0]
+    real_recv = bus.recv
+
+    def stalled(timeout: float | None = None) -> can.Message | None:
+        if timeout:
+            time.sleep(stall_s)
+            return None
+        return real_recv(timeout=timeout)
+
+    bus.recv = stalled
+    try:
+        driver.write(hold((0.0, 0.0)))
+    finally:
+        del bus.recv
+
+
 def test_replies_in_time_on_two_buses_are_taken_though_the_host_woke_after_the_deadline():
     # Both buses' replies come 5 ms after the commands; the host's wait on the first bus
     # returns only after the deadline (a stall of this process). The replies queued by then
@@ -924,18 +943,7 @@ def test_replies_in_time_on_two_buses_are_taken_though_the_host_woke_after_the_d
         time.sleep(0.02)
         driver.write(hold((0.0, 0.0)))  # takes in what enable left
         missed, late = driver.missed_replies, driver.late_replies
-        bus = driver.can_buses[0]
-        real_recv = bus.recv
-
-        def stalled(timeout: float | None = None) -> can.Message | None:
-            if timeout:
-                time.sleep(0.15)  # past the 100 ms deadline
-                return None
-            return real_recv(timeout=timeout)
-
-        bus.recv = stalled  # type: ignore[method-assign]
-        driver.write(hold((0.0, 0.0)))
-        del bus.recv
+        write_stalled(driver, 0.15)  # past the 100 ms deadline
         assert (driver.missed_replies, driver.late_replies) == (missed, late)
         driver.disable()
 
@@ -952,18 +960,7 @@ def test_replies_that_came_after_the_deadline_and_were_read_late_are_late_not_in
         driver.write(hold((0.0, 0.0)))
         time.sleep(0.3)  # that tick's replies are in by now
         missed, late = driver.missed_replies, driver.late_replies
-        bus = driver.can_buses[0]
-        real_recv = bus.recv
-
-        def stalled(timeout: float | None = None) -> can.Message | None:
-            if timeout:
-                time.sleep(0.3)
-                return None
-            return real_recv(timeout=timeout)
-
-        bus.recv = stalled  # type: ignore[method-assign]
-        driver.write(hold((0.0, 0.0)))
-        del bus.recv
+        write_stalled(driver, 0.3)
         assert (driver.missed_replies - missed, driver.late_replies - late) == (2, 4)
         driver.disable()
 
