@@ -749,3 +749,26 @@ def test_a_failure_in_the_emulators_thread_is_kept_for_the_driver_and_the_thread
         assert isinstance(emu.error, RuntimeError) and str(emu.error) == "plant lost"
     finally:
         emu.stop()
+
+
+def test_the_emulators_counts_say_what_each_frame_was():
+    # Two special frames, three commands counted (a fourth, to a motor in error, is not), two
+    # frames too short to be either; modes are plain booleans, also of a motor out of motor
+    # mode by its own error.
+    emu, _ = in_process(models=["AK80-9", "AK80-9"])
+    try:
+        command = pack_command(0.0, 0.0, 0.0, 0.0, 0.0, "AK80-9")
+        emu.handle(frame(1, ENTER_MOTOR_MODE))
+        emu.handle(frame(1, command))
+        emu.handle(frame(2, command))
+        emu.handle(frame(1, b"\x01\x02"))
+        emu.handle(frame(2, b"\x03"))
+        emu.set_error(2, 7)
+        emu.handle(frame(2, command))
+        emu.handle(frame(1, command))
+        emu.handle(frame(1, EXIT_MOTOR_MODE))
+        stats = emu.stats
+        assert (stats.specials, stats.commands, stats.ignored) == (2, 3, 2)
+        assert emu.in_motor_mode(1) is False and emu.in_motor_mode(2) is False
+    finally:
+        emu.stop()
