@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import can
 import numpy as np
@@ -588,24 +589,30 @@ class SimulatedTime:
     through them, as another thread's frames come in on a real host. At ``until`` the clock
     stops moving, ``done`` is set, and the thread idles in real sleeps until stopped."""
 
-    def __init__(self, until: float, stall_at: float = math.inf, stall_s: float = 0.0,
-                 events: list | None = None) -> None:
+    def __init__(self, until: float, stall_at: float = math.inf, stall_s: float = 0.0) -> None:
         self.now, self.until = 0.0, until
         self.stall_at, self.stall_s = stall_at, stall_s
-        self.events = sorted(events or [], key=lambda e: e[0])
+        self.events: list[tuple[float, Callable[[], None]]] = []  # (instant, action), in order
         self.done = threading.Event()
 
     def monotonic(self) -> float:
         return self.now
 
-    def sleep(self, dt: float) -> None:
+    def wait_until(self, dt: float) -> float | None:
+        """Where a wait of ``dt`` from now ends (the stall added to the first due); None at
+        ``until``, after a short real sleep."""
         if self.now >= self.until:
             self.done.set()
             time.sleep(0.001)
-            return
+            return None
         if self.now >= self.stall_at:
             dt, self.stall_at = dt + self.stall_s, math.inf
-        target = self.now + dt
+        return self.now + dt
+
+    def sleep(self, dt: float) -> None:
+        target = self.wait_until(dt)
+        if target is None:
+            return
         while self.events and self.events[0][0] <= target:
             at, action = self.events.pop(0)
             self.now = max(self.now, at)
@@ -639,14 +646,9 @@ class SimulatedBus:
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         sim = self.sim
-        if sim.now >= sim.until:
-            sim.done.set()
-            time.sleep(0.001)
+        target = sim.wait_until(timeout or 0.0)
+        if target is None:
             return None
-        dt = timeout or 0.0
-        if sim.now >= sim.stall_at:
-            dt, sim.stall_at = dt + sim.stall_s, math.inf
-        target = sim.now + dt
         if self.frames and self.frames[0] <= target:
             sim.now = max(sim.now, self.frames.pop(0))
             return frame(1, ENTER_MOTOR_MODE)

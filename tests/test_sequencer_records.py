@@ -389,6 +389,11 @@ def test_a_stop_is_called_stop_unless_said_otherwise():
         assert sequencer(cfg, driver, on_notice=lambda text: None).brake_and_hold().why == "stop"
 
 
+def three_signals(seq: Sequencer) -> None:
+    while not seq.stop.escalation:
+        seq.stop.set("stopped by SIGINT", 2)
+
+
 def test_an_escalated_stop_request_damps_at_once_without_the_brake():
     # Three signals: no ruckig brake, no hold stiffness; damping only, from the first command.
     cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
@@ -398,11 +403,6 @@ def test_an_escalated_stop_request_damps_at_once_without_the_brake():
     # No gravity to sink under: let go at the first 50 ms window at rest, before the bound
     assert brake.at_rest and len(sent) % 50 == 0
     assert len(sent) < cfg.safety.brake_timeout * cfg.loop.rate_hz / 2
-
-
-def three_signals(seq: Sequencer) -> None:
-    while not seq.stop.escalation:
-        seq.stop.set("stopped by SIGINT", 2)
 
 
 def test_a_driver_that_refuses_the_damped_stop_ends_it_not_at_rest():
