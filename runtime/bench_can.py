@@ -32,6 +32,7 @@ from runtime.loop import RealTimeClock
 FRAME_BITS_MIN = 111
 FRAME_BITS_MAX = 135
 FRAMES_PER_MOTOR = 2
+ENABLE_TIMEOUT_MS = 5000
 
 
 def bus_load(motors: int, rate_hz: float, bitrate: float = 1e6) -> tuple[float, float]:
@@ -94,6 +95,9 @@ def bench_can(motors: int, seconds: float, *, rate_hz: float = 1000.0, buses: in
         buses=[] if buses == 1 else bus_configs,
         models=models,
         emulator=False,
+        # Enabling is not what is measured: at a rate the emulator thread cannot keep up with,
+        # it answers late, and the default 100 ms would fail the bench before its first tick.
+        enable_timeout_ms=ENABLE_TIMEOUT_MS,
         reply_timeout_us=int(0.6 * period * 1e6),
         max_missed=1_000_000,  # measure misses, do not abort on them:
         max_late_fraction=1.0,  # nor on the share of late or lost replies

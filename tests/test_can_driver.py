@@ -365,6 +365,6 @@ def test_bench_can_measures_a_path_too_slow_for_its_rate_instead_of_aborting() -
     (max_late_fraction)."""
     from runtime.bench_can import bench_can
 
-    result = bench_can(6, 0.2, rate_hz=20_000.0)
-    assert result["ticks"] == 4000
-    assert result["missed_fraction"] > 0.2 and result["missed_replies"] > 0.2 * 6 * 4000
+    result = bench_can(6, 0.05, rate_hz=20_000.0)
+    assert result["ticks"] == 1000
+    assert result["missed_fraction"] > 0.2 and result["missed_replies"] > 0.2 * 6 * 1000

@@ -258,12 +258,25 @@ def test_writer_death_is_noticed_at_end_of_trial(logger):
     logger.close()
 
 
-def test_close_with_an_open_trial_leaves_its_part_file(tmp_path):
+def test_close_with_an_open_trial_leaves_its_part_file(tmp_path, monkeypatch):
+    # Other processes on the host create and remove their own segments in /dev/shm: only the
+    # names of this logger's own segments are looked for there.
+    from runtime.logs import writer
+
+    created: list[str] = []
+    arena = writer.SharedArena
+
+    class RecordedArena(arena):
+        def __init__(self, size: int) -> None:
+            super().__init__(size)
+            created.append(self.name)
+
+    monkeypatch.setattr(writer, "SharedArena", RecordedArena)
     logger = RunLogger(tmp_path, "run", load_config(), JOINTS)
     plan, desired = make_path()
-    before = set(Path("/dev/shm").glob("psm_*"))
     record = logger.begin_trial(0, plan, desired, {})
-    assert set(Path("/dev/shm").glob("psm_*")) <= before, "segment unlinked once mapped"
+    assert len(created) == 1
+    assert not (Path("/dev/shm") / created[0]).exists(), "segment unlinked once mapped"
     fill_rows(record, 0, 250)
     logger.close()
     logger.close()
