@@ -1,7 +1,7 @@
 """The driver contract: the types a driver and the runtime share, and the base class.
 
 A driver depends on this contract only (``drivers.base``, ``drivers.errors``,
-``drivers.settings``, and ``drivers.pybullet_tools`` for PyBullet arms), never on the runtime:
+``drivers.settings``, and ``drivers.urdf.pybullet_tools`` for PyBullet arms), never on the runtime:
 it is built from its own settings (``settings_type``, the ``[driver.<table>]`` of a run file,
 parsed after the registry found the driver) and an ``ArmDescription`` (joints, limits, rate,
 plane), and it says what it can carry (``capabilities``: gain and torque ranges) so that the

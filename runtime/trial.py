@@ -223,7 +223,7 @@ class TrialSummary:
     fields below by ``runtime.schema``, as the per-tick channels' are (``runtime.logs.records``;
     a test checks the file equals it). The optional fields are ``ABSENT`` until
     set: ``interrupted`` (a recovered file), and the learning fields, which the sequencer adds
-    for a trial it played (``runtime.guard``).
+    for a trial it played (``runtime.learning.guard``).
     """
 
     SCHEMA_NAME: ClassVar[str] = "malc.TrialSummary"

@@ -51,7 +51,7 @@ def main() -> int:
     atexit.register(save)
 
     from drivers.base import Driver
-    from runtime.sequencer import Sequencer
+    from runtime.control.sequencer import Sequencer
 
     def event(what: str, **extra: object) -> None:
         report["events"].append({"what": what, "phase": phase[-1], "write": total[0],

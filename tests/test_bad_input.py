@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from runtime.config import load_config
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop
+from runtime.control.sequencer import KEPT_SUMMARIES, Sequencer
 from runtime.learning import make_learner
-from runtime.loop import LockstepClock, Loop
-from runtime.preflight import desired_path
-from runtime.sequencer import KEPT_SUMMARIES, Sequencer
+from runtime.paths import desired_path
 
 
 def write(tmp_path, text: str, name: str = "bad.toml") -> str:
@@ -46,7 +46,7 @@ def test_values_that_gave_tracebacks_are_one_line(malc, tmp_path, text, message)
 def test_damping_beyond_what_the_protocol_carries_is_refused(malc, tmp_path):
     from importlib import resources
 
-    can = (resources.files("runtime") / "configs" / "can-emulated.toml").read_text()
+    can = (resources.files("runtime.config") / "packaged" / "can-emulated.toml").read_text()
     result = malc("check", write(tmp_path, can + "\n[safety]\ndamping_kd = [5.0, 6.0]\n"))
     assert result.returncode == 2
     assert "safety.damping_kd[1]: 6 exceeds the range of motor AK80-9" in result.stderr

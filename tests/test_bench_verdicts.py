@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from runtime.bench import TARGETS, verdicts
-from runtime.commands.bench import format_verdicts
+from runtime.bench.suite import TARGETS, verdicts
+from runtime.cli.bench import format_verdicts
 
 
 def results(sim_p99: float, bare_p99: float, sim_overruns: int = 0) -> dict:

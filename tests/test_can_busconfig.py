@@ -16,10 +16,10 @@ import pytest
 
 from drivers.base import JointCommand, JointState
 from drivers.can.driver import resolve_bus
-from runtime.commands.emulate import bus_of, serve
+from runtime.cli.emulate import bus_of, serve
 from runtime.config import load_config
+from runtime.control.hardware import build_driver
 from runtime.errors import BadInput
-from runtime.hardware import build_driver
 from tests.test_can_run import can_config, malc_run
 
 UNNAMED = ("driver.mit_can.interface", "driver.mit_can.channel", "driver.mit_can.bitrate")

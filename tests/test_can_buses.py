@@ -29,9 +29,9 @@ from drivers.can.framelog import FrameLog
 from drivers.can.mapping import JointMapping
 from drivers.can.mit import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, pack_command, resolve_model
 from drivers.errors import BadInput, ConfigError, DriverFault
-from runtime.commands.emulate import buses_of, serve_buses
+from runtime.cli.emulate import buses_of, serve_buses
 from runtime.config import config_from_dict, load_config
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
 
 HOST_ID = 0
 

@@ -17,8 +17,8 @@ from drivers.base import JointCommand, JointState
 from drivers.can.driver import MitCanDriver
 from drivers.can.mit import EXIT_MOTOR_MODE, pack_command, pack_reply
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import build_driver
 from runtime.errors import EXIT_SAFETY, ConfigError, DriverFault
-from runtime.hardware import build_driver
 
 
 def config(**changes: object) -> RunConfig:
@@ -334,7 +334,7 @@ def test_socketcan_vcan_when_available() -> None:
 
 
 def test_bus_budget_matches_protocol() -> None:
-    from runtime.bench_can import bus_load, max_rate_hz
+    from runtime.bench.can_path import bus_load, max_rate_hz
 
     # drivers/can/PROTOCOL.md: one motor 222-270 us per tick; three at 1 kHz are 81 % at worst.
     assert bus_load(1, 1000.0) == pytest.approx((0.222, 0.270))
@@ -343,7 +343,7 @@ def test_bus_budget_matches_protocol() -> None:
 
 
 def test_bench_can_reports_the_real_time_path() -> None:
-    from runtime.bench_can import bench_can
+    from runtime.bench.can_path import bench_can
 
     result = bench_can(2, 0.3)
     assert result["ticks"] == 300 and result["motors"] == 2
@@ -363,7 +363,7 @@ def test_bench_can_measures_a_path_too_slow_for_its_rate_instead_of_aborting() -
     """At 20 kHz (30 us to answer, about the emulator thread's fastest round trip) most replies
     miss their tick: the bench reports the share, where a run's driver would abort on it
     (max_late_fraction)."""
-    from runtime.bench_can import bench_can
+    from runtime.bench.can_path import bench_can
 
     result = bench_can(6, 0.05, rate_hz=20_000.0)
     assert result["ticks"] == 1000

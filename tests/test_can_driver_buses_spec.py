@@ -21,11 +21,11 @@ import pytest
 from drivers.base import JointCommand, JointState
 from drivers.can.config import CanBusConfig, MitCanConfig
 from drivers.can.driver import open_bus, python_can_config, resolve_bus, with_bus_override
-from drivers.can.emulator_bus import EmulatorBus
+from drivers.can.emulator.bus import EmulatorBus
 from drivers.can.framelog import FrameLog, RecordingBus
 from drivers.can.mit import pack_command, pack_reply
 from drivers.errors import BadInput, ConfigError, DriverFault
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
 from tests.test_can_buses import MAPPED, hold, two_buses
 
 
@@ -1048,7 +1048,7 @@ def selectable_buses(monkeypatch, bad: bool = False):
     """Two buses of one motor each, each bus a ``SelectableEmulatorBus`` with its own emulator
     (python-can opens them as interface ``malc-test-selectable``); the config, the channels."""
     from drivers.can.emulator import MotorEmulator, RotorPlant
-    from drivers.can.emulator_bus import serve
+    from drivers.can.emulator.bus import serve
 
     monkeypatch.setitem(can.interfaces.BACKENDS, "malc-test-selectable",
                         (__name__, "SelectableEmulatorBus"))

@@ -26,7 +26,7 @@ from drivers.can.mit import (
     unpack_reply,
 )
 from runtime.config import load_config
-from runtime.hardware import build_driver, emulator_plant
+from runtime.control.hardware import build_driver, emulator_plant
 
 MODELS = ["AK10-9", "AK80-9"]
 IDS = [1, 2]
@@ -262,7 +262,7 @@ def test_emulate_serves_a_driver_until_stopped() -> None:
     import threading
 
     from drivers.base import JointCommand, JointState
-    from runtime.commands.emulate import bus_of, serve
+    from runtime.cli.emulate import bus_of, serve
 
     config = load_config("can-emulated").replace(
         **{

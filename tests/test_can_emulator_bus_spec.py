@@ -1,4 +1,4 @@
-"""The motor emulator as a python-can bus (``drivers.can.emulator_bus``, interface
+"""The motor emulator as a python-can bus (``drivers.can.emulator.bus``, interface
 ``malc-emulator``), opened through python-can's own ``can.Bus`` as a user would.
 """
 
@@ -11,7 +11,7 @@ import can
 import pytest
 
 from drivers.can.emulator import MotorEmulator, RotorPlant
-from drivers.can.emulator_bus import EmulatorBus, serve, served
+from drivers.can.emulator.bus import EmulatorBus, serve, served
 from drivers.can.mit import ENTER_MOTOR_MODE, pack_command, unpack_reply
 
 
@@ -48,7 +48,7 @@ def test_a_channel_nobody_serves_is_refused_naming_it():
     with pytest.raises(can.CanInitializationError) as error:
         can.Bus(interface="malc-emulator", channel=name)
     assert str(error.value) == (
-        f"no motor emulator serves channel {name!r} (drivers.can.emulator_bus.serve)")
+        f"no motor emulator serves channel {name!r} (drivers.can.emulator.bus.serve)")
 
 
 def test_each_bus_opened_builds_starts_and_stops_its_own_emulator():

@@ -14,7 +14,7 @@ import pytest
 
 from drivers.can.framelog import FrameLog, RecordingBus
 from drivers.can.mit import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE
-from runtime.commands.dbc import main as dbc_main
+from runtime.cli.dbc import main as dbc_main
 from tests.test_can_run import can_config, malc_run
 
 
@@ -144,7 +144,7 @@ def test_a_recorded_bus_is_still_the_emulators_for_drills():
     # Fault drills reach the emulator through the driver (driver.emulator.set_silent, ...):
     # the recording bus in between must not hide it.
     from runtime.config import load_config
-    from runtime.hardware import build_driver
+    from runtime.control.hardware import build_driver
 
     config = load_config("can-emulated").replace(
         **{"driver.mit_can.channel": f"drill-{uuid.uuid4().hex[:8]}"})

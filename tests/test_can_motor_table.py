@@ -28,8 +28,8 @@ from drivers.can.mit import (
     unpack_reply,
 )
 from runtime.config import load_config
+from runtime.control.hardware import build_driver
 from runtime.errors import ConfigError
-from runtime.hardware import build_driver
 
 # module: (speed rad/s, torque N m), each symmetric about 0.
 CUBEMARS_MANUAL_V1_0_8 = {

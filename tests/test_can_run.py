@@ -18,10 +18,10 @@ import orjson
 import pytest
 
 from runtime.config import load_config
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop
 from runtime.learning import make_learner
-from runtime.loop import LockstepClock, Loop
-from runtime.preflight import desired_path
+from runtime.paths import desired_path
 from runtime.trial import Record
 
 PACKAGED = resources.files("runtime") / "configs" / "can-emulated.toml"

@@ -31,11 +31,11 @@ from drivers.can.config import MitCanConfig
 from drivers.can.driver import MitCanDriver, open_bus
 from drivers.can.emulator import emulator_for
 from drivers.can.mit import MOTOR_MODELS, pack_command
-from runtime.bench import hold_trial
+from runtime.bench.suite import hold_trial
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import arm_description, build_driver, emulator_plant
+from runtime.control.loop import LockstepClock, Loop
 from runtime.errors import BadInput, DriverFault
-from runtime.hardware import arm_description, build_driver, emulator_plant
-from runtime.loop import LockstepClock, Loop
 from runtime.trial import Record, trial_summary
 
 # The protocol's frames, written out rather than taken from the codec under test.
@@ -436,8 +436,8 @@ def test_the_emulators_bus_is_started_by_whoever_runs_the_emulator_not_the_drive
     with pytest.raises(DriverFault, match=r"^mit-can: cannot open CAN bus malc-emulator:nobody-"
                                           r".*: no motor emulator serves channel"):
         driver.open()
-    # Served (as runtime.hardware does for emulator = true), a user's own python-can code opens
-    # the same bus by its interface name and talks to the motors.
+    # Served (as runtime.control.hardware does for emulator = true), a user's own python-can code
+    # opens the same bus by its interface name and talks to the motors.
     build_driver(cfg)  # serves cfg's channel
     with can.Bus(interface="malc-emulator", channel=cfg.driver.settings.channel) as bus:
         bus.send(can.Message(arbitration_id=1, data=ENTER, is_extended_id=False))

@@ -7,14 +7,14 @@ import copy
 import numpy as np
 import pytest
 
-from runtime.check import (
+from runtime.errors import ConfigError
+from runtime.paper.condition import (
     check_linear_plant,
     format_check,
     is_linear_plant,
     linear_plant_data,
     parse_linear_plant,
 )
-from runtime.errors import ConfigError
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ from runtime.config import (
     packaged_configs,
     read_config_document,
 )
-from runtime.configschema import spec, to_toml
+from runtime.config.spec import spec, to_toml
 
 
 def arm_configs() -> list[str]:

@@ -8,12 +8,18 @@ import numpy as np
 import pytest
 
 from runtime import convergence
+from runtime.arm.models import TwoLinkArm
 from runtime.config import load_config
-from runtime.convergence import check_arm, learning_map, linearise, plant_for, spectral_radius
 from runtime.learning import make_learner
-from runtime.models import TwoLinkArm
-from runtime.plants import TwoLinkPlant
-from runtime.preflight import desired_path
+from runtime.learning.convergence import (
+    check_arm,
+    learning_map,
+    linearise,
+    plant_for,
+    spectral_radius,
+)
+from runtime.paper.plants import TwoLinkPlant
+from runtime.paths import desired_path
 
 SHORT = {"task.duration": 0.4}  # a short trial keeps the dense matrices small
 

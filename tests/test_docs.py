@@ -53,7 +53,7 @@ def resolves(name: str, where: Path) -> bool:
 
 def test_the_tree_is_read():
     names = {path.relative_to(ROOT).as_posix() for path, _ in FILES}
-    assert {"README.md", "runtime/cli.py", "tests/test_docs.py", ".ci/run"} <= names
+    assert {"README.md", "runtime/cli/__init__.py", "tests/test_docs.py", ".ci/run"} <= names
 
 
 def test_every_document_the_tree_names_exists():

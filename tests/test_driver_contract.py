@@ -24,7 +24,7 @@ from conftest import ROOT
 from drivers.base import Driver, DriverState, JointCommand, JointState
 from drivers.errors import DriverFault
 from runtime.config import load_config
-from runtime.hardware import arm_description, build_driver
+from runtime.control.hardware import arm_description, build_driver
 
 BACKENDS = ("sim", "mit-can", "example-rotors")
 

@@ -20,12 +20,12 @@ import pytest
 from jsonschema import Draft202012Validator
 from mcap.reader import make_reader
 
+from runtime.arm.robot import load_robot, quaternion_product, rotate
 from runtime.config import load_config
 from runtime.foxglove.client import SUBPROTOCOL, FoxgloveClient
 from runtime.logs import RunLogger
 from runtime.logs import channels as ch
 from runtime.logs.reader import read_trial
-from runtime.robot import load_robot, quaternion_product, rotate
 
 ROOT = Path(__file__).resolve().parents[1]
 JOINTS = ["shoulder", "elbow"]
@@ -253,7 +253,7 @@ def test_link_transforms_match_pybullet_forward_kinematics(name, joints, plane):
     import pybullet as pb
     import pybullet_data
 
-    from drivers.pybullet_tools import base_orientation, packaged_urdf
+    from drivers.urdf.pybullet_tools import base_orientation, packaged_urdf
 
     urdf = packaged_urdf() if name == "two_link" else Path(pybullet_data.getDataPath()) / name
     client = pb.connect(pb.DIRECT)
@@ -524,7 +524,7 @@ def test_layout_refers_only_to_channels_and_fields_a_trial_file_has(tmp_path):
 
 
 def test_foxglove_probe_measures_both_sides_with_a_client_subscribed():
-    from runtime.foxglove.bench import foxglove_probe
+    from runtime.bench.foxglove_view import foxglove_probe
 
     result = foxglove_probe(seconds=0.8, rounds=2)
     assert result["client_subscribed"]

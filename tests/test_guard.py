@@ -7,12 +7,18 @@ import math
 import numpy as np
 import pytest
 
+from runtime.arm.models import TwoLinkArm
 from runtime.config import load_config
-from runtime.guard import LearningGuard, LearningWatch, PlanBounds, make_guard, saturated_ticks
 from runtime.learning import make_learner
-from runtime.models import TwoLinkArm
-from runtime.plants import TwoLinkPlant
-from runtime.tasks import paper_path
+from runtime.learning.guard import (
+    LearningGuard,
+    LearningWatch,
+    PlanBounds,
+    make_guard,
+    saturated_ticks,
+)
+from runtime.paper.plants import TwoLinkPlant
+from runtime.paths.tasks import paper_path
 from runtime.trial import Plan, Record
 
 DESIRED = paper_path(1.0, 1000.0, 2)

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from runtime.arm.models import LinearTimeVaryingInverse, PolynomialMatrix, TwoLinkArm, mass_matrix
 from runtime.config import load_config
 from runtime.errors import ConfigError
 from runtime.learning import (
@@ -19,10 +20,9 @@ from runtime.learning import (
     time_derivative,
     zero_phase_lowpass,
 )
-from runtime.lifted import command_torque_operator
-from runtime.models import LinearTimeVaryingInverse, PolynomialMatrix, TwoLinkArm, mass_matrix
-from runtime.plants import LinearTimeVaryingPlant, TwoLinkPlant
-from runtime.tasks import example1_state, paper_path, sample_times
+from runtime.learning.lifted import command_torque_operator
+from runtime.paper.plants import LinearTimeVaryingPlant, TwoLinkPlant
+from runtime.paths.tasks import example1_state, paper_path, sample_times
 from runtime.trial import Plan, Record
 
 TRUE_FLAT = TwoLinkArm(2.0, 2.0, 0.5, gravity=0.0)

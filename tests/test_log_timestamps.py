@@ -14,12 +14,12 @@ import orjson
 import pytest
 from mcap.reader import make_reader
 
-from runtime.bench import bench_config, hold_trial
+from runtime.bench.suite import bench_config, hold_trial
 from runtime.config import load_config
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop
 from runtime.logs import RunLogger
 from runtime.logs import channels as ch
-from runtime.loop import LockstepClock, Loop
 from runtime.trial import trial_summary
 
 PERIOD_NS = 1_000_000

@@ -358,7 +358,7 @@ def test_every_message_is_valid_against_its_schema_in_the_file(logger):
 
 
 def test_logging_probe_measures_both_modes_and_the_writer_keeps_up():
-    from runtime.logs.bench import logging_overhead_probe
+    from runtime.bench.log_writer import logging_overhead_probe
 
     result = logging_overhead_probe(seconds=0.2, repeats=1)
     assert result["off"]["ticks"] == result["on"]["ticks"] == 201

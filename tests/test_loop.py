@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from drivers.base import JointLimits
-from runtime.bench import NullDriver, bench_config, hold_trial
+from runtime.bench.suite import NullDriver, bench_config, hold_trial
 from runtime.config import load_config
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.control.safety import SafetyMonitor
 from runtime.errors import DriverFault
-from runtime.hardware import build_driver
-from runtime.loop import LockstepClock, Loop, RealTimeClock, StopFlag
-from runtime.safety import SafetyMonitor
 from runtime.trial import Record
 
 PERIOD = 1_000_000

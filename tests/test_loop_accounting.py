@@ -1,7 +1,7 @@
 """The loop's bookkeeping to the count: the leaky overrun counter, the grid after a stall, the
 feedforward clamp, the clocks' times and the real-time clock's sleep-then-spin.
 
-``runtime/loop.py``'s docstring is the specification: a tick later than one period is an
+``runtime/control/loop.py``'s docstring is the specification: a tick later than one period is an
 overrun; the counter goes up by one per overrun and down by one per ``OVERRUN_LEAK_TICKS``
 consecutive good ticks; above the budget the trial aborts. These tests put overruns at chosen
 ticks (a simulated clock, so nothing depends on the host) where one count more or less, or one
@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from drivers.base import JointLimits
-from runtime.bench import NullDriver, bench_config, hold_trial
-from runtime.loop import OVERRUN_LEAK_TICKS, LockstepClock, Loop, RealTimeClock, StopFlag
-from runtime.safety import SafetyMonitor
+from runtime.bench.suite import NullDriver, bench_config, hold_trial
+from runtime.control.loop import OVERRUN_LEAK_TICKS, LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.control.safety import SafetyMonitor
 from runtime.trial import Record
 
 PERIOD = 1_000_000

@@ -1,6 +1,6 @@
 """How a trial ends in the loop, to the command: stop requests, faults and the hold after them.
 
-``runtime/loop.py`` is the specification. A stop request names its reason once (a later
+``runtime/control/loop.py`` is the specification. A stop request names its reason once (a later
 request only counts; a fault takes precedence over a signal's reason); the run's third signal
 escalates a brake. A trial ended by a stop request that is a fault is aborted (the run exits 3),
 by a signal interrupted (130). A driver fault in a tick is answered in the same tick by one
@@ -17,10 +17,10 @@ import signal
 import numpy as np
 
 from drivers.base import JointLimits
-from runtime.bench import NullDriver, bench_config, hold_trial
+from runtime.bench.suite import NullDriver, bench_config, hold_trial
+from runtime.control.loop import ESCALATE_AT_SIGNALS, LockstepClock, Loop, StopFlag
+from runtime.control.safety import SafetyMonitor
 from runtime.errors import DriverFault
-from runtime.loop import ESCALATE_AT_SIGNALS, LockstepClock, Loop, StopFlag
-from runtime.safety import SafetyMonitor
 from runtime.trial import Record
 
 PERIOD = 1_000_000

@@ -3,18 +3,18 @@
 import numpy as np
 import pytest
 
-from runtime.config import load_config
-from runtime.errors import ConfigError
-from runtime.learning import time_derivative
-from runtime.models import (
+from runtime.arm.models import (
     ArmStateSpace,
     LinearTimeVaryingInverse,
     PolynomialMatrix,
     TwoLinkArm,
     make_model,
 )
-from runtime.plants import LinearTimeVaryingPlant
-from runtime.tasks import sample_times
+from runtime.config import load_config
+from runtime.errors import ConfigError
+from runtime.learning import time_derivative
+from runtime.paper.plants import LinearTimeVaryingPlant
+from runtime.paths.tasks import sample_times
 
 TRUE = TwoLinkArm(m1=2.0, m2=2.0, l=0.5)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import BadInput
-from runtime.motion import brake, move_to, waypoint_path
+from runtime.paths.motion import brake, move_to, waypoint_path
 from runtime.trial import DesiredPath
 
 RATE = 1000.0

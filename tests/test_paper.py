@@ -9,11 +9,11 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
+from runtime.arm.models import PolynomialMatrix, TwoLinkArm
 from runtime.cli import main as malc_main
-from runtime.models import PolynomialMatrix, TwoLinkArm
 from runtime.paper.examples import run_example_1, run_example_2
-from runtime.plants import LinearTimeVaryingPlant, TwoLinkPlant
-from runtime.tasks import sample_times
+from runtime.paper.plants import LinearTimeVaryingPlant, TwoLinkPlant
+from runtime.paths.tasks import sample_times
 
 
 @pytest.fixture(scope="module")

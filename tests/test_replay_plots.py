@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import run_malc
 
-from runtime.commands import replay
+from runtime.cli import replay
 from runtime.logs.reader import read_run
 
 matplotlib.use("Agg")

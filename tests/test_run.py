@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from runtime.config import load_config
-from runtime.hardware import build_driver
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop
+from runtime.control.sequencer import Sequencer
 from runtime.learning import make_learner
-from runtime.loop import LockstepClock, Loop
-from runtime.preflight import desired_path
-from runtime.sequencer import Sequencer
+from runtime.paths import desired_path
 
 
 def write_config(tmp_path, text: str, name: str = "run.toml") -> str:

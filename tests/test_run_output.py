@@ -13,10 +13,10 @@ from pathlib import Path
 import mcap.reader
 import pytest
 
-from runtime.commands.run import Progress
+from runtime.cli.run import Progress
 from runtime.config import load_config
-from runtime.loop import StopFlag
-from runtime.sequencer import RunResult
+from runtime.control.loop import StopFlag
+from runtime.control.sequencer import RunResult
 
 
 def summary(trial=0, errors=(0.05, 0.02), **changes):

@@ -19,15 +19,16 @@ import pytest
 
 from drivers.base import JointLimits
 from drivers.sim.driver import SimDriver
-from runtime.bench import NullDriver, bench_config, hold_trial
+from runtime.bench.suite import NullDriver, bench_config, hold_trial
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop
+from runtime.control.preflight import TaskRefused, check_task
+from runtime.control.safety import SafetyMonitor
+from runtime.control.sequencer import Sequencer
 from runtime.errors import EXIT_BAD_INPUT, EXIT_SAFETY
-from runtime.hardware import build_driver
 from runtime.learning import make_learner
-from runtime.loop import LockstepClock, Loop
-from runtime.preflight import TaskRefused, check_task, desired_path
-from runtime.safety import SafetyMonitor
-from runtime.sequencer import Sequencer
+from runtime.paths import desired_path
 from runtime.trial import Record
 
 PERIOD_NS = 1_000_000

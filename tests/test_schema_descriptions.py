@@ -42,7 +42,7 @@ def test_the_shipped_trial_summary_schema_is_the_one_generated_from_the_type():
 def test_a_trial_summary_validates_against_its_schema_with_and_without_its_optional_fields():
     from jsonschema import Draft202012Validator
 
-    from runtime.bench import bench_config, hold_trial
+    from runtime.bench.suite import bench_config, hold_trial
     from runtime.trial import ABSENT, Record, TrialSummary
 
     plan, desired = hold_trial(bench_config(), 0.01)

@@ -15,16 +15,16 @@ import orjson
 import pytest
 
 from drivers.sim.driver import SimDriver
-from runtime.bench import NullDriver, limits_of
+from runtime.bench.suite import NullDriver, limits_of
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop, RealTimeClock
+from runtime.control.sequencer import Sequencer
 from runtime.errors import EXIT_INTERRUPTED, EXIT_NOT_CONVERGED, EXIT_OK, EXIT_SAFETY
-from runtime.hardware import build_driver
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
 from runtime.logs.reader import read_trial
-from runtime.loop import LockstepClock, Loop, RealTimeClock
-from runtime.preflight import desired_path
-from runtime.sequencer import Sequencer
+from runtime.paths import desired_path
 from runtime.trial import Record
 
 PERIOD_NS = 1_000_000

@@ -1,10 +1,10 @@
 """What the sequencer records of a run, in process: its stops' accounts, its learning events, and
 the fault a stop request carries.
 
-``runtime/sequencer.py`` is the specification. A stop's account (``Brake``) goes to ``run.json``'s
-``stops`` and is said in one line when the arm was not released at rest or the stop was a
-damped one. A learning event (a fallback to the best plan, a refused plan that stops the run) is
-said (but for a stop, which the run's fault path says), kept in ``run.json``'s
+``runtime/control/sequencer.py`` is the specification. A stop's account (``Brake``) goes to
+``run.json``'s ``stops`` and is said in one line when the arm was not released at rest or the stop
+was a damped one. A learning event (a fallback to the best plan, a refused plan that stops the run)
+is said (but for a stop, which the run's fault path says), kept in ``run.json``'s
 ``learning_events`` and published with the last trial's summary, once. A stop request that is a
 fault (a dead log writer) ends the run with exit 3 and a ``run`` fault in ``run.json``.
 The command line tests (tests/test_learning_runs.py, tests/test_faults.py) see the same through
@@ -20,14 +20,15 @@ import orjson
 import pytest
 
 from runtime import motion
+from runtime.arm.models import holding_torque, joint_inertia
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import build_driver
+from runtime.control.loop import LockstepClock, Loop, RealTimeClock
+from runtime.control.sequencer import REST_WINDOW_S, SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
 from runtime.errors import EXIT_SAFETY
-from runtime.hardware import build_driver
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
-from runtime.loop import LockstepClock, Loop, RealTimeClock
-from runtime.preflight import desired_path, holding_torque, joint_inertia
-from runtime.sequencer import REST_WINDOW_S, SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
+from runtime.paths import desired_path
 
 PERIOD_NS = 1_000_000
 
@@ -723,8 +724,8 @@ def test_an_aborted_trials_file_carries_the_stop_that_followed_it(tmp_path):
 
 def test_a_cartesian_trials_summary_carries_the_tools_path_error_in_millimetres():
     # The figure is the largest distance of the tool from the desired path by forward
-    # kinematics of the trial's measured positions (runtime.cartesian.ToolPathError).
-    from runtime.cartesian import ToolPathError
+    # kinematics of the trial's measured positions (runtime.paths.cartesian.ToolPathError).
+    from runtime.paths.cartesian import ToolPathError
 
     cfg = load_config("iiwa-circle")
     status = TelemetryRecorder()

@@ -13,10 +13,10 @@ from drivers.base import ArmDescription, DriverState, JointCommand, JointLimits,
 from drivers.sim.config import SimConfig
 from drivers.sim.driver import SimDriver
 from drivers.sim.physics import PyBulletArm
+from runtime.arm.models import GRAVITY, TwoLinkArm
 from runtime.config import RunConfig
+from runtime.control.hardware import arm_description, build_driver
 from runtime.errors import BadInput, ConfigError, DriverFault
-from runtime.hardware import arm_description, build_driver
-from runtime.models import GRAVITY, TwoLinkArm
 
 KP = np.array([200.0, 60.0])
 KD = np.array([5.0, 2.0])

@@ -26,8 +26,8 @@ from zenoh_helpers import (
 )
 
 from runtime.config import StatusConfig
+from runtime.control.loop import realtime_section
 from runtime.errors import BadInput
-from runtime.loop import realtime_section
 from runtime.status.publisher import STATES, NullStatus, StatusPublisher, open_status
 from runtime.status.session import LOCAL_ENDPOINTS, daemon_config, monitor_config, open_session
 from runtime.trial import DesiredPath, Plan, Record, trial_summary
@@ -368,7 +368,7 @@ def test_malc_run_with_a_taken_status_port_exits_2_before_anything_moves(tmp_pat
 
 
 def test_status_probe_measures_both_sides_with_a_real_subscriber():
-    from runtime.status.bench import status_probe
+    from runtime.bench.status_path import status_probe
 
     result = status_probe(seconds=1.0, rounds=2, priority=0)
     assert result["subscriber"] is True  # a malc monitor process was connected and matched
@@ -386,7 +386,8 @@ def test_status_probe_measures_both_sides_with_a_real_subscriber():
 
 
 def test_learning_events_and_the_error_trend_reach_a_plain_zenoh_subscriber(tmp_path):
-    """A refused plan and its fallback (runtime.guard) are published, with the trial summary."""
+    """A refused plan and its fallback (runtime.learning.guard) are published, with the trial
+    summary."""
     watch_port, run_port = free_port(), free_port()
     config = tmp_path / "status.toml"
     config.write_text(f'[status]\nlisten = ["{loopback(run_port)}"]\n'

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import ConfigError
-from runtime.tasks import example1_state, paper_path, sample_times
+from runtime.paths.tasks import example1_state, paper_path, sample_times
 
 
 def test_paper_path_is_eq_23_at_one_second():

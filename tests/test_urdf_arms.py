@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from drivers.sim.physics import PyBulletArm, pybullet
-from drivers.urdf_files import pybullet_data_path
-from runtime.cartesian import PathRefused, ToolKinematics, cartesian_path, tool_targets
+from drivers.urdf.files import pybullet_data_path
+from runtime.arm.models import make_model
+from runtime.arm.urdf_model import UrdfArm
 from runtime.config import config_from_dict, load_config
+from runtime.control.hardware import arm_description, build_driver
 from runtime.errors import ConfigError
-from runtime.hardware import arm_description, build_driver
-from runtime.models import make_model
-from runtime.preflight import desired_path
-from runtime.urdf_model import UrdfArm
+from runtime.paths import desired_path
+from runtime.paths.cartesian import PathRefused, ToolKinematics, cartesian_path, tool_targets
 
 IIWA = "pybullet_data/kuka_iiwa/model.urdf"
 PANDA = "pybullet_data/franka_panda/panda.urdf"
@@ -282,7 +282,7 @@ def test_bad_names_stop_malc_check_and_run_with_one_line_and_exit_2(malc, tmp_pa
 def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_by_name(malc):
     """A thousand 7-joint trials take about an hour each: ``--soak`` runs the two-link cases it
     always ran, and ``--soak-case`` picks any case, the 7-joint arms among them."""
-    from runtime.soak import cases_named, default_cases, soak_cases
+    from runtime.bench.soak import cases_named, default_cases, soak_cases
 
     default = [case.name for case in default_cases()]
     assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "paper-example-2",

@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drivers.pybullet_tools import packaged_urdf, two_link_urdf_text
+from drivers.urdf.pybullet_tools import packaged_urdf, two_link_urdf_text
+from runtime.arm.models import GRAVITY, TwoLinkArm, make_model
+from runtime.arm.urdf_model import UrdfArm
 from runtime.config import RunConfig
 from runtime.errors import BadInput, ConfigError
-from runtime.models import GRAVITY, TwoLinkArm, make_model
-from runtime.urdf_model import UrdfArm
 
 rng = np.random.default_rng(11)
 Q, QD, QDD = (rng.uniform(-3, 3, (200, 2)) for _ in range(3))

@@ -107,8 +107,8 @@ class MitCanConfig:
     """Bus and motors, in python-can's usual terms (interface, channel, bitrate).
 
     ``emulator = true``: ``malc run`` (or whoever builds the driver through
-    ``runtime.hardware``) starts the in-process motor emulator on ``channel``, with the arm of
-    ``[driver.sim]`` behind it, and the driver opens it as python-can interface
+    ``runtime.control.hardware``) starts the in-process motor emulator on ``channel``, with the arm
+    of ``[driver.sim]`` behind it, and the driver opens it as python-can interface
     ``malc-emulator`` (``interface`` is then not used).
 
     The bus follows python-can's conventions: what ``interface``, ``channel`` and ``bitrate``

@@ -3,7 +3,7 @@
 One motor per joint (``[driver.mit_can]``: ``motor_ids``, ``models``; or ``buses``, each with its
 motors, the joints being the buses' motors in order), on any python-can interface:
 ``socketcan`` on hardware, ``malc-emulator`` for the in-process motor emulator
-(``drivers.can.emulator_bus``: a python-can bus of its own, which whoever runs the emulator
+(``drivers.can.emulator.bus``: a python-can bus of its own, which whoever runs the emulator
 starts; the driver only opens the buses its settings name). Each joint's motor is mapped to it
 by a direction, a zero offset and a gear ratio (``drivers.can.mapping``): commands are turned
 into the motors' terms before packing, replies into the joints' after unpacking, so everything

@@ -17,7 +17,7 @@ upright at the origin under the arm's ``gravity`` vector; its movable joints tha
 arm's (``ArmDescription.locked``: a gripper's fingers) are held by stiff position motors. The
 arm starts at ``driver.sim.start``, else at the task's start (``ArmDescription.start``).
 
-The PyBullet helpers it shares with the runtime's URDF model are in ``drivers.pybullet_tools``.
+The PyBullet helpers it shares with the runtime's URDF model are in ``drivers.urdf.pybullet_tools``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ import numpy as np
 
 from drivers.base import ArmDescription
 from drivers.errors import BadInput, ConfigError, DriverFault
-from drivers.pybullet_tools import (
+from drivers.sim.config import SimConfig
+from drivers.urdf.pybullet_tools import (
     TIP_LINK,
     add_point_mass,
     base_orientation,
@@ -44,7 +45,6 @@ from drivers.pybullet_tools import (
     resolve_urdf,
     stdout_to_stderr,
 )
-from drivers.sim.config import SimConfig
 
 
 def start_pose(arm: ArmDescription, sim: SimConfig) -> np.ndarray:

@@ -42,7 +42,7 @@ def build_layout(config: RunConfig) -> str:
     """The layout JSON for ``config``'s arm (see the module docstring)."""
     import foxglove.layouts as fl
 
-    from runtime.robot import WORLD_FRAME, RobotModelError, robot_for
+    from runtime.arm.robot import WORLD_FRAME, RobotModelError, robot_for
 
     joints = list(config.arm.joints)
     try:

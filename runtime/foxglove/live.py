@@ -53,8 +53,8 @@ from runtime.logs.messages import TrialMessages
 if TYPE_CHECKING:
     import foxglove
 
+    from runtime.arm.robot import RobotModel
     from runtime.config import RunConfig
-    from runtime.robot import RobotModel
     from runtime.trial import Record
 
 DEFAULT_HOST = "127.0.0.1"
@@ -142,7 +142,7 @@ class LiveView:
     host, port
         Where the server listens (``parse_address``). Port 0 picks a free one (``self.port``).
     robot
-        The arm's display model (``runtime.robot.robot_for``), or None: no URDF.
+        The arm's display model (``runtime.arm.robot.robot_for``), or None: no URDF.
     name
         The server's name, shown by the Foxglove app.
     rate_hz
@@ -362,7 +362,7 @@ class StatusFanout:
 def open_live_view(config: RunConfig, address: str | None, **kwargs: Any) -> LiveView:
     """The live view of ``config``'s arm at ``address`` (``--foxglove``'s value), with the URDF
     when the configured one describes the arm (one line on stderr when it does not)."""
-    from runtime.robot import RobotModelError, robot_for
+    from runtime.arm.robot import RobotModelError, robot_for
 
     host, port = parse_address(address)
     try:

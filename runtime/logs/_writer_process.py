@@ -61,8 +61,8 @@ def _robot(spec: dict[str, Any] | None) -> Any:
     view, never the trial's log."""
     if spec is None:
         return None
+    from runtime.arm.robot import RobotModelError, load_robot
     from runtime.logs.messages import oversized_description
-    from runtime.robot import RobotModelError, load_robot
 
     try:
         joints = spec["joints"]

@@ -14,7 +14,7 @@ same messages. Per tick, in this order:
   joint, so that Foxglove's plots can draw the error and the torque against its limit.
 - ``/tf`` (``foxglove.FrameTransforms``), on every ``tf_every``-th tick and the trial's last
   tick: the links' transforms for the measured angles; the first one also carries the static
-  transforms (``runtime.robot``).
+  transforms (``runtime.arm.robot``).
 
 malc's own messages are encoded by their record types (``runtime.logs.records``: exactly the
 type's fields, in order, at the cost of a dict literal); Foxglove's are built here in
@@ -37,7 +37,7 @@ from runtime.logs import channels as ch
 from runtime.logs.records import DesiredState, JointCommand, LoopTiming, Tracking
 
 if TYPE_CHECKING:
-    from runtime.robot import RobotModel
+    from runtime.arm.robot import RobotModel
 
 _dumps = orjson.dumps
 

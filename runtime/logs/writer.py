@@ -100,7 +100,8 @@ def isolated_python(code: str, *args: str) -> list[str]:
 
 
 def _loop_cpu(cpu: int) -> int | None:
-    """The CPU the real-time loop pins itself to (``runtime.loop.realtime_section``'s rule)."""
+    """The CPU the real-time loop pins itself to (``runtime.control.loop.realtime_section``'s
+    rule)."""
     try:
         cpus = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError):
@@ -113,8 +114,8 @@ def _loop_cpu(cpu: int) -> int | None:
 def _robot_spec(config: RunConfig) -> dict[str, Any] | None:
     """What the writer needs to put the arm's URDF and transforms in each trial file, or None
     (with one line on stderr) when the configured URDF does not describe the arm."""
+    from runtime.arm.robot import RobotModelError, arm_urdf, robot_for
     from runtime.logs.messages import oversized_description
-    from runtime.robot import RobotModelError, arm_urdf, robot_for
 
     try:
         robot = robot_for(config)

@@ -12,7 +12,7 @@ does, at the first iteration within tolerance (or after ``learning.max_trials``)
   ``paper-example-2`` config (pure feedforward, horizontal plane, inertia-only model (25) with
   Table I's modelled values), against the true arm (``m = 2 kg``, ``l = 0.5 m``, full dynamics).
 
-Each runs under both holds of ``runtime.plants``: the first-order hold, the paper's
+Each runs under both holds of ``runtime.paper.plants``: the first-order hold, the paper's
 continuous input (its claims are about this one), and the zero-order hold the drivers apply.
 Example 2 runs the paper's law as published (``PAPERS_LAW``: no Q-filter, lead, start response
 or projection) and, for comparison, malc's default law (``settings = "malc"``); ``iterations``
@@ -26,29 +26,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.check import linear_plant_data, parse_linear_plant
+from runtime.arm.models import LinearTimeVaryingInverse, TwoLinkArm
 from runtime.config import load_config
 from runtime.learning import (
+    PAPERS_LAW,
     learned_state,
     mac_input,
     make_learner,
     state_error,
     time_derivative,
 )
-from runtime.models import LinearTimeVaryingInverse, TwoLinkArm
-from runtime.plants import Hold, LinearTimeVaryingPlant, TwoLinkPlant
-from runtime.tasks import example1_state, paper_path
+from runtime.paper.condition import linear_plant_data, parse_linear_plant
+from runtime.paper.plants import Hold, LinearTimeVaryingPlant, TwoLinkPlant
+from runtime.paths.tasks import example1_state, paper_path
 from runtime.trial import Record
 
 EXAMPLE1_ITERATIONS = 10
-PAPERS_LAW = {
-    "learning.learn_velocity": True,
-    "learning.filter_hz": 0.0,
-    "learning.lead_ticks": 0,
-    "learning.start_response": False,
-    "learning.project_null_space": False,
-}
-"""The paper's law as published, in malc's keys: what the paper's claims are about."""
 EXAMPLE1_ARIMOTO_GAMMA = np.array([0.0, 1.0])  # eq. (19): Gamma = [0 1] acting on d/dt e_k
 TRUE_ARM = TwoLinkArm(m1=2.0, m2=2.0, l=0.5, gravity=0.0)  # Table I, horizontal plane
 

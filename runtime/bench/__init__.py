@@ -1,0 +1,1 @@
+"""``malc bench``: every benchmark of the runtime's paths, and the learning soak."""

@@ -1,0 +1,138 @@
+"""``malc bench [--json] [--quick] [--soak [--soak-trials N] [--soak-case NAME]]``.
+
+The runtime's paths side by side.
+
+``--soak`` runs instead the learning law's long runs (``runtime.bench.soak``): N trials (1000 by
+default) in lockstep on every packaged two-link arm and on plants unlike their model, a table of
+how each converged and stayed; ``--soak-case NAME`` (repeatable) runs the cases named instead,
+the packaged 7-joint arms among them.
+
+
+Every comparison is measured in the same run, one right after the other, so the ratios hold on
+a shared machine where absolute numbers drift. ``--quick`` runs each part for a few seconds
+(a smoke check); the default runs the real-time loop for 60 s as the README's targets state.
+
+After the sections come the verdicts: every figure with a target (``runtime.bench.suite.TARGETS``),
+its value, and whether it met the target; a real-time figure that misses says whether the bare
+loop beside it missed too (the host, not malc). ``--json`` prints one object with every number
+and a ``verdicts`` list. Exit 0 once the measurements ran: a missed target is a finding, not a
+failure of the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+import orjson
+
+from runtime.bench import suite as bench
+
+
+def main(args: argparse.Namespace) -> int:
+    if getattr(args, "soak", False):
+        return _soak(args)
+    config = bench.bench_config()
+    seven = bench.seven_joint_config()
+    if args.quick:
+        loop_s, side_s, ticks, can_s = 3.0, 2.0, 3000, 2.0
+    else:
+        loop_s, side_s, ticks, can_s = 60.0, 20.0, 20000, 10.0
+    sections = {
+        "tick_cost": lambda: bench.bench_tick_cost(config, ticks),
+        "lockstep": lambda: bench.bench_lockstep(config, ticks),
+        "loop": lambda: bench.bench_loop(config, loop_s),
+        "logging": lambda: bench.bench_logging(config, side_s),
+        "status": lambda: bench.bench_status(config, side_s),
+        "foxglove": lambda: bench.bench_foxglove(config, side_s),
+        "can": lambda: _can(can_s),
+        "tick_cost_7": lambda: bench.bench_tick_cost(seven, ticks),
+        "lockstep_7": lambda: bench.bench_lockstep(seven, ticks),
+        "learning_update_7": lambda: bench.bench_learning_update(seven, rounds=1 if args.quick
+                                                                 else 3),
+    }
+    results: dict[str, Any] = {"quick": bool(args.quick)}
+    for name, run in sections.items():
+        print(f"malc bench: {name} ...", file=sys.stderr, flush=True)
+        results[name] = run()
+        if not args.json:
+            print(format_section(name, results[name]), flush=True)
+    results["verdicts"] = bench.verdicts(results)
+    if args.json:
+        print(orjson.dumps(results, option=orjson.OPT_SERIALIZE_NUMPY, default=float).decode())
+    else:
+        print(format_verdicts(results["verdicts"]))
+    return 0
+
+
+def _soak(args: argparse.Namespace) -> int:
+    """``--soak``: the long runs of ``runtime.bench.soak``, a line per case as each ends."""
+    from runtime.bench.soak import DEFAULT_TRIALS, cases_named, format_soak, meets_acceptance, soak
+    from runtime.errors import BadInput
+
+    trials = args.soak_trials or DEFAULT_TRIALS
+    if trials < 1:
+        raise BadInput(f"--soak-trials: must be at least 1, got {trials}")
+    cases = cases_named(args.soak_case) if getattr(args, "soak_case", None) else None
+
+    def progress(result: dict[str, Any]) -> None:
+        verdict = "meets" if meets_acceptance(result) else "does NOT meet"
+        print(f"malc bench: soak {result['case']}: {result['trials']} trials, worst after "
+              f"trial 12 {result['worst_after_deg']} deg: {verdict} the acceptance",
+              file=sys.stderr, flush=True)
+
+    print(f"malc bench: soak, {trials} trials per case in lockstep ...", file=sys.stderr,
+          flush=True)
+    results = soak(trials, cases, on_result=progress)
+    for result in results:
+        result["meets_acceptance"] = meets_acceptance(result)
+    if args.json:
+        print(orjson.dumps({"soak": results, "trials": trials}).decode())
+    else:
+        print(format_soak(results))
+    return 0
+
+
+def format_verdicts(verdicts: list[dict[str, Any]]) -> str:
+    """The targets as a table: figure, target, measured value, met or not met and why."""
+    width = max(len(v["figure"]) for v in verdicts) if verdicts else 10
+    lines = ["verdicts:", f"  {'figure':<{width}}  {'target':>12}  {'measured':>12}  verdict"]
+    for v in verdicts:
+        unit = f" {v['unit']}" if v["unit"] else ""
+        verdict = "met" if v["met"] else "NOT MET" + (f": {v['note']}" if v["note"] else "")
+        lines.append(f"  {v['figure']:<{width}}  {v['target'] + unit:>12}  "
+                     f"{_fmt(v['value']) + unit:>12}  {verdict}")
+    return "\n".join(lines)
+
+
+def _can(seconds: float) -> dict[str, Any]:
+    from runtime.bench.can_path import bench_can
+
+    # One after the other in one run: 2 and 6 motors on one bus, the 7-joint arm's 7 motors on
+    # two (4 + 3, iiwa-can-emulated's layout).
+    results = {f"motors_{n}": bench_can(n, seconds) for n in (2, 6)}
+    results["motors_7_buses_2"] = bench_can(7, seconds, buses=2)
+    return results
+
+
+def format_section(name: str, data: object, indent: str = "  ") -> str:
+    lines = [f"{name}:"]
+
+    def walk(obj: object, prefix: str) -> None:
+        if isinstance(obj, dict):
+            for key, value in obj.items():
+                if isinstance(value, dict):
+                    lines.append(f"{prefix}{key}:")
+                    walk(value, prefix + indent)
+                else:
+                    lines.append(f"{prefix}{key:<32} {_fmt(value)}")
+
+    walk(data, indent)
+    return "\n".join(lines)
+
+
+def _fmt(value: object) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)

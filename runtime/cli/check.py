@@ -1,0 +1,98 @@
+"""``malc check [CONFIG]``: validate without moving anything, and estimate convergence.
+
+For a linear-plant document (a ``[linear_plant]`` table, e.g. the packaged ``paper-example-1``)
+it prints the estimate of the paper's condition (14), ``rho = ||I - L PM S||`` on the lifted
+system, and whether it is below 1. For a run configuration it validates every section, samples
+the task and checks it against the arm's limits (exactly what ``malc run`` does before the arm
+moves), builds the learner's first plan and checks it against the plan bounds
+(``runtime.learning.guard``), and builds the law's lifted learning map on the arm as the drivers
+drive it (``runtime.learning.convergence``): its spectral radius (does the law converge, bounded for
+ever?) and its norm (does every trial shrink the correction?).
+
+It also builds the driver from the config without opening it (so the mit-can driver's checks
+of motor ids, models and protocol ranges run) and checks the status endpoints.
+
+Exit 0 when the config is valid and its law converges (for a linear plant, ``rho < 1``), 1 when
+it does not (for a linear plant, when ``S`` does not contract), 2 for bad input, a task out of
+the limits or a first plan out of bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import orjson
+
+from runtime.config import config_from_dict, read_config_document
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+
+
+def main(args: argparse.Namespace) -> int:
+    data, source = read_config_document(args.config)
+    from runtime.paper.condition import check_linear_plant, format_check, is_linear_plant
+
+    if is_linear_plant(data):
+        report = check_linear_plant(data, source)
+        print(orjson.dumps(report).decode() if args.json else format_check(report))
+        return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
+
+    config = config_from_dict(data, source=source)
+    from runtime.control.preflight import TaskRefused, preflight
+    from runtime.learning.convergence import check_arm, format_arm_check
+
+    # What ``malc run`` checks before it opens anything, by the same function: the task, the
+    # learner and its first plan, the driver's own settings and capabilities, the endpoints.
+    checked = preflight(config)
+    desired, demands, learner = checked.desired, checked.demands, checked.learner
+    first = checked.guard.first()
+    if first.plan is None:
+        raise TaskRefused(f"plan refused before anything moved: {first.reason}")
+    plan = first.plan
+    report = {
+        "config": source,
+        "valid": True,
+        "arm": config.arm.name,
+        "driver": config.driver.name,
+        "plane": config.arm.plane,
+        "task": config.task.kind,
+        "duration_s": float(desired.t[-1]),
+        "ticks": desired.ticks,
+        "law": config.learning.law,
+        "model": config.model.kind,
+        "tolerance_deg": config.learning.tolerance_deg,
+        **demands,
+        "torque_limit": list(config.arm.limits.torque),
+        "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
+        "learning_map": check_arm(config, desired, learner, compare=args.compare),
+    }
+    converges = report["learning_map"]["converges"] is not False
+    if args.json:
+        print(orjson.dumps(report).decode())
+        return EXIT_OK if converges else EXIT_NOT_CONVERGED
+    names = config.arm.joints
+
+    def row(label: str, values: list[float], unit: str, scale: float = 1.0) -> str:
+        cells = "  ".join(f"{n} {v * scale:8.3f}" for n, v in zip(names, values, strict=True))
+        return f"  {label:<24}{cells} {unit}"
+
+    print(f"{source}: valid")
+    print(
+        f"  arm {config.arm.name} ({config.arm.plane} plane), driver {config.driver.name}, "
+        f"{config.loop.rate_hz:g} Hz {config.loop.clock}"
+    )
+    print(
+        f"  task {config.task.kind}: {desired.t[-1]:.3f} s, {desired.ticks} ticks; "
+        f"law {config.learning.law}, model {config.model.kind}, "
+        f"tolerance {config.learning.tolerance_deg:g} deg"
+    )
+    print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
+    print(row("peak velocity", demands["peak_velocity"], "rad/s"))
+    print(row("peak torque (model)", demands["peak_torque"], "N m"))
+    print(row("torque limit", list(config.arm.limits.torque), "N m"))
+    print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
+    print("  the task and the first plan are within the arm's limits; nothing moved")
+    for line in format_arm_check(report["learning_map"]):
+        print(line)
+    return EXIT_OK if converges else EXIT_NOT_CONVERGED

@@ -1,0 +1,208 @@
+"""``malc emulate [CONFIG] [--interface NAME --channel NAME]``: the arm's motors on CAN buses.
+
+Runs the motor emulator (``drivers.can.emulator``) in real time as its own process, the arm's
+PyBullet physics behind it, until SIGINT or SIGTERM; a ``malc run`` with the ``mit-can`` driver
+and ``emulator = false`` then drives it as it would drive real motors. The bus is
+``--interface``/``--channel``/``--bitrate``, else the config's when it names a real interface,
+else python-can's own configuration (``CAN_INTERFACE``, ``~/.canrc``, ...), else ``socketcan`` on
+``vcan0`` (python-can's ``virtual`` bus does not cross processes, so it is never a default).
+Setting up vcan on Linux::
+
+    sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
+
+A config with several buses (``[[driver.mit_can.buses]]``) is served on all of them at once,
+one arm behind every bus (``drivers.can.emulator.SharedArm``), each motor geared to its joint
+as the config's mapping says. Each bus is its table's interface and channel when it names a
+real interface, else ``socketcan`` on ``vcan0``, ``vcan1``, ... in the buses' order;
+``--interface`` and ``--bitrate`` apply to every bus, and ``--channel``, which names one bus,
+is refused (exit 2). A bus that cannot be opened is a one-line error, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import TYPE_CHECKING, Any
+
+from runtime.config import RunConfig, load_config
+from runtime.control.hardware import emulator_plant
+from runtime.errors import EXIT_INTERRUPTED, EXIT_OK, BadInput
+
+if TYPE_CHECKING:
+    from drivers.can.config import MitCanConfig
+
+DEFAULT_INTERFACE = "socketcan"
+DEFAULT_CHANNEL = "vcan0"
+
+
+def can_settings(config: RunConfig) -> MitCanConfig:
+    """The config's ``[driver.mit_can]`` (its driver's, or the table as written if another
+    driver is selected)."""
+    from drivers.can.config import MitCanConfig
+
+    return config.driver.table_settings("mit_can", MitCanConfig)
+
+
+def bus_of(
+    config: RunConfig, interface: str | None, channel: str | None, bitrate: int | None = None
+) -> tuple[str, str, int]:
+    """The interface, channel and bit rate to emulate on (see the module docstring): the command
+    line's, else the config's when it names a bus other processes can reach, else python-can's
+    own configuration, else socketcan on vcan0 at 1 Mbit/s."""
+    import can
+
+    from drivers.can.config import DEFAULT_BITRATE
+    from drivers.can.driver import python_can_config
+
+    mc = can_settings(config)
+    named = mc.interface not in ("", "virtual")  # python-can's virtual bus is in-process only
+    given = {key: value for key, value in (
+        ("interface", interface or (mc.interface if named else "")),
+        ("channel", channel or (mc.channel if named else "")),
+        ("bitrate", bitrate or mc.bitrate)) if value}
+    try:
+        found = python_can_config(given)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BadInput(f"emulate: cannot use interface {given['interface']!r}: {exc}") from exc
+    if interface is None and found.get("interface") == "virtual":  # python-can's: same reason
+        found.pop("interface")
+        found.pop("channel", None)
+    return (str(found.get("interface") or DEFAULT_INTERFACE),
+            str(found.get("channel") or DEFAULT_CHANNEL),
+            int(found.get("bitrate") or DEFAULT_BITRATE))
+
+
+def buses_of(
+    config: RunConfig, interface: str | None, channel: str | None, bitrate: int | None = None
+) -> list[tuple[str, str, int]]:
+    """The interface, channel and bit rate of every bus to emulate on: ``bus_of``'s for a
+    one-bus config; with several buses, each bus's own when it names a bus other processes can
+    reach, else ``socketcan`` on ``vcan<i>`` (module docstring)."""
+    from drivers.can.config import DEFAULT_BITRATE
+
+    mc = can_settings(config)
+    if not mc.buses:
+        return [bus_of(config, interface, channel, bitrate)]
+    if channel is not None:
+        raise BadInput(
+            f"emulate: --channel: the config has {len(mc.buses)} buses "
+            "([[driver.mit_can.buses]]); name each bus's channel there"
+        )
+    found = []
+    for i, bus in enumerate(mc.buses):
+        named = bus.interface not in ("", "virtual")
+        found.append((
+            interface or (bus.interface if named else DEFAULT_INTERFACE),
+            bus.channel if named and bus.channel else f"{DEFAULT_CHANNEL[:-1]}{i}",
+            int(bitrate or bus.bitrate or DEFAULT_BITRATE),
+        ))
+    return found
+
+
+def serve(
+    config: RunConfig,
+    interface: str,
+    channel: str,
+    stop: threading.Event,
+    *,
+    on_ready: Any = None,
+    bitrate: int | None = None,
+) -> dict[str, int]:
+    """Emulate the config's motors on ``interface:channel`` in real time until ``stop`` is set
+    (a one-bus config; ``serve_buses`` for several). Returns the emulator's counters.
+    ``on_ready(emulator)`` is called once it answers."""
+    mc = can_settings(config)
+    stats = serve_buses(config, [(interface, channel, bitrate or mc.bitrate or 0)], stop,
+                        on_ready=(lambda emulators: on_ready(emulators[0])) if on_ready else None)
+    return stats[0]
+
+
+def serve_buses(
+    config: RunConfig,
+    buses: list[tuple[str, str, int]],
+    stop: threading.Event,
+    *,
+    on_ready: Any = None,
+) -> list[dict[str, int]]:
+    """Emulate the config's motors on ``buses`` (``(interface, channel, bitrate)`` per bus, in
+    the config's bus order) in real time until ``stop`` is set, one arm behind all of them.
+
+    Returns each bus's emulator's counters. ``on_ready(emulators)`` is called once they answer.
+    """
+    import can
+
+    from drivers.can.emulator import bus_emulator_for, shared_arm
+
+    mc = can_settings(config)
+    mc.motor_ranges()  # model names and overrides checked before a bus is touched
+    if len(buses) != len(mc.bus_list()):
+        raise BadInput(f"emulate: {len(buses)} buses given, the config has {len(mc.bus_list())}")
+    opened: list[can.BusABC] = []
+    try:
+        for interface, channel, bitrate in buses:
+            try:
+                opened.append(can.Bus(interface=interface, channel=channel,
+                                      bitrate=bitrate or None))
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise BadInput(
+                    f"emulate: cannot open CAN bus {interface}:{channel}: {exc}"
+                ) from exc
+        arm = shared_arm(mc, emulator_plant(config, mc)(), mode="realtime")
+    except BaseException:
+        for bus in opened:
+            bus.shutdown()
+        raise
+    emulators = []
+    try:
+        for b, bus in enumerate(opened):
+            emulators.append(bus_emulator_for(mc, arm, b, bus, mode="realtime").start())
+        if on_ready is not None:
+            on_ready(emulators)
+        while not stop.wait(0.2):
+            for emulator in emulators:
+                if not emulator.alive:
+                    raise BadInput(f"emulate: the emulator stopped: {emulator.error!r}")
+    finally:
+        for emulator in emulators:
+            emulator.stop()
+        for bus in opened[len(emulators):]:
+            bus.shutdown()
+    return [dict(vars(emulator.stats)) for emulator in emulators]
+
+
+def main(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    buses = buses_of(config, args.interface, args.channel, args.bitrate)
+    stop = threading.Event()
+    stopped_by: list[int] = []
+
+    def _stop(signum: int, frame: object) -> None:
+        stopped_by.append(signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    mc = can_settings(config)
+    models = iter(mc.models)
+    described = []
+    for (interface, channel, _), bus in zip(buses, mc.bus_list(), strict=True):
+        motors = ", ".join(f"{m} ({next(models, '?')})" for m in bus.motor_ids)
+        described.append(f"motors {motors} on {interface}:{channel}")
+
+    def ready(emulators: object) -> None:
+        print(
+            f"malc emulate: {'; '.join(described)}, replies on "
+            f"0x{mc.host_id:03X}, real time at {config.loop.rate_hz:g} Hz; Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    stats = serve_buses(config, buses, stop, on_ready=ready)
+    print(
+        f"malc emulate: stopped after {stats[0]['ticks']} ticks, "
+        f"{sum(s['frames'] for s in stats)} frames, {sum(s['replies'] for s in stats)} replies",
+        file=sys.stderr,
+    )
+    return EXIT_INTERRUPTED if stopped_by else EXIT_OK

@@ -1,0 +1,508 @@
+"""``malc run``: learn the task on an arm, trial after trial.
+
+Everything that can be wrong with the input (config, task limits, log folder, status session)
+is found before the driver is opened; from then on every path out brakes the arm to rest (the
+sequencer's last stop), closes the driver and finishes the logs. A fault after the arm has moved
+(a dead log writer, a full disk, a hardware fault) is exit 3: its reason is printed first, before
+anything else can fail, and the final ``--json`` line is printed on every path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TextIO
+
+import numpy as np
+import orjson
+
+from drivers import get_driver
+from runtime.config import RunConfig, load_config
+from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.control.preflight import TaskRefused, preflight
+from runtime.control.sequencer import RunResult, Sequencer
+from runtime.errors import (
+    EXIT_INTERRUPTED,
+    EXIT_SAFETY,
+    BadInput,
+    DriverFault,
+    LogFileError,
+    MalcError,
+)
+from runtime.learning.guard import Decision
+from runtime.logs.folder import RunFolderLock
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
+    from runtime.logs.reader import RunLog, TrialLog
+    from runtime.trial import DesiredPath
+
+
+def configure(args: argparse.Namespace) -> RunConfig:
+    """The run's configuration: the file or packaged name, then the command line's overrides."""
+    config = load_config(args.config)
+    changes: dict[str, object] = {}
+    if args.driver:
+        get_driver(args.driver)  # an unknown driver is bad input before anything else
+        changes["driver.name"] = args.driver
+    if args.fast:
+        changes["loop.clock"] = "lockstep"
+    if args.logs:
+        changes["logs.dir"] = args.logs
+    if args.no_status:
+        changes["status.enabled"] = False
+    config = config.replace(**changes) if changes else config
+    return with_bus_flags(config, args)
+
+
+def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
+    """``--interface``, ``--channel``, ``--bitrate`` over ``[driver.mit_can]`` (also on a
+    resumed run: the arm may be on another adapter now)."""
+    bus = {key: value for key in ("interface", "channel", "bitrate")
+           if (value := getattr(args, key, None)) is not None}
+    if not bus:
+        return config
+    if config.driver.name != "mit-can":
+        flags = ", ".join(f"--{key}" for key in bus)
+        raise BadInput(f"{flags}: only for the mit-can driver (driver.name is "
+                       f"{config.driver.name!r})")
+    import dataclasses
+
+    from drivers.can.driver import with_bus_override
+
+    mc = with_bus_override(config.driver.settings, **bus)  # several buses: see its docstring
+    if not mc.buses:
+        return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()})
+    return config.replace(**{"driver.mit_can.buses": [dataclasses.asdict(b) for b in mc.buses]})
+
+
+def new_run_id(root: Path, arm: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_id = f"{stamp}-{arm}"
+    suffix = 1
+    while (root / run_id).exists():
+        suffix += 1
+        run_id = f"{stamp}-{arm}-{suffix}"
+    return run_id
+
+
+class Progress:
+    """What a run tells its user: human lines on stderr, or JSON lines on stdout.
+
+    ``start`` prints the header line (what runs where, and where its logs go); ``trial`` one
+    line per trial (max tracking error per joint in degrees; loop timing in real time), or its
+    ``malc.TrialSummary`` as a JSON line; ``done`` the last line. A reader that goes away (a
+    closed stdout or stderr: ``malc run --json | head -1``) stops the run as a signal would:
+    the trial is stopped safely, the logs are finished, and the run exits 130.
+    """
+
+    def __init__(self, json_lines: bool, tolerance: float) -> None:
+        self.json = json_lines
+        self.tolerance_deg = math.degrees(tolerance)
+        self.joint_names: list[str] = []
+        self.realtime = True
+        self.period_ms = 1.0
+        self.overrun_budget = 0
+        self.stop: StopFlag | None = None
+        self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
+        self.trials = 0  # trials reported so far
+        self.fault_told = False
+        self._overruns_explained = False
+
+    # -- output that survives its reader going away ---------------------------------------------
+
+    def _write(self, stream: TextIO, text: str) -> None:
+        name = "stdout" if stream is sys.stdout else "stderr"
+        if self.closed == name:
+            return
+        try:
+            if self.json and stream is sys.stdout:
+                stream.buffer.write(text.encode())
+            else:
+                stream.write(text)
+            stream.flush()
+        except BrokenPipeError:
+            self._reader_gone(name, stream)
+
+    def _reader_gone(self, name: str, stream: TextIO) -> None:
+        self.closed = name
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, stream.fileno())  # nothing later, the last flush included, fails
+        finally:
+            os.close(devnull)
+        if self.stop is not None and not self.stop:
+            self.stop.set(f"{name} closed", signal.SIGPIPE)
+
+    def _say(self, text: str) -> None:
+        self._write(sys.stderr, text + "\n")
+
+    # -- the run's lines --------------------------------------------------------------------------
+
+    def start(
+        self, config: RunConfig, run_id: str, log_dir: Path | None, stop: StopFlag,
+        first_trial: int = 0,
+        bus: str = "",
+    ) -> None:
+        """The header line: arm, joints, driver (and its bus), clock and rate, learning, logs,
+        status."""
+        self.stop = stop
+        self.joint_names = list(config.arm.joints)
+        self.realtime = config.loop.clock == "realtime"
+        self.period_ms = 1e3 / config.loop.rate_hz
+        self.overrun_budget = config.loop.overrun_budget
+        self.tolerance_deg = config.learning.tolerance_deg
+        clock = "real time" if self.realtime else "lockstep (no waiting)"
+        status = ", ".join(config.status.listen) if config.status.enabled else "off"
+        resumed = f", resuming at trial {first_trial}" if first_trial else ""
+        self._say(
+            f"malc run {run_id}{resumed}: arm {config.arm.name} "
+            f"({len(self.joint_names)} joints: {', '.join(self.joint_names)}), "
+            f"driver {config.driver.name}{f' on {bus}' if bus else ''}, {clock} at "
+            f"{config.loop.rate_hz:g} Hz, "
+            f"law {config.learning.law}, tolerance {self.tolerance_deg:g} deg; "
+            f"logs {str(log_dir) + '/' if log_dir else 'off'}; status {status}"
+        )
+
+    def trial(self, summary: dict[str, Any]) -> None:
+        self.trials += 1
+        if self.json:
+            self._write(sys.stdout, orjson.dumps(summary).decode() + "\n")
+            return
+        names = self.joint_names or [f"joint {j}" for j in range(len(summary["max_error"]))]
+        errors = "  ".join(
+            f"{name} {math.degrees(e):.3f}"
+            for name, e in zip(names, summary["max_error"], strict=True)
+        )
+        line = f"trial {summary['trial']:3d}  max |e| deg: {errors}"
+        line += f"  (tolerance {self.tolerance_deg:g})"
+        if summary.get("tool_error_mm") is not None:
+            line += f"  tool path error {summary['tool_error_mm']:.3f} mm"
+        if self.realtime:
+            line += (
+                f"  late p99 {summary['lateness_p99_ns'] / 1e3:.1f} us"
+                f", max {summary['lateness_max_ns'] / 1e3:.0f} us"
+                f"  overruns {summary['overruns']}"
+            )
+        if summary["missed_replies"]:
+            line += f"  missed replies {summary['missed_replies']}"
+        if summary["converged"]:
+            line += "  converged"
+        elif summary["aborted"] and self.stop:
+            tick = re.match(r"tick (\d+)", summary["abort_reason"] or "")
+            at = f" at tick {tick.group(1)}" if tick else ""
+            line += f"  {self.stop.reason}{at}: braked to rest, not learned from"
+        elif summary["aborted"]:
+            line += f"  aborted: {summary['abort_reason']}"
+        self._say(line)
+        if self.realtime and summary["overruns"] and not self._overruns_explained:
+            self._overruns_explained = True
+            self._say(
+                f"malc: note: an overrun is a tick that began over one period "
+                f"({self.period_ms:g} ms) late: the host took the CPU away (shared and virtual "
+                f"machines stall for tens of ms). It counts +1, every 100 good ticks -1; above "
+                f"loop.overrun_budget ({self.overrun_budget}) the trial aborts. --fast never "
+                f"overruns."
+            )
+
+    def notice(self, text: str) -> None:
+        self._say(f"malc: {text}")
+
+    def fault(self, reason: str | None) -> None:
+        """Say why the run aborted, at once: nothing that follows may hide it."""
+        if not self.fault_told:
+            self.fault_told = True
+            self._say(f"malc: aborted: {reason}")
+
+    def done(self, result: RunResult, run_id: str, log_dir: str | None) -> int:
+        """The run's last line; returns its exit code (130 when a reader went away)."""
+        exit_code = EXIT_INTERRUPTED if self.closed else result.exit_code
+        reason = f"{self.closed} closed" if self.closed else result.reason
+        if self.json:
+            line = {
+                "run": run_id,
+                "trials": result.trials,
+                "converged": result.converged,
+                "log_dir": log_dir,
+                "exit_code": exit_code,
+                "reason": reason if exit_code else None,
+            }
+            self._write(sys.stdout, orjson.dumps(line).decode() + "\n")
+            if exit_code == EXIT_SAFETY:
+                # A fault is never only in a JSON field: say it where people look, too.
+                self.fault(reason)
+            elif self.closed:
+                self._say(f"malc: stopped after {_trials(result.trials)}: {reason}; "
+                          f"logs in {log_dir}")
+            return exit_code
+        if exit_code == EXIT_INTERRUPTED:
+            verdict = f"{reason or 'stopped'}: the arm was braked to rest"
+            why = ""
+        else:
+            verdict = {
+                0: "converged" if result.converged else "done",
+                1: "not converged",
+                3: "aborted",
+            }.get(exit_code, "ended")
+            why = f" ({reason})" if reason and exit_code else ""
+        where = f"; logs in {log_dir}" if log_dir else ""
+        self._say(f"malc: {verdict} after {_trials(result.trials)}{why}{where}")
+        return exit_code
+
+
+def _trials(n: int) -> str:
+    return f"{n} trial" if n == 1 else f"{n} trials"
+
+
+def install_signal_handlers(stop: StopFlag) -> None:
+    def handler(signum: int, frame: object) -> None:
+        stop.set(f"stopped by {signal.Signals(signum).name}", signum)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(args: argparse.Namespace) -> int:
+    lock: list[RunFolderLock] = []  # a resume's lock on its run folder, from before any change
+    try:
+        return run(args, lock)
+    finally:
+        for held in lock:
+            held.release()
+
+
+def lock_and_resume(
+    run_dir: Path, lock: list[RunFolderLock], progress: Progress
+) -> tuple[RunLog, int, TrialLog | None]:
+    """Lock a run folder, then find where its run goes on (``resume_point``)."""
+    from runtime.logs import resume_point
+
+    if not run_dir.is_dir():
+        raise LogFileError(f"{run_dir}: no such run folder")
+    lock.append(RunFolderLock(run_dir))
+    run_log, next_trial, last = resume_point(run_dir)
+    for path, why in run_log.unreadable:
+        progress.notice(f"{path.name}: unreadable, kept aside and left out ({why})")
+    return run_log, next_trial, last
+
+
+def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) -> None:
+    """``run.json`` must describe the trials already logged: same learning parameters, joints
+    and ticks, so a resumed run learns on as the run did (not under defaults or an edited
+    configuration)."""
+    config = sequencer.config
+    source = f"{run_log.run_dir}/run.json"
+    for log in [*run_log.trials, *run_log.interrupted]:
+        expected = sequencer._metadata(log.trial)
+        for key, value in expected.items():
+            # Which plan a trial played is its own, not the configuration's.
+            if key in ("trial", "run_id", "plan_source", "plan_from_trial") or (
+                key not in log.metadata
+            ):
+                continue
+            if log.metadata[key] != value:
+                raise LogFileError(
+                    f"{source} does not match {log.path.name}: {key} is {value} there and "
+                    f"{log.metadata[key]} in the trial; not resuming under another configuration"
+                )
+        names = log.layout.get("joint_names")
+        if names is not None and orjson.loads(names) != list(config.arm.joints):
+            raise LogFileError(f"{source} does not match {log.path.name}: joint names differ")
+        ticks = log.layout.get("ticks")
+        if ticks is not None and int(ticks) != desired.ticks:
+            raise LogFileError(
+                f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
+                f"{desired.ticks} by run.json's task"
+            )
+
+
+def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
+    progress = Progress(args.json, 0.0)
+    resume = None
+    if args.trials is not None and args.trials < 1:
+        raise BadInput(f"--trials: must be at least 1, got {args.trials}")
+    if args.resume:
+        given = [flag for flag, value in (("CONFIG", args.config), ("--driver", args.driver),
+                                          ("--logs", args.logs)) if value]
+        if given:
+            raise BadInput(
+                f"--resume continues a run with its logged configuration and folder; "
+                f"{', '.join(given)} cannot be given with it"
+            )
+        run_log, next_trial, last = lock_and_resume(Path(args.resume).expanduser(), lock,
+                                                    progress)
+        config = run_log.config
+        if args.fast:
+            config = config.replace(**{"loop.clock": "lockstep"})
+        if args.no_status:
+            config = config.replace(**{"status.enabled": False})
+        config = with_bus_flags(config, args)
+        resume = (run_log, next_trial, last)
+    else:
+        config = configure(args)
+    progress.tolerance_deg = math.degrees(config.learning.tolerance)
+
+    checked = preflight(config, gui=getattr(args, "gui", False))
+    desired, learner, guard, driver = (checked.desired, checked.learner, checked.guard,
+                                       checked.driver)
+    if config.logs.can_frames != "off":
+        if not hasattr(driver, "frame_log"):
+            raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
+                           "to record (the mit-can driver has)")
+        if not config.logs.enabled:
+            raise BadInput("logs.can_frames: needs logs.enabled (the frame logs go beside the "
+                           "trial files)")
+
+    if resume is not None:
+        run_log, first_trial, _ = resume
+        run_dir = Path(run_log.run_dir)
+        root, run_id = run_dir.parent, run_dir.name
+    else:
+        root = Path(config.logs.dir).expanduser()
+        run_id = new_run_id(root, config.arm.name)
+        first_trial = 0
+
+    stop = StopFlag()
+    rate = config.loop.rate_hz
+    period_ns = round(1e9 / rate)
+    clock = (
+        RealTimeClock(config.loop.spin_us * 1000)
+        if config.loop.clock == "realtime"
+        else LockstepClock()
+    )
+    hold_gains = (np.asarray(config.reset.kp, float), np.asarray(config.reset.kd, float))
+    loop = Loop(
+        driver,
+        clock,
+        period_ns,
+        overrun_budget=config.loop.overrun_budget,
+        stop=stop,
+        hold_gains=hold_gains,
+    )
+    sequencer = Sequencer(
+        config,
+        driver,
+        learner,
+        desired,
+        loop=loop,
+        run_id=run_id,
+        on_trial=progress.trial,
+        on_notice=progress.notice,
+        guard=guard,
+    )
+    if resume is not None:
+        check_resume(resume[0], sequencer, desired)
+        # The next plan is decided as the run would have decided it (the guard's watch replayed
+        # over the logged trials). It keeps the learner's own trial number (the first plan is
+        # trial 0, which the mac law's first update depends on); the file index goes on from
+        # ``first_trial``.
+        decision = guard.restore([(t.trial, t.record) for t in resume[0].trials])
+    else:
+        decision = guard.first()
+    if decision.plan is None:
+        # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
+        raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
+
+    status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
+    logger = None
+    install_signal_handlers(stop)
+    try:
+        if config.status.enabled:
+            from runtime.status.publisher import open_status
+
+            status = open_status(config.status, config.arm.name, required=True)
+        if args.foxglove is not None:
+            from runtime.foxglove.live import StatusFanout, open_live_view
+
+            live = open_live_view(config, args.foxglove or None)
+            progress.notice(f"foxglove: live view at {live.url} (open it in the Foxglove app)")
+            status = StatusFanout(status, live)
+        if config.logs.enabled:
+            from runtime.logs import RunLogger
+
+            try:
+                root.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise BadInput(f"--logs {root}: cannot create ({exc.strerror})") from exc
+            logger = RunLogger(
+                root, run_id, config, list(config.arm.joints), resume=resume is not None,
+                lock=lock[0] if lock else None,
+                on_fault=lambda why: stop.set(why, fault=True),
+            )
+            if config.logs.can_frames != "off":
+                from drivers.can.framelog import FrameLog
+
+                frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
+                                  on_fault=lambda why: stop.set(why, fault=True))
+                driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
+                logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
+        sequencer.logger = logger
+        sequencer.status = status
+        progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
+                       bus=getattr(driver, "bus_name", ""))
+        result = drive(driver, sequencer, decision, first_trial, args, progress)
+    finally:
+        for part in (logger, status):
+            if part is not None:
+                try:
+                    part.close()
+                except Exception as exc:  # noqa: BLE001 - the run's own result comes first
+                    progress.notice(f"closing {type(part).__name__}: {exc}")
+        # The arm is at rest and the logs are closed: the result is decided, and a signal from
+        # now on (a Ctrl-C a moment too late) must not turn it into a death by signal.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    log_dir = str(logger.run_dir) if logger is not None else None
+    return progress.done(result, run_id, log_dir)
+
+
+def drive(
+    driver: Driver, sequencer: Sequencer, decision: Decision, first_trial: int,
+    args: argparse.Namespace, progress: Progress,
+) -> RunResult:
+    """Enable the driver, run the sequencer, disable: the part of a run where the arm moves.
+
+    The sequencer brakes the arm to rest on every path out of ``run``, exceptions included;
+    an error that leaves it is then a fault (exit 3), said at once.
+    """
+    result: RunResult | None = None
+    try:
+        # Leaving the ``with`` closes the driver on every path, which leaves the arm safe.
+        with driver:
+            driver.enable()
+            try:
+                assert decision.plan is not None
+                result = sequencer.run(
+                    decision.plan,
+                    first_trial=first_trial,
+                    max_trials=args.trials,
+                    trials_requested=args.trials is not None,
+                    forever=args.forever,
+                    plan_source=decision.source,
+                    plan_from_trial=decision.from_trial,
+                )
+            except (MalcError, OSError) as exc:
+                reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \
+                    else f"{exc.filename}: {exc.strerror}"
+                progress.fault(reason)
+                result = RunResult(EXIT_SAFETY, progress.trials, False, [], reason)
+            if result.exit_code == EXIT_SAFETY:
+                progress.fault(result.reason)
+            driver.disable()
+    except DriverFault as exc:
+        progress.fault(str(exc))
+        if result is None:
+            result = RunResult(EXIT_SAFETY, progress.trials, False, [], str(exc))
+        elif result.exit_code != EXIT_SAFETY:
+            # The run itself ended well and its trials stand (converged or not); the fault in
+            # letting the motors go is the run's exit code and reason.
+            result = RunResult(EXIT_SAFETY, result.trials, result.converged, result.summaries,
+                               str(exc))
+        # else: the run had already stopped for a fault; its first reason is kept.
+    return result

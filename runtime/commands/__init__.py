@@ -1,1 +1,0 @@
-"""One module per ``malc`` command; each has ``main(args) -> exit code``."""

@@ -1,0 +1,170 @@
+"""The runtime's side of the driver boundary: a run configuration turned into a driver.
+
+A driver knows its own settings and the arm it is told of (``drivers.base.ArmDescription``),
+never the run configuration. This module is where the two meet:
+
+- ``arm_description(config)``: the arm, in the driver contract's terms (joints, limits, rate,
+  plane, the damping of a lost motor);
+- ``build_driver(config)``: the registry lookup of ``driver.name``, the driver built from its
+  own table (``config.driver.settings``) and the arm, then ``check_capabilities``: the
+  learner's, the reset's and the stop's gains and the torque limit against what the driver
+  says it can carry. No I/O: ``malc check`` and ``malc run`` both call it before anything moves;
+- the in-process CAN motor emulator's plant: the simulated arm of ``[driver.sim]`` with the
+  motors' own torque ranges as its clamp (the command starts the emulator, not the driver).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from drivers import get_driver
+from drivers.base import ArmDescription, Driver, DriverCapabilities, JointLimits
+from runtime.config import RunConfig
+from runtime.errors import ConfigError
+
+if TYPE_CHECKING:
+    from drivers.can.config import MitCanConfig
+    from drivers.can.emulator import MotorEmulator, Plant
+
+
+def arm_description(config: RunConfig, start: Sequence[float] = ()) -> ArmDescription:
+    """The arm a driver is told of: joints, limits, control period, plane, lost-motor damping,
+    a URDF arm's locked joints and gravity, and ``start``, the task's first pose (where a
+    simulated arm is placed: ``run`` and ``check`` pass the desired path's start)."""
+    lim = config.arm.limits
+    limits = JointLimits(
+        position_min=np.array(lim.position_min, dtype=float),
+        position_max=np.array(lim.position_max, dtype=float),
+        velocity=np.array(lim.velocity, dtype=float),
+        torque=np.array(lim.torque, dtype=float),
+    )
+    return ArmDescription(
+        joint_names=tuple(config.arm.joints),
+        limits=limits,
+        period_s=config.period,
+        plane=config.arm.plane,
+        name=config.arm.name,
+        damping=tuple(float(k) for k in config.safety.damping_kd),
+        locked=tuple((name, float(q)) for name, q in config.arm.locked.items()),
+        gravity=config.arm.gravity_vector(),
+        start=tuple(float(q) for q in start),
+    )
+
+
+def check_capabilities(config: RunConfig, caps: DriverCapabilities) -> None:
+    """Refuse gains and torques the driver cannot carry, naming the key (exit 2).
+
+    The learner's and the reset's ``kp``/``kd`` (the reset's gains are also the settle hold's
+    and the stop's), the stop's ``damping_kd`` and the arm's torque limit.
+    """
+    for section in ("learning", "reset"):
+        gains = getattr(config, section)
+        for key, top in (("kp", caps.kp_max), ("kd", caps.kd_max)):
+            for j, value in enumerate(getattr(gains, key)):
+                if value > top[j]:
+                    raise ConfigError(
+                        f"{section}.{key}[{j}]: {value:g} exceeds the range of {caps.carrier[j]} "
+                        f"(0..{top[j]:g}); {caps.reason}"
+                    )
+    for j, value in enumerate(config.safety.damping_kd):
+        if value > caps.kd_max[j]:
+            raise ConfigError(
+                f"safety.damping_kd[{j}]: {value:g} exceeds the range of {caps.carrier[j]} "
+                f"(0..{caps.kd_max[j]:g}); {caps.reason}"
+            )
+    for j, value in enumerate(config.arm.limits.torque):
+        if value > caps.torque_max[j]:
+            raise ConfigError(
+                f"arm.limits.torque[{j}]: {value:g} N m exceeds the range of {caps.carrier[j]} "
+                f"(+-{caps.torque_max[j]:g} N m)"
+            )
+
+
+def emulator_plant(
+    config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
+) -> Callable[[], Plant]:
+    """What builds the CAN emulator's physics: the arm of ``[driver.sim]`` (its URDF, friction,
+    payload) clamped, joint by joint, to its motor's torque range through its gear (``t_max``
+    times ``gear_ratio``), not to the controller's limits."""
+    from drivers.sim.config import SimConfig
+
+    sim = config.driver.table_settings("sim", SimConfig)
+    arm = arm_description(config, start)
+    ranges = mc.motor_ranges()
+    gears = list(mc.gear_ratio) or [1.0] * len(ranges)
+    torque = [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
+
+    def make() -> Plant:
+        from drivers.sim.physics import PyBulletArm
+
+        return PyBulletArm(arm, sim, torque_limit=torque)
+
+    return make
+
+
+def start_emulator(
+    config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
+) -> MitCanConfig:
+    """Serve every bus of ``[driver.mit_can]`` with the in-process motor emulator, one arm
+    behind all of them (``drivers.can.emulator.SharedArm``: the arm of ``[driver.sim]``, built
+    afresh when the driver opens its buses again); the settings for the driver: the same, on
+    interface ``malc-emulator``."""
+    import dataclasses
+    import functools
+    import threading
+
+    from drivers.can.emulator import SharedArm, bus_emulator_for, shared_arm
+    from drivers.can.emulator.bus import serve
+
+    make_plant = emulator_plant(config, mc, start)
+    lock = threading.Lock()
+    current: list[SharedArm] = []
+    opened: set[int] = set()
+
+    def member(b: int) -> MotorEmulator:
+        with lock:
+            # A bus opened again (the driver reopened), or the arm closed: a fresh arm.
+            if not current or current[0].closed or b in opened:
+                current[:] = [shared_arm(mc, make_plant())]
+                opened.clear()
+            opened.add(b)
+            return bus_emulator_for(mc, current[0], b, None)
+
+    for b, bus in enumerate(mc.bus_list()):
+        serve(bus.channel, functools.partial(member, b))
+    if not mc.buses:
+        return dataclasses.replace(mc, interface="malc-emulator")
+    buses = [dataclasses.replace(bus, interface="malc-emulator") for bus in mc.buses]
+    return dataclasses.replace(mc, buses=buses)
+
+
+def build_driver(
+    config: RunConfig, *, gui: bool = False, start: Sequence[float] = ()
+) -> Driver:
+    """The driver ``config`` names, built from its own settings and checked (no I/O yet);
+    ``start`` is the task's first pose (``arm_description``)."""
+    cls = get_driver(config.driver.name)
+    arm = arm_description(config, start)
+    settings = config.driver.settings
+    if config.driver.name == "mit-can":
+        from drivers.can.driver import resolve_bus
+
+        settings = resolve_bus(settings)  # what the config leaves unset, from python-can's
+    if config.driver.name == "mit-can" and settings.emulator:
+        if settings.emulator_mode == "realtime" and config.loop.clock == "lockstep":
+            raise ConfigError(
+                "driver.mit_can.emulator_mode: 'realtime' needs loop.clock = 'realtime' "
+                "(a lockstep loop does not wait for the emulator's clock)"
+            )
+        settings = start_emulator(config, settings, start)
+    driver: Driver = cls.from_settings(settings, arm, gui=gui)
+    if driver.joints != config.joints:
+        raise ConfigError(
+            f"driver {config.driver.name!r} drives {driver.joints} joints, "
+            f"arm.joints names {config.joints}"
+        )
+    check_capabilities(config, driver.capabilities())
+    return driver

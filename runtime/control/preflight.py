@@ -1,0 +1,103 @@
+"""Before anything moves: whether the arm can do the configured task, and everything else a run
+checks first.
+
+``check_task`` refuses a path (``runtime.paths.desired_path``) that leaves the
+position window, the speed limit, or (by the best model at hand, with the *modelled* parameters
+and gravity included when the arm moves in a vertical plane) the torque limit. ``preflight`` is
+all of what ``malc run`` and ``malc check`` check before anything moves, in one place: the task,
+the learner and its guard, the driver built from its own settings with its capabilities checked
+(``runtime.control.hardware.build_driver``), and the status endpoints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from runtime.arm.models import full_model
+from runtime.config import RunConfig
+from runtime.errors import BadInput
+from runtime.paths import desired_path
+from runtime.trial import DesiredPath
+
+if TYPE_CHECKING:
+    from drivers.base import Driver
+    from runtime.learning import Learner
+    from runtime.learning.guard import LearningGuard
+
+
+class TaskRefused(BadInput):
+    """The task's path leaves the arm's limits; nothing has moved."""
+
+
+def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
+    """The torques the path needs by the full model with the modelled parameters, N m."""
+    return full_model(config).inverse_dynamics(desired.q, desired.qd, desired.qdd)
+
+
+def check_task(config: RunConfig, desired: DesiredPath) -> dict:
+    """Refuse a task whose path leaves the limits; return the peak demands per joint."""
+    limits = config.arm.limits
+    names = config.arm.joints
+    t = desired.t
+    q_lo, q_hi = np.asarray(limits.position_min), np.asarray(limits.position_max)
+    qd_max, tau_max = np.asarray(limits.velocity), np.asarray(limits.torque)
+    tau = torque_estimate(config, desired)
+    checks = (
+        ("position", desired.q, q_lo, q_hi, "rad"),
+        ("velocity", desired.qd, -qd_max, qd_max, "rad/s"),
+        ("torque", tau, -tau_max, tau_max, "N m"),
+    )
+    for what, values, lo, hi, unit in checks:
+        bad = (values < lo) | (values > hi) | ~np.isfinite(values)
+        if bad.any():
+            tick, joint = np.argwhere(bad)[0]
+            raise TaskRefused(
+                f"task refused: {names[joint]} {what} {values[tick, joint]:.4g} {unit} at "
+                f"t = {t[tick]:.3f} s leaves the limit [{lo[joint]:g}, {hi[joint]:g}] {unit}"
+            )
+    return {
+        "peak_position": np.abs(desired.q).max(axis=0).tolist(),
+        "peak_velocity": np.abs(desired.qd).max(axis=0).tolist(),
+        "peak_torque": np.abs(tau).max(axis=0).tolist(),
+    }
+
+
+@dataclass
+class Preflight:
+    """What ``preflight`` checked and built: nothing has moved, the driver is not open."""
+
+    desired: DesiredPath
+    demands: dict
+    learner: Learner
+    guard: LearningGuard
+    driver: Driver
+
+
+def check_status_endpoints(config: RunConfig) -> None:
+    """Each configured Zenoh endpoint looks like one (``BadInput`` naming the key)."""
+    if not config.status.enabled:
+        return
+    from runtime.status.session import check_endpoint
+
+    for key in ("listen", "connect"):
+        for i, endpoint in enumerate(getattr(config.status, key)):
+            check_endpoint(endpoint, f"status.{key}[{i}]")
+
+
+def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
+    """Everything ``malc run`` and ``malc check`` check before anything moves (module
+    docstring); any refusal is bad input (exit 2)."""
+    from runtime.control.hardware import build_driver
+    from runtime.learning import make_learner
+    from runtime.learning.guard import make_guard
+
+    desired = desired_path(config)
+    demands = check_task(config, desired)
+    learner = make_learner(config, desired)
+    guard = make_guard(config, learner, desired, config.arm.joints)
+    driver = build_driver(config, gui=gui, start=desired.start.tolist())
+    check_status_endpoints(config)
+    return Preflight(desired, demands, learner, guard, driver)
