@@ -8,7 +8,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+
+from tests.helpers.malc import ROOT
 
 SKIP = {".git", ".venv", "logs", "__pycache__", ".pytest_cache", ".ruff_cache", ".mypy_cache",
         "mutants",  # mutmut's working copy of the tree (.ci/mutation), ignored by git

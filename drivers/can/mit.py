@@ -284,7 +284,7 @@ class CommandPacker:
     ``frames[j]`` is rewritten in place by ``pack``; the bytes equal ``pack_command``'s. The
     per-joint work is plain Python on floats, unrolled: for the handful of motors one CAN bus
     carries it is cheaper than numpy's per-call overhead (about 2.5 us for two motors here;
-    tests/test_can_codec.py measures it).
+    tests/drivers/can/test_can_codec.py measures it).
     """
 
     def __init__(self, models: Sequence[str | MotorRanges]) -> None:

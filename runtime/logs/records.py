@@ -4,8 +4,8 @@ Each type is the one definition of its channel: the writer's builder (``runtime.
 encodes its messages with the type's ``encode`` (exactly its fields, in order), the reader
 (``runtime.logs.reader``) decodes them with its ``decode`` and reads them by its attributes, and
 the shipped JSON Schema ``runtime/logs/schemas/<SCHEMA_NAME>.json`` is generated from its fields
-(``runtime.schema``; ``tests/test_schema_descriptions.py`` checks every file equals its text).
-After changing a record, regenerate the files with::
+(``runtime.schema``; ``tests/runtime/logs/test_schema_descriptions.py`` checks every file equals its
+text). After changing a record, regenerate the files with::
 
     python -m runtime.logs.records          # writes runtime/logs/schemas/malc.*.json
     python -m runtime.logs.records --check  # exit 1 if a shipped file differs

@@ -1,0 +1,260 @@
+"""``malc replay``: the table, ``--verify`` bit for bit, ``--drive sim``, ``--plots``, bad input,
+and a run killed with SIGKILL mid-trial that ``--resume`` finishes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import orjson
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from runtime.logs.reader import read_trial
+from tests.helpers.malc import ROOT, run_malc
+
+
+def json_lines(stdout: str) -> list[dict]:
+    return [orjson.loads(line) for line in stdout.splitlines() if line.startswith("{")]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    """A real lockstep run of the default config: sim arm, mac law, three trials at most."""
+    logs = tmp_path_factory.mktemp("logs")
+    result = run_malc("run", "--fast", "--trials", "3", "--logs", str(logs), "--no-status",
+                      "--json", timeout=120)
+    assert result.returncode in (0, 1), result.stderr
+    (folder,) = [p for p in logs.iterdir() if p.is_dir()]
+    assert len(list(folder.glob("trial-*.mcap"))) >= 2
+    return folder
+
+
+def test_replay_table_lists_every_trial(run_dir):
+    result = run_malc("replay", str(run_dir))
+    assert result.returncode == 0, result.stderr
+    trials = sorted(run_dir.glob("trial-*.mcap"))
+    assert f"{len(trials)} trial(s)" in result.stdout
+    assert "shoulder" in result.stdout and "complete" in result.stdout
+
+    rows = json_lines(run_malc("replay", str(run_dir), "--json").stdout)
+    assert [r["trial"] for r in rows[:-1]] == list(range(len(trials)))
+    for row, path in zip(rows, trials, strict=False):
+        logged = read_trial(path).summary
+        assert logged is not None
+        assert row == {**logged.to_dict(), "file": str(path), "recovered": False}
+    assert rows[-1]["exit_code"] == 0
+
+
+def test_a_real_runs_files_carry_the_generated_schemas_and_messages_of_exactly_their_fields(
+        run_dir):
+    """Every malc message of a real ``malc run`` is valid against its generated schema (a real
+    validator, ``jsonschema``) and has exactly its record's fields in order: a field added to a
+    type but not written, or written but not in the type, fails here. ``/malc/trial`` has every
+    key in ``TrialSummary`` and the required ones."""
+    from jsonschema import Draft202012Validator
+
+    from runtime.logs import channels as ch
+    from runtime.logs.records import RECORDS
+    from runtime.schema import field_names, json_schema, schema_text
+
+    records = {cls.SCHEMA_NAME: cls for cls in RECORDS}
+    checked: dict[str, int] = {}
+    for path in sorted(run_dir.glob("trial-*.mcap")):
+        with open(path, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages():
+                record = records.get(schema.name)
+                if record is None:
+                    continue  # Foxglove's own: tests/runtime/foxglove/test_foxglove.py checks them
+                assert schema.data.decode() == schema_text(record), (path.name, schema.name)
+                assert ch.SCHEMA_NAMES[channel.topic] == schema.name
+                document = orjson.loads(message.data)
+                # Open as shipped (a later malc may add fields), closed for malc's own files.
+                strict = {**json_schema(record), "additionalProperties": False}
+                Draft202012Validator(strict).validate(document)
+                if schema.name != "malc.TrialSummary":  # its optional fields come and go
+                    assert tuple(document) == field_names(record), (path.name, schema.name)
+                checked[schema.name] = checked.get(schema.name, 0) + 1
+    assert set(checked) == set(records)
+    assert checked["malc.TrialSummary"] == len(list(run_dir.glob("trial-*.mcap")))
+    assert checked["malc.LoopTiming"] > 1000
+
+
+def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
+    result = run_malc("replay", str(run_dir), "--verify", "--json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    final = json_lines(result.stdout)[-1]
+    n = len(list(run_dir.glob("trial-*.mcap")))
+    assert final["verified"] is True and final["verified_trials"] == list(range(n))
+
+
+def alter_command(src: Path, dst: Path, tick: int | None, field: str = "tau_ff",
+                  remove: bool = False, topic: str = "/malc/command") -> None:
+    """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step (or
+    removing the field from that tick's message; ``tick=None``: from every ``topic`` message)."""
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        metadata = list(reader.iter_metadata())
+        messages = list(reader.iter_messages(log_time_order=False))
+    with open(dst, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start()
+        schema_ids = {s.id: writer.register_schema(s.name, s.encoding, s.data)
+                      for s in summary.schemas.values()}
+        channel_ids = {c.id: writer.register_channel(c.topic, c.message_encoding,
+                                                     schema_ids[c.schema_id])
+                       for c in summary.channels.values()}
+        for m in metadata:
+            writer.add_metadata(m.name, m.metadata)
+        for _, channel, message in messages:
+            data = message.data
+            if channel.topic == topic:
+                body = orjson.loads(data)
+                if tick is None or body["tick"] == tick:
+                    if remove:
+                        del body[field]
+                    else:
+                        body[field][1] = body[field][1] * (1 + 1e-12)
+                    data = orjson.dumps(body)
+            writer.add_message(channel_ids[channel.id], message.log_time, data,
+                               message.publish_time, message.sequence)
+        writer.finish()
+
+
+def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path):
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17)
+    result = run_malc("replay", str(altered), "--verify")
+    assert result.returncode == 1
+    assert "verify: FAILED: trial 1 (trial-0001.mcap):" in result.stdout
+    assert "tau_ff at tick 17" in result.stdout
+    final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
+    assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17
+
+
+def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17,
+                  field="qd_ref", remove=True)
+    result = run_malc("replay", str(altered))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "trial-0001.mcap" in result.stderr
+    assert "malc.JointCommand message without 'qd_ref'" in result.stderr
+
+
+def test_a_summary_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=None,
+                  field="max_error", remove=True, topic="/malc/trial")
+    result = run_malc("replay", str(altered))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "trial-0001.mcap: bad /malc/trial message" in result.stderr
+    assert "malc.TrialSummary message without 'max_error'" in result.stderr
+
+
+def test_drive_sim_reproduces_the_logged_lockstep_trajectory(run_dir):
+    result = run_malc("replay", str(run_dir), "--drive", "sim", "--json", timeout=120)
+    assert result.returncode == 0, result.stderr
+    rows = json_lines(result.stdout)[:-1]
+    for row in rows:
+        # Same physics, same start state, same commands: the same motion to well under 1e-3 deg.
+        assert max(row["drive_max_deviation_deg"]) < 1e-3
+
+
+def test_plots_are_png_files_and_a_lockstep_run_has_no_lateness_plot(run_dir, tmp_path):
+    result = run_malc("replay", str(run_dir), "--plots", str(tmp_path / "figs"))
+    assert result.returncode == 0, result.stderr
+    names = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    # The run is lockstep: its clock never waits, so a lateness histogram would show nothing.
+    assert names == ["error_per_trial.png", "joint_paths.png", "torque.png",
+                     "tracking_error.png"]
+    for name in names:
+        assert (tmp_path / "figs" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_part_file_is_recovered_and_said_so(run_dir, tmp_path):
+    data = (run_dir / "trial-0001.mcap").read_bytes()
+    part = tmp_path / "trial-0001.mcap.part"
+    part.write_bytes(data[: len(data) * 2 // 3])  # what a killed writer leaves: complete chunks
+    result = run_malc("replay", str(part))
+    assert result.returncode == 0, result.stderr
+    assert "never finished" in result.stdout and "recovered" in result.stdout
+    ticks = read_trial(part).record.ticks_done
+    assert 0 < ticks < 1001
+
+
+def test_bad_paths_are_one_line_errors_with_exit_2(run_dir, tmp_path):
+    data = (run_dir / "trial-0000.mcap").read_bytes()
+    truncated = tmp_path / "trial-0000.mcap"
+    truncated.write_bytes(data[: len(data) // 2])
+    text = tmp_path / "readme.mcap"
+    text.write_text("hello\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "run.json").write_bytes((run_dir / "run.json").read_bytes())
+    for path in (truncated, text, empty, tmp_path / "missing", tmp_path):
+        result = run_malc("replay", str(path))
+        assert result.returncode == 2, (path, result.stdout, result.stderr)
+        assert result.stderr.startswith("malc: error: ") and result.stderr.count("\n") == 1
+        assert "Traceback" not in result.stderr
+
+
+def test_sigkill_mid_trial_then_resume_converges_and_verifies(tmp_path):
+    logs = tmp_path / "logs"
+    # Real time (1 s trials), so the kill lands inside a trial's streaming; on a shared test
+    # machine the loop may overrun, which must not abort this run before the kill.
+    config = tmp_path / "patient.toml"
+    config.write_text("[loop]\noverrun_budget = 1000000\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime", "run", str(config), "--trials", "6", "--logs",
+         str(logs), "--no-status", "--json"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        part = None
+        while time.monotonic() < deadline and part is None:
+            time.sleep(0.05)
+            parts = list(logs.glob("*/trial-0001.mcap.part"))
+            if parts and parts[0].stat().st_size > 20_000:
+                part = parts[0]
+        assert part is not None, "trial 1 never started streaming"
+        time.sleep(0.2)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate()
+    run_dir = part.parent
+    time.sleep(0.5)  # the writer process drains the shared record and exits
+
+    replay = run_malc("replay", str(run_dir), "--verify", "--json")
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    final = json_lines(replay.stdout)[-1]
+    assert final["recovered"] == [1] and final["verified_trials"] == [0, 1]
+
+    resumed = run_malc("run", "--resume", str(run_dir), "--fast", "--no-status", "--json",
+                       timeout=180)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert (run_dir / "trial-0001.interrupted.mcap").exists()
+    assert not list(run_dir.glob("*.part"))
+    verified = run_malc("replay", str(run_dir), "--verify", "--json")
+    assert verified.returncode == 0, verified.stdout
+    rows = json_lines(verified.stdout)
+    assert rows[-2]["converged"] is True
+    assert rows[-1]["verified_trials"] == [r["trial"] for r in rows[:-1]]
