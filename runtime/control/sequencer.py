@@ -4,48 +4,19 @@ One trial::
 
     resetting: a ruckig move from wherever the arm is back to the start state xi0
                (within the reset velocity, acceleration and jerk limits), then a settle hold
+               (``runtime.control.settle``)
     running:   the loop plays the plan; the log writer and status read the record behind it
-    learning:  the learner computes the next plan from the record (never from an aborted one)
+    learning:  the guard and the learner decide the next plan from the record (never from an
+               aborted one)
 
-The settle hold is what makes ILC's first assumption (the same initial state every trial) true
-on a real arm: the arm holds xi0 with the reset gains while a static-error integrator adjusts
-the hold torque every ``SETTLE_CHUNK_S``, so gravity and friction are taken up without an exact
-model, until the start error and speed are under the configured thresholds.
-
-The integrator's gain comes from the hold's stability margin. A joint of inertia ``I`` held by
-``kp, kd`` with an integral gain ``ki`` is ``I s^3 + kd s^2 + kp s + ki``, stable only while
-``ki < kd kp / I`` (Routh). The integrator runs at an eighth of that bound (``SETTLE_MARGIN``,
-with the modelled inertia, which Table I's model underestimates by half): per chunk of ``T``
-seconds, ``bias += g kp e`` with ``g = kd T / (8 I)``, capped at 1. Chunks are short (20 ms)
-so that the sampled integrator adds little phase lag. A lightly damped hold (MIT motors allow
-only kd <= 5) thus integrates slowly instead of winding up on its own oscillation.
-
-A safety abort ends the run: the arm is braked to rest (a jerk-limited ruckig stop), held, the
+A safety abort ends the run: the arm is braked to rest (``runtime.control.stop``), held, the
 trial is logged with its reason and the run exits 3. A signal stops the trial in progress the
-same way and exits 130.
-
-The stop (``brake_and_hold``) has one rule: the motors are released only at rest, or after a
-bounded time that is logged as such. It runs after every abort, stop and fault, and at the end of
-every run, converged or not, so ``disable()`` always finds the arm at rest:
-
-    braking:  a jerk-limited ruckig stop from the measured state (``safety.brake_acceleration``
-              and ``brake_jerk``), with the reset gains
-    holding:  hold where the stop ended, in 50 ms chunks, until every joint the driver still
-              controls stays under ``safety.rest_velocity`` for a whole chunk (at rest), or
-              ``safety.brake_timeout`` has passed
-    released: the caller may disable the motors; the stop's record (``Brake``) says how the
-              arm was, and goes to ``run.json`` and, for a trial, into the trial's file
-
-Signals during a stop never cut it short: the stop plays through a loop whose stop flag is the
-run's ``escalation``, which no handler sets; the third signal of a run turns it into an immediate
-damped stop (``kp = 0``, ``kd = safety.damping_kd``, no set-point), held until at rest or the
-same time bound. Joints the driver lost to a fault (``Driver.lost_joints``) are damped by the
-driver; they cannot be seen at rest, so the hold then lasts the whole bound.
+same way and exits 130. Every run ends through the stop, converged or not, so ``disable()``
+always finds the arm at rest.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -58,10 +29,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.base import Driver, JointState
-from runtime.arm.models import holding_torque, joint_inertia
 from runtime.config import RunConfig
-from runtime.control.loop import Loop, NeverStop, StopFlag, realtime_section
+from runtime.control.loop import Loop, StopFlag
+from runtime.control.player import Player
 from runtime.control.safety import SafetyMonitor
+from runtime.control.settle import Settle
+from runtime.control.stop import Brake, Stop
 from runtime.errors import (
     EXIT_INTERRUPTED,
     EXIT_NOT_CONVERGED,
@@ -71,17 +44,12 @@ from runtime.errors import (
 from runtime.learning import Learner
 from runtime.learning.guard import Decision, LearningGuard, PlanSource, make_guard, saturated_ticks
 from runtime.logs.writer import LogWriterError
-from runtime.paths import motion
 from runtime.trial import DesiredPath, Plan, Record, TrialSummary
 
 if TYPE_CHECKING:
     from runtime.logs.writer import RunLogger
     from runtime.status.publisher import StatusPublisher
 
-SETTLE_CHUNK_S = 0.02
-SETTLE_MARGIN = 8.0
-REST_WINDOW_S = 0.05
-"""A stop's hold is played in chunks this long; at rest when a whole chunk is below the speed."""
 KEPT_SUMMARIES = 100
 """Trial summaries a run keeps (the last ones): a daemon's memory must not grow per trial."""
 
@@ -98,53 +66,6 @@ class RunResult:
 
     def __post_init__(self) -> None:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
-
-
-@dataclass
-class Brake:
-    """How one stop went (module docstring): what started it, and how the arm was released.
-
-    Speeds are ``|qd|`` per joint (rad/s) and positions rad, as the driver measured them at
-    the first and last tick of the stop; None for a joint the driver lost (stale reading).
-    ``at_rest``: every joint the driver controls ended below ``safety.rest_velocity``;
-    otherwise the motors are released after ``safety.brake_timeout`` (``note`` says why).
-    """
-
-    why: str
-    ticks: int
-    duration_s: float
-    speed_before: list[float | None]
-    speed_released: list[float | None]
-    position_released: list[float | None]
-    at_rest: bool
-    damped: bool = False
-    lost_joints: list[str] = field(default_factory=list)
-    note: str | None = None
-
-    def to_dict(self) -> dict:
-        return {
-            "why": self.why,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "speed_before": self.speed_before,
-            "speed_released": self.speed_released,
-            "position_released": self.position_released,
-            "at_rest": self.at_rest,
-            "damped": self.damped,
-            "lost_joints": self.lost_joints,
-            "note": self.note,
-        }
-
-    def describe(self) -> str:
-        known = [v for v in self.speed_released if v is not None]
-        fastest = f"{max(known):.3g} rad/s" if known else "unknown"
-        how = "at rest" if self.at_rest else "NOT at rest"
-        kind = "damped stop" if self.damped else "brake"
-        text = f"{kind} ({self.why}): released {how} after {self.duration_s:.2f} s, " \
-               f"fastest joint {fastest}"
-        if self.lost_joints:
-            text += f"; lost: {', '.join(self.lost_joints)} (damped)"
-        return text + (f"; {self.note}" if self.note else "")
 
 
 class Sequencer:
@@ -174,7 +95,6 @@ class Sequencer:
         self.driver = driver
         self.learner = learner
         self.desired = desired
-        self.loop = loop
         self.run_id = run_id
         self.logger = logger
         self.status = status
@@ -194,13 +114,9 @@ class Sequencer:
             torque_margin=config.safety.torque_margin,
             joint_names=driver.joint_names,
         )
-        self.state = JointState.zeros(driver.joints)
-        self.hold_bias = holding_torque(config, desired.start)
-        self._start_hold = self.hold_bias.copy()  # the model's part of hold_bias
-        inertia = joint_inertia(config, desired.start)
-        kd = np.asarray(config.reset.kd, float)
-        self.settle_gain = np.minimum(1.0, kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
-        self._notice_given = False
+        self.player = Player(config, driver, loop, self._notice)
+        self.settle = Settle(config, self.player, desired.start, self.reset_safety)
+        self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
         # The learner behind its guards; a resumed run passes the one that decided its plan.
         self.guard = guard or make_guard(config, learner, desired, driver.joint_names)
@@ -209,10 +125,24 @@ class Sequencer:
         self.plan_from_trial: int | None = None
 
     @property
+    def loop(self) -> Loop:
+        return self.player.loop
+
+    @loop.setter
+    def loop(self, loop: Loop) -> None:
+        self.player.loop = loop
+
+    @property
     def stop(self) -> StopFlag:
         return self.loop.stop
 
-    # -- status ---------------------------------------------------------------------------
+    @property
+    def state(self) -> JointState:
+        """The arrays the driver's latest measurement is read into."""
+        return self.player.state
+
+    def _notice(self, text: str) -> None:
+        self.on_notice(text)
 
     @functools.cached_property
     def _tool_error(self) -> Callable[[np.ndarray], float]:
@@ -225,231 +155,16 @@ class Sequencer:
         if self.status is not None:
             self.status.publish_state(state, summary)
 
-    # -- playing through the loop ----------------------------------------------------------
-
-    def _section(self) -> contextlib.AbstractContextManager:
-        """The real-time section for the configured clock (nothing to ask for in lockstep)."""
-        if not self.loop.clock.realtime:
-            return contextlib.nullcontext(None)
-        return realtime_section(self.config.loop.realtime_priority, self.config.loop.cpu)
-
-    def _play(
-        self,
-        record: Record,
-        reference: np.ndarray | None = None,
-        safety: SafetyMonitor | None = None,
-    ) -> Record:
-        with self._section() as report:
-            self._realtime_notice(report)
-            return self.loop.play(record, safety, reference)
-
-    def _realtime_notice(self, report: object) -> None:
-        notice = getattr(report, "notice", None)
-        if notice and not self._notice_given:
-            self._notice_given = True
-            self.on_notice(notice)
-
-    def _plan_from_path(
-        self, q: np.ndarray, qd: np.ndarray, kp: np.ndarray, kd: np.ndarray, bias: np.ndarray
-    ) -> tuple[Plan, DesiredPath]:
-        t = np.arange(q.shape[0]) * self.config.period
-        tau = np.broadcast_to(bias, q.shape).copy()
-        plan = Plan(trial=-1, t=t, q_ref=q, qd_ref=qd, tau_ff=tau, kp=kp, kd=kd)
-        plan.clamp_feedforward(self.driver.limits.torque)  # the command as sent
-        return plan, DesiredPath(t=t, q=q, qd=qd, qdd=np.zeros_like(q))
-
-    def _current_state(self) -> JointState:
-        return self.driver.read(self.state)
-
-    # -- reset and settle ------------------------------------------------------------------
+    # -- the phases that move the arm between trials ----------------------------------------
 
     def reset(self) -> str | None:
-        """Move to the start state and settle there. None on success, else why it failed."""
-        cfg = self.config.reset
-        start = self.desired.start
-        state = self._current_state()
-        _, q, qd, _ = motion.move_to(
-            state.q.copy(),
-            state.qd.copy(),
-            start,
-            np.asarray(cfg.velocity),
-            np.asarray(cfg.acceleration),
-            np.asarray(cfg.jerk),
-            self.config.loop.rate_hz,
-        )
-        kp, kd = np.asarray(cfg.kp, float), np.asarray(cfg.kd, float)
-        plan, path = self._plan_from_path(q, qd, kp, kd, self.hold_bias)
-        record = self._play(Record.allocate(plan, path), reference=q, safety=self.reset_safety)
-        if not record.complete:
-            return f"reset move: {record.abort_reason}"
-        return self._settle(start, kp)
-
-    def _settle(self, start: np.ndarray, kp: np.ndarray) -> str | None:
-        cfg = self.config.reset
-        ticks = max(2, round(SETTLE_CHUNK_S * self.config.loop.rate_hz))
-        q_hold = np.broadcast_to(start, (ticks, start.shape[0])).copy()
-        qd_hold = np.zeros_like(q_hold)
-        kd = np.asarray(cfg.kd, float)
-        tolerance = math.radians(cfg.settle_deg)
-        tail = slice(-max(1, ticks // 4), None)
-        chunks = math.ceil(cfg.settle_timeout / SETTLE_CHUNK_S)
-        # One real-time section for the whole hold: chunks follow each other without a gap.
-        with self._section():
-            for _ in range(chunks):
-                plan, path = self._plan_from_path(q_hold, qd_hold, kp, kd, self.hold_bias)
-                record = Record.allocate(plan, path)
-                self.loop.play(record, self.reset_safety)
-                if not record.complete:
-                    return f"settle: {record.abort_reason}"
-                # Judge the end of the chunk by its mean, so sensor noise cannot defeat it.
-                error = start - record.q[tail].mean(axis=0)
-                speed = np.abs(record.qd[tail].mean(axis=0))
-                if np.all(np.abs(error) <= tolerance) and np.all(speed <= cfg.settle_velocity):
-                    return None
-                # Integral action on the static error, at a gain the hold takes without
-                # winding up (module docstring).
-                self.hold_bias = self.hold_bias + self.settle_gain * kp * error
-        worst = float(np.degrees(np.abs(start - self._current_state().q).max()))
-        return (
-            f"did not settle at the start state within {cfg.settle_timeout:g} s "
-            f"(error {worst:.3g} deg, threshold {cfg.settle_deg:g} deg)"
-        )
+        """Move to the start state and settle there (``Settle.reset``). None on success, else
+        why it failed."""
+        return self.settle.reset()
 
     def brake_and_hold(self, why: str = "stop") -> Brake:
-        """Bring the arm to rest and hold it there: the stop of the module docstring.
-
-        Returns the stop's record; the motors may be released when it returns. Never raises for
-        what the arm or the driver does: a driver that refuses commands ends the stop early,
-        with the reason in ``note``.
-        """
-        safety = self.config.safety
-        rate = self.config.loop.rate_hz
-        n = self.driver.joints
-        hold_limit = max(1, round(safety.brake_timeout * rate))
-        chunk = max(2, round(REST_WINDOW_S * rate))
-        escalation = self.stop.escalation
-        first = self._current_state()
-        before = (first.q.copy(), first.qd.copy())
-        finite = bool(np.all(np.isfinite(first.q)) and np.all(np.isfinite(first.qd)))
-        damped = bool(escalation) or not finite
-        ticks = 0
-        held = 0
-        at_rest, lost = False, set(self.driver.lost_joints)
-        note = None if finite else "non-finite state: damped stop"
-        last: Record | None = None
-        # One real-time section for the whole stop: the chunks follow each other without a gap.
-        with self._section() as report:
-            self._realtime_notice(report)
-            if not damped:
-                bias = self._stop_feedforward(before[0])
-                brake, q_end = self._brake_record(first.q, first.qd, bias)
-                last = self.loop.play(brake, stop=escalation)
-                ticks += last.ticks_done
-                if last.aborted:
-                    note = f"the driver refused the brake: {last.abort_reason}"
-                damped = last.interrupted
-                while not (damped or last.aborted) and held < hold_limit:
-                    last = self.loop.play(self._hold_record(q_end, chunk, bias),
-                                          stop=escalation)
-                    ticks += last.ticks_done
-                    held += last.ticks_done
-                    if last.aborted:
-                        note = f"the driver refused the hold: {last.abort_reason}"
-                    damped = last.interrupted
-                    at_rest, lost = self._at_rest(last)
-                    if at_rest and not lost:
-                        break
-            if damped and not (last is not None and last.aborted):
-                held = 0
-                while held < hold_limit:
-                    last = self.loop.play(self._damping_record(chunk), stop=NeverStop())
-                    ticks += last.ticks_done
-                    held += last.ticks_done
-                    if last.aborted:
-                        note = f"the driver refused the damped stop: {last.abort_reason}"
-                        break
-                    at_rest, lost = self._at_rest(last)
-                    if at_rest and not lost:
-                        break
-        end = self._current_state()
-        lost = set(self.driver.lost_joints)
-        names = self.driver.joint_names
-        if note is None and not at_rest:
-            note = f"not at rest after the {safety.brake_timeout:g} s hold: released at the bound"
-        elif note is None and lost:
-            note = (f"{', '.join(names[j] for j in sorted(lost))} lost to the fault: damped for "
-                    f"the whole {safety.brake_timeout:g} s bound, then released")
-
-        def known(values: np.ndarray) -> list[float | None]:
-            return [None if j in lost else float(values[j]) for j in range(n)]
-
-        return Brake(
-            why=why,
-            ticks=ticks,
-            duration_s=ticks / rate,
-            speed_before=known(np.abs(before[1])),
-            speed_released=known(np.abs(end.qd)),
-            position_released=known(end.q),
-            at_rest=at_rest,
-            damped=damped,
-            lost_joints=[names[j] for j in sorted(lost)],
-            note=note,
-        )
-
-    def _brake_record(
-        self, q0: np.ndarray, qd0: np.ndarray, bias: np.ndarray
-    ) -> tuple[Record, np.ndarray]:
-        """The jerk-limited ruckig stop from ``(q0, qd0)`` with the reset gains and the
-        feedforward ``bias``; and where it ends."""
-        cfg = self.config.reset
-        _, q, qd, _ = motion.brake(
-            q0.copy(),
-            qd0.copy(),
-            np.asarray(self.config.safety.brake_acceleration),
-            np.asarray(self.config.safety.brake_jerk),
-            self.config.loop.rate_hz,
-        )
-        kp, kd = np.asarray(cfg.kp, float), np.asarray(cfg.kd, float)
-        plan, path = self._plan_from_path(q, qd, kp, kd, bias)
-        return Record.allocate(plan, path), q[-1].copy()
-
-    def _hold_record(self, q_hold: np.ndarray, ticks: int, bias: np.ndarray) -> Record:
-        cfg = self.config.reset
-        q = np.broadcast_to(q_hold, (ticks, q_hold.shape[0])).copy()
-        kp, kd = np.asarray(cfg.kp, float), np.asarray(cfg.kd, float)
-        plan, path = self._plan_from_path(q, np.zeros_like(q), kp, kd, bias)
-        return Record.allocate(plan, path)
-
-    def _stop_feedforward(self, q: np.ndarray) -> np.ndarray:
-        """The torque that holds the arm at rest at ``q``, where a stop begins: the model's
-        (gravity) there, plus what the settle's integrator found the model misses at the start
-        state. The hold's stiffness takes up the rest."""
-        model = holding_torque(self.config, q)
-        tau = model + (self.hold_bias - self._start_hold)
-        if not np.all(np.isfinite(tau)):
-            return self.hold_bias
-        limit = self.driver.limits.torque
-        return np.clip(tau, -limit, limit)
-
-    def _damping_record(self, ticks: int) -> Record:
-        """Pure damping: no set-point to follow, no stiffness, no feedforward."""
-        n = self.driver.joints
-        state = self._current_state()
-        q = np.broadcast_to(np.nan_to_num(state.q), (ticks, n)).copy()
-        kd = np.asarray(self.config.safety.damping_kd, float)
-        plan, path = self._plan_from_path(q, np.zeros_like(q), np.zeros(n), kd, np.zeros(n))
-        return Record.allocate(plan, path)
-
-    def _at_rest(self, record: Record) -> tuple[bool, set[int]]:
-        """Whether every joint the driver still controls stayed under the rest speed on every
-        tick of the chunk just played; and the joints it lost (their readings are stale)."""
-        lost = set(self.driver.lost_joints)
-        joints = [j for j in range(self.driver.joints) if j not in lost]
-        done = record.ticks_done
-        if done == 0 or not joints:
-            return not joints, lost
-        speeds = record.qd[:done][:, joints]
-        return bool(np.all(np.abs(speeds) <= self.config.safety.rest_velocity)), lost
+        """Bring the arm to rest and hold it there (``Stop.brake_and_hold``); its record."""
+        return self.stopper.brake_and_hold(why)
 
     def _log_stop(self, phase: str, brake: Brake) -> None:
         """The stop goes to ``run.json``; a release that was not at rest is said at once."""
@@ -518,7 +233,7 @@ class Sequencer:
         if self.status is not None:
             self.status.start_telemetry(record)
         try:
-            self._play(record, safety=self.safety)
+            self.player.play(record, safety=self.safety)
         finally:
             if self.status is not None:
                 self.status.stop_telemetry()

@@ -92,7 +92,7 @@ class TrialLog:
     ``ticks_done`` counts the ticks logged; ``recovered`` is True for a file that was never
     finished (``.part`` or ``.interrupted.mcap``), read up to its last complete chunk;
     ``brake`` how the arm was stopped after the trial's last tick (aborted or interrupted
-    trials), as ``runtime.control.sequencer.Brake.to_dict`` wrote it.
+    trials), as ``runtime.control.stop.Brake.to_dict`` wrote it.
     """
 
     path: Path

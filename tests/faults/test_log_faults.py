@@ -24,7 +24,7 @@ from runtime.errors import EXIT_SAFETY, LogFileError
 from runtime.logs import LogWriterError, RunLogger
 from runtime.logs.folder import RunFolderLock
 from runtime.logs.reader import read_run, read_trial, resume_point
-from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 FLUSH_BOUND_S = 0.25
 

@@ -52,13 +52,15 @@ def main() -> int:
 
     from drivers.base import Driver
     from runtime.control.sequencer import Sequencer
+    from runtime.control.settle import Settle
+    from runtime.control.stop import Stop
 
     def event(what: str, **extra: object) -> None:
         report["events"].append({"what": what, "phase": phase[-1], "write": total[0],
                                  "time": time.monotonic(), **extra})
 
-    def in_phase(name: str, method_name: str) -> None:
-        method = getattr(Sequencer, method_name)
+    def in_phase(name: str, owner: type, method_name: str) -> None:
+        method = getattr(owner, method_name)
 
         def wrapped(self, *args, **kwargs):
             phase.append(name)
@@ -67,12 +69,12 @@ def main() -> int:
             finally:
                 phase.pop()
 
-        setattr(Sequencer, method_name, wrapped)
+        setattr(owner, method_name, wrapped)
 
-    in_phase("reset", "reset")
-    in_phase("settle", "_settle")
-    in_phase("trial", "play_trial")
-    in_phase("brake", "brake_to_rest" if hasattr(Sequencer, "brake_to_rest") else "brake_and_hold")
+    in_phase("reset", Sequencer, "reset")
+    in_phase("settle", Settle, "settle")
+    in_phase("trial", Sequencer, "play_trial")
+    in_phase("brake", Stop, "brake_and_hold")
 
     init = Sequencer.__init__
 

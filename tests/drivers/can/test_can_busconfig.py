@@ -20,7 +20,7 @@ from runtime.cli.emulate import bus_of, serve
 from runtime.config import load_config
 from runtime.control.hardware import build_driver
 from runtime.errors import BadInput
-from tests.helpers.can import can_config, malc_run
+from tests.helpers.can_runs import can_config, malc_run
 
 UNNAMED = ("driver.mit_can.interface", "driver.mit_can.channel", "driver.mit_can.bitrate")
 

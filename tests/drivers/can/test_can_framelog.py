@@ -15,7 +15,7 @@ import pytest
 from drivers.can.framelog import FrameLog, RecordingBus
 from drivers.can.mit import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE
 from runtime.cli.dbc import main as dbc_main
-from tests.helpers.can import can_config, malc_run
+from tests.helpers.can_runs import can_config, malc_run
 
 
 def buses():

@@ -20,7 +20,7 @@ from runtime.control.loop import LockstepClock, Loop
 from runtime.learning import make_learner
 from runtime.paths import desired_path
 from runtime.trial import Record
-from tests.helpers.can import can_config, malc_run
+from tests.helpers.can_runs import can_config, malc_run
 
 
 def test_quantised_can_path_follows_the_sim_driver() -> None:

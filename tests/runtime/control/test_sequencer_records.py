@@ -1,7 +1,8 @@
 """What the sequencer records of a run, in process: its stops' accounts, its learning events, and
 the fault a stop request carries.
 
-``runtime/control/sequencer.py`` is the specification. A stop's account (``Brake``) goes to
+``runtime/control/sequencer.py``, ``settle.py`` and ``stop.py`` are the specification. A stop's
+account (``Brake``) goes to
 ``run.json``'s ``stops`` and is said in one line when the arm was not released at rest or the stop
 was a damped one. A learning event (a fallback to the best plan, a refused plan that stops the run)
 is said (but for a stop, which the run's fault path says), kept in ``run.json``'s
@@ -23,7 +24,9 @@ from runtime.arm.models import holding_torque, joint_inertia
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import build_driver
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock
-from runtime.control.sequencer import REST_WINDOW_S, SETTLE_CHUNK_S, SETTLE_MARGIN, Brake, Sequencer
+from runtime.control.sequencer import Sequencer
+from runtime.control.settle import SETTLE_CHUNK_S, SETTLE_MARGIN
+from runtime.control.stop import REST_WINDOW_S, Brake
 from runtime.errors import EXIT_SAFETY
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
@@ -273,7 +276,7 @@ def test_the_settle_gain_is_an_eighth_of_the_hold_stability_bound_per_chunk():
     kd = np.asarray(cfg.reset.kd, float)
     expected = kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia)
     assert np.all(expected < 1.0)  # the default arm is well under the cap
-    np.testing.assert_allclose(seq.settle_gain, expected, rtol=1e-12)
+    np.testing.assert_allclose(seq.settle.gain, expected, rtol=1e-12)
 
 
 def test_the_settle_gain_is_capped_at_one_for_a_light_arm():
@@ -284,7 +287,7 @@ def test_the_settle_gain_is_capped_at_one_for_a_light_arm():
         inertia = joint_inertia(cfg, seq.desired.start)
     kd = np.asarray(cfg.reset.kd, float)
     assert np.all(kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia) > 1.0)
-    assert seq.settle_gain.tolist() == [1.0, 1.0]
+    assert seq.settle.gain.tolist() == [1.0, 1.0]
 
 
 def test_the_monitors_use_the_configured_envelopes_and_torque_margin():
@@ -335,7 +338,7 @@ def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0), refuse_at: i
     with build_driver(cfg) as driver:
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
-        seq.hold_bias = holding_torque(cfg, seq.desired.start) + np.asarray(bias_offset)
+        seq.settle.hold_bias = holding_torque(cfg, seq.desired.start) + np.asarray(bias_offset)
         driver.reset_state(np.asarray(q0, float), np.asarray(qd0, float))
         sent: list[tuple[np.ndarray, ...]] = []
         hook = driver._write

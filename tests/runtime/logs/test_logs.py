@@ -21,7 +21,7 @@ from runtime.errors import LogFileError
 from runtime.logs import LogWriterError, RunLogger
 from runtime.logs import channels as ch
 from runtime.logs.reader import read_run, read_trial, resume_point
-from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 from tests.helpers.malc import ROOT
 
 
@@ -135,7 +135,7 @@ KILLED_WRITER = textwrap.dedent(
     import sys, time
     from pathlib import Path
     sys.path.insert(0, {root_dir!r})
-    from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+    from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
     from runtime.config import load_config
     from runtime.logs import RunLogger
     logger = RunLogger(Path({root!r}), "run", load_config(), JOINTS)

@@ -29,7 +29,7 @@ from runtime.status.publisher import StatusPublisher
 from runtime.status.replay import publish_run
 from runtime.trial import TrialSummary
 from tests.helpers.malc import run_malc
-from tests.helpers.status import listening_plain_session, make_record
+from tests.helpers.status_records import listening_plain_session, make_record
 from tests.helpers.zenoh_sessions import SUMMARY, daemon, free_port, loopback, wait_for
 
 

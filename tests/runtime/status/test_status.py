@@ -22,7 +22,7 @@ from runtime.status.publisher import STATES, NullStatus, StatusPublisher, open_s
 from runtime.status.session import LOCAL_ENDPOINTS, daemon_config, monitor_config, open_session
 from runtime.trial import Record, trial_summary
 from tests.helpers.malc import run_malc
-from tests.helpers.status import listening_plain_session, make_record
+from tests.helpers.status_records import listening_plain_session, make_record
 from tests.helpers.zenoh_sessions import (
     LOOPBACK_HEX,
     daemon,
