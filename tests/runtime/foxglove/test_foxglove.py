@@ -93,7 +93,7 @@ def connect(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> Foxglove
 
 def logged_trial(tmp_path: Path, *, nan_tick: int | None = None) -> Path:
     """A trial file written by the RunLogger for the default arm (rows as the loop fills them)."""
-    from tests.test_logs import fill_rows, make_path, summary_of
+    from tests.helpers.log_records import fill_rows, make_path, summary_of
 
     with RunLogger(tmp_path, "run", load_config(), JOINTS) as logger:
         plan, desired = make_path(ticks=301)
@@ -210,7 +210,7 @@ def test_a_urdf_is_carried_only_while_the_reader_can_read_its_chunk(tmp_path, ca
                                                                       carried):
     """Embedded meshes make the URDF message large; a chunk larger than the reader's bound would
     make the trial unreadable, so such a URDF is left out (one line) and the trial reads back."""
-    from tests.test_logs import fill_rows, make_path, summary_of
+    from tests.helpers.log_records import fill_rows, make_path, summary_of
 
     urdf = (ROOT / "drivers" / "sim" / "urdf" / "two_link.urdf").read_text()
     urdf = urdf.replace('<link name="link1">', '<link name="link1"><visual><geometry>'
