@@ -188,7 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n"
         "  malc monitor                     live, until Ctrl-C\n"
         "  malc monitor --once --timeout 5  the current picture; exit 1 if no arm answers\n"
-        "  malc monitor --connect tcp/10.0.0.7:7447 --json\n",
+        "  malc monitor --connect tcp/10.0.0.7:7447 --json\n"
+        "  malc monitor --connect tcp/127.0.0.1:7447 --connect tcp/10.0.0.8:7447\n"
+        "                                   every arm of a cell, through its two routers\n"
+        "  malc monitor --connect tls/10.0.0.7:7447 --zenoh-config tls.json5\n",
     )
     monitor.add_argument("--once", action="store_true", help="print the current picture, exit")
     monitor.add_argument("--json", action="store_true", help="JSON lines, one per arm")
@@ -196,6 +199,14 @@ def build_parser() -> argparse.ArgumentParser:
                          help="Zenoh endpoint to connect to (repeatable)")
     monitor.add_argument("--timeout", type=float, default=1.0, metavar="S",
                          help="--once: seconds to wait for answers (default 1)")
+    monitor.add_argument("--zenoh-config", metavar="FILE",
+                         help="a Zenoh configuration file (JSON5) for the session: TLS, user "
+                         "and password")
+
+    # Commands that declare their own arguments (the layout the CLI is moving to).
+    from runtime.commands import router as router_command
+
+    router_command.add_parser(sub)
 
     emulate = sub.add_parser(
         "emulate", help="emulate the arm's MIT motors on a CAN bus",

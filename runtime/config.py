@@ -473,7 +473,12 @@ class StatusConfig:
     listen: list[str] = spec(
         ["tcp/127.0.0.1:7447"], help="Zenoh endpoints to listen on; one free port per arm"
     )
-    connect: list[str] = spec([], help="Zenoh endpoints to connect to (a router, a monitor)")
+    connect: list[str] = spec(
+        [], help="Zenoh endpoints to connect to (a router, a monitor); with listen = [] the "
+        "daemon is a client of these routers (the first reachable, the next on failover)")
+    zenoh_config: str = spec(
+        "", help="a Zenoh configuration file (JSON5) the session starts from: TLS, user and "
+        "password; malc's own keys (mode, endpoints, scouting, lease) override it")
     key_prefix: str = spec("malc", help="keys are <key_prefix>/<arm.name>/status, ...")
     lease_ms: int = spec(
         1000, min=100, max=600_000, unit="ms", help="a hung daemon shows as gone after this"
@@ -481,6 +486,19 @@ class StatusConfig:
     telemetry_hz: float = spec(
         50.0, min=0.0, max=1000.0, unit="Hz", help="live samples while a trial runs; 0: none"
     )
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """ROS 2 sees the arm: /joint_states and /diagnostics as rmw_zenoh publishes them."""
+
+    enabled: bool = spec(False, help="publish /joint_states and the trial summaries (/diagnostics)"
+                         " for ROS 2 nodes on rmw_zenoh, over the status session")
+    domain_id: int = spec(0, min=0, max=232, help="ROS_DOMAIN_ID of the ROS 2 graph to join")
+    namespace: str = spec("", help="ROS namespace of the node and its topics, e.g. /cell1; "
+                          "empty: the root namespace")
+    node_name: str = spec("", help="ROS node name; empty: malc_<arm.name> (characters ROS does "
+                          "not allow become _)")
 
 
 @dataclass(frozen=True)
@@ -497,6 +515,7 @@ class RunConfig:
     reset: ResetConfig = field(default_factory=ResetConfig)
     logs: LogsConfig = field(default_factory=LogsConfig)
     status: StatusConfig = field(default_factory=StatusConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
     source: str = "default"
 
     @property
@@ -598,6 +617,10 @@ TEMPLATE_HEADER = """\
 """
 
 ARM_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+# ROS 2 names (design article "Topic and Service name mapping"): tokens of letters, digits and
+# underscores, none starting with a digit, no "__".
+ROS_NAME = re.compile(r"(?!.*__)[A-Za-z_][A-Za-z0-9_]{0,254}")
+ROS_NAMESPACE = re.compile(r"(?!.*__)(/[A-Za-z_][A-Za-z0-9_]*)*")
 
 PER_JOINT = {
     "arm.limits": ("position_min", "position_max", "velocity", "torque"),
@@ -658,6 +681,13 @@ def validate(config: RunConfig) -> RunConfig:
             raise ConfigError("task.cartesian.tool_link: a link of the arm's URDF is needed")
         if cart.shape == "circle" and not any(cart.normal):
             raise ConfigError("task.cartesian.normal: must not be zero")
+    if not ROS_NAMESPACE.fullmatch(config.ros2.namespace):
+        raise ConfigError(f"ros2.namespace: {config.ros2.namespace[:40]!r} is not a ROS namespace "
+                          "(empty, or /name/name...: letters, digits and _, not starting with a "
+                          "digit)")
+    if config.ros2.node_name and not ROS_NAME.fullmatch(config.ros2.node_name):
+        raise ConfigError(f"ros2.node_name: {config.ros2.node_name[:40]!r} is not a ROS node name "
+                          "(letters, digits and _, not starting with a digit)")
     # driver.sim.start and a 3-D plane's URDF are the sim driver's to check (drivers/sim)
     if config.model.kind.startswith("two-link") and n != 2:
         raise ConfigError(f"model.kind: {config.model.kind!r} needs exactly 2 joints, got {n}")

@@ -1,7 +1,8 @@
-"""``malc monitor [--once] [--json] [--connect ENDPOINT]... [--timeout S]``: watch the arms.
+"""``malc monitor [--once] [--json] [--connect ENDPOINT]... [--timeout S] [--zenoh-config FILE]``.
 
-Without ``--connect`` the monitor connects to 127.0.0.1 ports 7447 to 7456, one per arm on this
-host (``runtime.status.session``). ``--once`` prints the current picture and exits 0, or 1 when no
+Watch the arms. Without ``--connect`` the monitor connects to 127.0.0.1 ports 7447 to 7456, one
+per arm on this host (``runtime.status.session``); ``--connect ROUTER`` (repeatable) watches every
+arm a cell's routers know. ``--once`` prints the current picture and exits 0, or 1 when no
 arm answered within ``--timeout`` seconds. The live view runs until Ctrl-C or SIGTERM (exit 130).
 """
 
@@ -25,6 +26,6 @@ def main(args: argparse.Namespace) -> int:
         )
     try:
         return main_monitor(connect or None, once=args.once, as_json=args.json,
-                            timeout=args.timeout)
+                            timeout=args.timeout, zenoh_config=args.zenoh_config or "")
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED

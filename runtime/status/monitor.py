@@ -17,7 +17,17 @@ the last message. While a trial runs, telemetry adds its progress and the runnin
   each changed row as one JSON object per line.
 
 Ages are measured on this machine's wall clock: from the moment a message was received, or for
-a status obtained by ``get`` from its ``time_ns`` (the sender's clock).
+a status obtained by ``get`` or from a publisher's cache (received more than ``STALE_S`` after it
+was sent) from its ``time_ns`` (the sender's clock).
+
+Routers (``malc monitor --connect ROUTER``, ``runtime.status.router``): the monitor is served by
+every router it connects to and follows them with zenoh's transport events. When a router goes,
+every arm whose token went with it (within ``LOSS_WINDOW_S``) is shown ``lost`` (``alive``
+null), not ``gone``, with its last status: the arm's daemon is unreachable, not known dead. The
+rows turn alive again when the tokens come back (a daemon fails over to its second router in
+milliseconds, or reconnects when the router is back); an arm still missing ``REJOIN_S`` after a
+router is up again is shown ``gone``. Router changes are printed too: a line per change, in
+``--json`` an object ``{"router": ..., "zid": ..., "connected": ...}``.
 """
 
 from __future__ import annotations
@@ -35,11 +45,21 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 import zenoh
+import zenoh.ext
 
 from runtime.status.session import monitor_config, open_session
 from runtime.status.telemetry import Telemetry
 
 REDRAW_S = 0.2
+#: A status received this long after its ``time_ns`` came from a cache: it ages from when sent.
+STALE_S = 1.0
+#: Tokens that go within this long of a router's link are the router's loss, not the arms' (a
+#: router's tokens all go within milliseconds of its link; a daemon that dies this close to
+#: its router shows lost, then gone after ``REJOIN_S``).
+LOSS_WINDOW_S = 0.5
+#: An arm not back this long after a router is up again is gone (a client daemon retries its
+#: routers every few seconds at most).
+REJOIN_S = 10.0
 COLUMNS = (
     ("ARM", 10), ("STATE", 14), ("TRIAL", 5), ("MAX ERR deg", 16), ("CONV", 4),
     ("P99 us", 8), ("OVERRUNS", 8), ("ALIVE", 5), ("AGE s", 6),
@@ -53,9 +73,10 @@ class ArmView:
     arm: str
     status: dict[str, Any] = field(default_factory=dict)
     telemetry: Telemetry | None = None
-    alive: bool = False
+    alive: bool | None = False  # None: unreachable since a router went (shown "lost")
     last_ns: int = 0
     appeared: float = field(default_factory=time.monotonic)
+    lost_at: float = 0.0  # when a router's loss took its token (monotonic)
 
     def heard(self, at_ns: int) -> None:
         self.last_ns = max(self.last_ns, at_ns)
@@ -100,14 +121,30 @@ def _micro(ns: int | None) -> float | None:
     return None if ns is None else round(ns / 1000.0, 1)
 
 
+@dataclass
+class RouterView:
+    """A router the monitor is (or was) linked to: its zenoh id and the endpoint reached."""
+
+    zid: str
+    endpoint: str | None
+    connected: bool
+    since: float = field(default_factory=time.monotonic)
+
+    def row(self) -> dict[str, Any]:
+        return {"router": self.endpoint, "zid": self.zid, "connected": self.connected}
+
+
 class Picture:
     """Every arm seen, fed from zenoh's callback threads (hence the lock)."""
 
     def __init__(self, prefix: str = "malc") -> None:
         self.prefix = prefix
         self.arms: dict[str, ArmView] = {}
+        self.routers: dict[str, RouterView] = {}
         self._asked: dict[str, float] = {}
         self._lock = threading.Lock()
+        self._router_lost_at = -1e9
+        self._router_up_at = -1e9
 
     def _arm_of(self, key: str) -> str | None:
         parts = key.split("/")
@@ -134,7 +171,8 @@ class Picture:
             if sent < int(view.status.get("time_ns") or 0):
                 return  # a get reply older than what a subscriber already delivered
             view.status = message
-            view.heard(received_ns if received_ns is not None else sent)
+            cached = received_ns is None or (sent and received_ns - sent > STALE_S * 1e9)
+            view.heard(sent if cached else int(received_ns or 0))
 
     def on_telemetry(self, key: str, payload: bytes, received_ns: int) -> None:
         arm = self._arm_of(key)
@@ -152,13 +190,59 @@ class Picture:
             view.heard(received_ns)
 
     def on_alive(self, key: str, alive: bool) -> None:
+        """A token came (``alive``) or went: gone, or lost with a router that just went."""
         arm = self._arm_of(key)
         if arm is None:
             return
+        now = time.monotonic()
         with self._lock:
-            self._view(arm).alive = alive
+            view = self._view(arm)
             if alive:
+                view.alive = True
                 self._asked.pop(arm, None)
+            elif self._routers_down(now):
+                view.alive, view.lost_at = None, now
+            else:
+                view.alive, view.lost_at = False, now
+
+    def _routers_down(self, now: float) -> bool:
+        """Whether a router went just now, or every router the monitor had is gone."""
+        if now - self._router_lost_at < LOSS_WINDOW_S:
+            return True
+        return bool(self.routers) and not any(r.connected for r in self.routers.values())
+
+    def on_router(self, zid: str, connected: bool, endpoint: str | None = None) -> None:
+        """A router's link opened or closed (zenoh's transport events)."""
+        now = time.monotonic()
+        with self._lock:
+            # Known by the endpoint reached: a router restarted there (a new zid) is the same.
+            known = next((k for k, r in self.routers.items() if r.zid == zid), None)
+            where = endpoint or (self.routers[known].endpoint if known else None)
+            if known is not None:
+                del self.routers[known]
+            self.routers[where or zid] = RouterView(zid, where, connected, now)
+            if connected:
+                self._router_up_at = now
+            else:
+                self._router_lost_at = now
+                # Arms whose tokens went a moment before the router's own event are its too.
+                for view in self.arms.values():
+                    if view.alive is False and now - view.lost_at < LOSS_WINDOW_S:
+                        view.alive = None
+
+    def expire(self, now: float | None = None) -> None:
+        """Arms lost with a router and not back ``REJOIN_S`` after a router is up: gone."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if not any(r.connected for r in self.routers.values()):
+                return
+            for view in self.arms.values():
+                if view.alive is None and now - max(view.lost_at, self._router_up_at) > REJOIN_S:
+                    view.alive = False
+
+    def router_rows(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [self.routers[key].row() for key in sorted(self.routers)]
 
     def take_silent(self, again_s: float = 2.0) -> list[str]:
         """Alive arms with no status yet, not asked in the last ``again_s`` seconds."""
@@ -192,10 +276,13 @@ def _json(payload: bytes) -> dict[str, Any] | None:
 
 
 @contextmanager
-def monitor_session(connect: list[str] | None, lease_ms: int = 1000) -> Iterator[zenoh.Session]:
+def monitor_session(
+    connect: list[str] | None, lease_ms: int = 1000, zenoh_config: str = ""
+) -> Iterator[zenoh.Session]:
     """The monitor's session (listens nowhere), closed on exit."""
     endpoints = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
-    session = open_session(monitor_config(connect, lease_ms=lease_ms), f"monitor ({endpoints})")
+    config = monitor_config(connect, lease_ms=lease_ms, zenoh_config=zenoh_config)
+    session = open_session(config, f"monitor ({endpoints})")
     try:
         yield session
     finally:
@@ -203,11 +290,13 @@ def monitor_session(connect: list[str] | None, lease_ms: int = 1000) -> Iterator
 
 
 def wait_for_peers(session: zenoh.Session, timeout: float, settle: float = 0.1) -> int:
-    """Wait until the session's peers stop changing for ``settle`` s (or ``timeout``); count."""
+    """Wait until the session's peers and routers stop changing for ``settle`` s (or
+    ``timeout``); their count."""
     deadline = time.monotonic() + timeout
     count, since = 0, time.monotonic()
+    info = session.info
     while time.monotonic() < deadline:
-        now_count = len(list(session.info.peers_zid()))
+        now_count = len(list(info.peers_zid())) + len(list(info.routers_zid()))
         if now_count != count:
             count, since = now_count, time.monotonic()
         elif count and time.monotonic() - since >= settle:
@@ -236,7 +325,13 @@ def snapshot(session: zenoh.Session, prefix: str = "malc", timeout: float = 1.0)
 
 
 def subscribe(session: zenoh.Session, picture: Picture) -> list[Any]:
-    """Feed ``picture`` from status, telemetry and liveliness; returns what to undeclare."""
+    """Feed ``picture`` from status, telemetry, liveliness and the routers' links; returns what
+    to undeclare.
+
+    Status comes through a ``zenoh.ext`` AdvancedSubscriber: each daemon's cached last status
+    at once (history, late publishers too), and any status missed while a router was down
+    (recovery by the publishers' heartbeat).
+    """
     prefix = picture.prefix
 
     def status(sample: zenoh.Sample) -> None:
@@ -248,8 +343,24 @@ def subscribe(session: zenoh.Session, picture: Picture) -> list[Any]:
     def alive(sample: zenoh.Sample) -> None:
         picture.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
+    def transport(event: zenoh.TransportEvent) -> None:
+        remote = event.transport
+        if remote.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        zid = str(remote.zid)
+        endpoint = next((link.dst for link in session.info.links() if str(link.zid) == zid),
+                        None)
+        picture.on_router(zid, event.kind == zenoh.SampleKind.PUT, endpoint)
+
+    # Routers first: a token that goes with its router must find the router gone.
+    routers = session.info.declare_transport_events_listener(transport, history=True)
     return [
-        session.declare_subscriber(f"{prefix}/*/status", status),
+        routers,
+        zenoh.ext.declare_advanced_subscriber(
+            session, f"{prefix}/*/status", status,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        ),
         session.declare_subscriber(f"{prefix}/*/telemetry", telemetry),
         session.liveliness().declare_subscriber(f"{prefix}/*/alive", alive, history=True),
     ]
@@ -291,7 +402,7 @@ def format_row(row: dict[str, Any]) -> str:
         {True: "yes", False: "no", None: "-"}[row["converged"]],
         _cell(row["lateness_p99_us"]),
         _cell(row["overruns"]),
-        "alive" if row["alive"] else "gone",
+        {True: "alive", False: "gone", None: "lost"}[row["alive"]],
         _cell(row["age_s"]),
     ]
     return "  ".join(c.ljust(width) for c, (_, width) in zip(cells, COLUMNS, strict=True)).rstrip()
@@ -299,6 +410,13 @@ def format_row(row: dict[str, Any]) -> str:
 
 def _cell(value: Any) -> str:
     return "-" if value is None else str(value)
+
+
+def format_router(row: dict[str, Any]) -> str:
+    """One line saying where a router stands: ``router tcp/...:7447 (zid) connected``."""
+    where = row["router"] or "?"
+    state = "connected" if row["connected"] else "LOST: its arms show lost until they are back"
+    return f"router {where} ({row['zid'][:8]}) {state}"
 
 
 def print_picture(picture: Picture, out: TextIO, *, as_json: bool) -> int:
@@ -331,6 +449,7 @@ def watch(
     subscribers = subscribe(session, picture)
     in_place = out.isatty() and not as_json
     previous: dict[str, dict[str, Any]] = {}
+    routers_said: dict[str, dict[str, Any]] = {}
     drawn = 0
     restore = _sigterm_as_interrupt()
     try:
@@ -338,9 +457,12 @@ def watch(
             out.write(format_header() + "\n")
         while not until():
             ask_silent_arms(session, picture)
+            picture.expire()
             rows = picture.rows()
+            routers = picture.router_rows()
             if in_place:
-                lines = [format_header()] + [format_row(r) for r in rows]
+                lines = [format_router(r) for r in routers]
+                lines += [format_header()] + [format_row(r) for r in rows]
                 if not rows:
                     lines.append("(no arm seen yet)")
                 # Back to the first line drawn, rewrite each line, clear what is left below.
@@ -348,6 +470,12 @@ def watch(
                 out.write(up + "".join(f"{line}\x1b[K\n" for line in lines) + "\x1b[J")
                 drawn = len(lines)
             else:
+                for router in routers:
+                    said = router["router"] or router["zid"]
+                    if routers_said.get(said) != router:
+                        routers_said[said] = router
+                        out.write((json.dumps(router) if as_json else format_router(router))
+                                  + "\n")
                 for row in rows:
                     if row["state"] is None and row["alive"] and picture.young(row["arm"]):
                         continue  # its status is on the way: print the row once, complete
@@ -381,13 +509,13 @@ def _sigterm_as_interrupt() -> Callable[[], None]:
 
 def main_monitor(
     connect: list[str] | None, *, once: bool, as_json: bool, timeout: float,
-    out: TextIO = sys.stdout, prefix: str = "malc",
+    out: TextIO = sys.stdout, prefix: str = "malc", zenoh_config: str = "",
 ) -> int:
     """``malc monitor``: 0 when done (``--once``: at least one arm seen, else 1).
 
     A reader that goes away (``malc monitor --json | head -3``) ends the monitor quietly.
     """
-    with monitor_session(connect) as session:
+    with monitor_session(connect, zenoh_config=zenoh_config) as session:
         try:
             if once:
                 seen = print_picture(snapshot(session, prefix, timeout), out, as_json=as_json)

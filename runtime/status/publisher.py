@@ -14,6 +14,11 @@ payloads (DESIGN.md, Status):
   ``lateness_max_ns``.
 - ``alive``: a liveliness token held while the publisher is open.
 
+``status`` is a ``zenoh.ext`` AdvancedPublisher: a cache of its last sample, publisher detection
+and a heartbeat, so that a monitor that starts after the daemon (``zenoh.ext``
+AdvancedSubscriber with history) gets every arm's last status at once, and one that missed a
+status during a router outage gets it when the router is back.
+
 Nothing here runs on the loop's tick path. ``publish_state`` is called between trials; the
 telemetry thread only reads rows below ``record.progress[0]``, wakes at the telemetry rate, does
 a few microseconds of work per wake (a numpy max over the rows since the last wake, one small
@@ -40,12 +45,17 @@ from typing import Any
 import numpy as np
 import orjson
 import zenoh
+import zenoh.ext
 
 from runtime.config import StatusConfig
 from runtime.errors import BadInput
 from runtime.status.session import daemon_config, open_session
 from runtime.status.telemetry import Telemetry
 from runtime.trial import Record
+
+#: How often (s) the status publisher says which sample it sent last, so that a monitor that
+#: missed one (a router outage) asks its cache for it.
+HEARTBEAT_S = 0.5
 
 STATES = ("idle", "resetting", "running", "learning", "converged", "aborted", "stopped")
 
@@ -103,8 +113,13 @@ class StatusPublisher:
         try:
             json = zenoh.Encoding.APPLICATION_JSON
             drop = zenoh.CongestionControl.DROP
-            self._status_pub = self._session.declare_publisher(
-                self.keys["status"], encoding=json, congestion_control=drop
+            # The last status stays in a cache of one sample that a monitor joining late (or
+            # back after a router outage) fetches; the heartbeat tells it a sample was missed.
+            self._status_pub = zenoh.ext.declare_advanced_publisher(
+                self._session, self.keys["status"], encoding=json, congestion_control=drop,
+                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=HEARTBEAT_S, sporadic_heartbeat=None),
             )
             self._telemetry_pub = self._session.declare_publisher(
                 self.keys["telemetry"], encoding=json, congestion_control=drop,
@@ -126,14 +141,20 @@ class StatusPublisher:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The open zenoh session (the ROS 2 publisher shares it: one link per daemon)."""
+        return self._session
+
     def _answer(self, query: zenoh.Query) -> None:
         query.reply(self.keys["status"], self._latest, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def wait_for_peer(self, timeout: float) -> bool:
         """Wait up to ``timeout`` s for a first connected peer (and its declarations); connected?"""
         deadline = time.monotonic() + timeout
+        info = self._session.info
         while not self._closed and time.monotonic() < deadline:
-            if list(self._session.info.peers_zid()):
+            if list(info.peers_zid()) or list(info.routers_zid()):
                 time.sleep(0.1)  # the peer's subscriber declarations follow its link
                 return True
             time.sleep(0.01)
