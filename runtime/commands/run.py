@@ -159,7 +159,8 @@ class Progress:
         self.overrun_budget = config.loop.overrun_budget
         self.tolerance_deg = config.learning.tolerance_deg
         clock = "real time" if self.realtime else "lockstep (no waiting)"
-        status = ", ".join(config.status.listen) if config.status.enabled else "off"
+        status = ", ".join(config.status.listen or config.status.connect
+                           ) if config.status.enabled else "off"
         resumed = f", resuming at trial {first_trial}" if first_trial else ""
         self._say(
             f"malc run {run_id}{resumed}: arm {config.arm.name} "
@@ -417,6 +418,10 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
             from runtime.status.publisher import open_status
 
             status = open_status(config.status, config.arm.name, required=True)
+        if config.ros2.enabled:
+            from runtime.ros2.publisher import open_ros2
+
+            status = open_ros2(config, status)  # the arm on ROS 2, on the status session
         if args.foxglove is not None:
             from runtime.foxglove.live import StatusFanout, open_live_view
 
