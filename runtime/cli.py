@@ -204,9 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "and password")
 
     # Commands that declare their own arguments (the layout the CLI is moving to).
+    from runtime.commands import export as export_command
     from runtime.commands import router as router_command
 
     router_command.add_parser(sub)
+    export_command.add_parser(sub)
 
     emulate = sub.add_parser(
         "emulate", help="emulate the arm's MIT motors on a CAN bus",

@@ -511,6 +511,26 @@ def _read_trial(path: Path, lenient: bool) -> TrialLog:
     )
 
 
+def trial_messages(path: Path | str) -> Iterator[tuple[str, Message]]:
+    """Every message of a trial file in file order, with its topic, within ``read_trial``'s
+    bounds (call it first: it says what is wrong with a file). A file never finished is read
+    to its last complete chunk."""
+    path = Path(path)
+    lenient = is_recovered_name(path.name)
+    topics: dict[int, str] = {}
+    with open(path, "rb") as stream:
+        try:
+            for record in _records(stream):
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message) and record.channel_id in topics:
+                    yield topics[record.channel_id], record
+        except Exception as exc:  # noqa: BLE001 - a cut file, as read_trial reads it
+            if not lenient:
+                raise LogFileError(f"{path}: corrupt or truncated MCAP ({_one_line(exc)})"
+                                   ) from exc
+
+
 def _brake_metadata(metadata: dict[str, str] | None) -> dict | None:
     if metadata is None:
         return None
