@@ -11,7 +11,8 @@ Sections (each a function returning a dict of plain numbers):
   PyBullet stepping of the same arm (the same substeps and impedance law written as plainly as
   PyBullet allows, and ``stepSimulation`` alone).
 - ``logging`` and ``status``: the real-time loop with MCAP logging (or Zenoh status) on and
-  off, side by side.
+  off, side by side; ``cell``: the same with the status a client of a ``malc router`` and the
+  ROS 2 publisher on (``runtime.ros2.bench``).
 - ``can``: per-tick round trip through python-can's virtual bus with 2 and 6 emulated motors.
 - ``tick_cost_7``, ``lockstep_7``: the same two on a 7-joint arm (the packaged ``iiwa``, upright
   with gravity), and ``learning_update_7``: the learning update's time between trials (model
@@ -96,6 +97,9 @@ TARGETS = (
     Target("logging", "p99_delta_us", "MCAP logging on minus off, lateness p99", "<", 5.0, "us"),
     Target("status", "p99_delta_us_median",
            "Zenoh status on minus off, lateness p99 (median of rounds)", "<", 5.0, "us"),
+    Target("cell", "p99_delta_us_median",
+           "router link and ROS 2 publisher on minus off, lateness p99 (median of rounds)", "<",
+           5.0, "us"),
     Target("can", "motors_2.round_trip_us.p99",
            "CAN round trip p99, 2 motors, within the reply deadline", "<", 600.0, "us"),
     Target("can", "motors_6.round_trip_us.p99",
@@ -329,6 +333,17 @@ def bench_status(config: RunConfig, seconds: float, rounds: int = 4) -> dict:
             cpu=config.loop.cpu,
             play=play,
         )
+
+
+def bench_cell(config: RunConfig, seconds: float, rounds: int = 4) -> dict:
+    """The real-time loop with the sim driver, the daemon's status a client of a ``malc
+    router`` with the ROS 2 publisher on, off and on, interleaved, a monitor and a ROS 2
+    subscriber behind the router."""
+    from runtime.ros2.bench import cell_probe
+
+    with loop_player(config, "sim") as play:
+        return cell_probe(seconds, rounds, config.loop.rate_hz, config.status.telemetry_hz,
+                          priority=config.loop.realtime_priority, cpu=config.loop.cpu, play=play)
 
 
 def bench_foxglove(config: RunConfig, seconds: float, rounds: int = 4) -> dict:

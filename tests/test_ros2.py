@@ -260,3 +260,18 @@ def test_malc_run_with_ros2_on_publishes_joint_states_and_trial_summaries(tmp_pa
     assert {json.loads({v.key: v.value for v in e.values}["trial"]) for e in ends} == {0, 1}
     # Every token went with the daemon.
     assert seen.tokens and not any(seen.tokens.values())
+
+
+def test_cell_probe_measures_both_sides_through_a_router_with_both_subscribers():
+    from runtime.ros2.bench import cell_probe
+
+    result = cell_probe(seconds=1.0, rounds=2, priority=0)
+    assert result["subscribers_matched"] is True  # a monitor and a ROS 2 peer, via the router
+    for side in ("off", "on"):
+        stats = result[side]
+        assert stats["ticks"] == 500, stats
+        assert 0 <= stats["lateness_p50_us"] < 1000, stats
+    delta = result["on"]["lateness_p99_us"] - result["off"]["lateness_p99_us"]
+    assert result["p99_delta_us"] == pytest.approx(delta, abs=1e-3)
+    # Building and encoding one JointState holds the GIL for microseconds, not for a tick.
+    assert 0 < result["joint_state_cost"]["sample_p50_us"] < 500

@@ -149,3 +149,4 @@ def test_the_tour_runs_as_printed(tmp_path):
     runs = [p for p in (tmp_path / "logs").iterdir() if (p / "run.json").is_file()]
     assert len(runs) == sum(1 for c, _ in steps if c.startswith(("malc run", ".venv/bin/malc run")))
     assert "verify: ok" in output and "converged" in output
+    assert sorted(p.name for p in (tmp_path / "bag").iterdir()) == ["bag.mcap", "metadata.yaml"]

@@ -45,6 +45,7 @@ def main(args: argparse.Namespace) -> int:
         "loop": lambda: bench.bench_loop(config, loop_s),
         "logging": lambda: bench.bench_logging(config, side_s),
         "status": lambda: bench.bench_status(config, side_s),
+        "cell": lambda: bench.bench_cell(config, side_s),
         "foxglove": lambda: bench.bench_foxglove(config, side_s),
         "can": lambda: _can(can_s),
         "tick_cost_7": lambda: bench.bench_tick_cost(seven, ticks),

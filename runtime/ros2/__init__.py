@@ -8,4 +8,6 @@
 - ``runtime.ros2.publisher``: ``[ros2]``: /joint_states and /diagnostics on the status session,
   from a thread of its own, as an rmw_zenoh node would publish them.
 - ``runtime.ros2.export``: ``malc export --ros2 RUN DIR``.
+- ``runtime.ros2.bench``: ``malc bench``'s ``cell`` section: the loop's lateness with a router
+  link and the ROS 2 publisher on and off.
 """
