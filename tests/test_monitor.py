@@ -22,7 +22,9 @@ from zenoh_helpers import SUMMARY, daemon, free_port, loopback, wait_for
 from runtime.config import StatusConfig, load_config
 from runtime.logs.reader import RunLog, TrialLog
 from runtime.status.monitor import (
+    REJOIN_S,
     Picture,
+    format_router,
     format_row,
     main_monitor,
     monitor_session,
@@ -353,3 +355,46 @@ def test_replay_of_a_run_without_trials_publishes_idle_then_stopped():
         sub.undeclare()
     finally:
         watcher.close()
+
+
+def test_arms_behind_a_lost_router_show_lost_then_alive_or_after_rejoin_s_gone():
+    picture = Picture()
+    picture.on_router("z1", True, "tcp/127.0.0.1:7447")
+    for arm in ("a", "b", "c"):
+        picture.on_alive(f"malc/{arm}/alive", True)
+        picture.on_status(f"malc/{arm}/status", json.dumps(
+            {"arm": arm, "state": "learning", "time_ns": time.time_ns()}).encode())
+    picture.on_alive("malc/c/alive", False)  # a daemon that died, its router up: gone
+    time.sleep(0.6)  # well apart from the router's loss below
+    picture.on_alive("malc/a/alive", False)  # went a moment before the router's own event
+    picture.on_router("z1", False)
+    picture.on_alive("malc/b/alive", False)
+    rows = {r["arm"]: r for r in picture.rows()}
+    assert {arm: r["alive"] for arm, r in rows.items()} == {"a": None, "b": None, "c": False}
+    assert rows["a"]["state"] == "learning"  # the last status is kept
+    assert "lost" in format_row(rows["a"]) and "gone" in format_row(rows["c"])
+    (router,) = picture.router_rows()
+    assert router == {"router": "tcp/127.0.0.1:7447", "zid": "z1", "connected": False}
+    assert "LOST" in format_router(router)
+    picture.expire(time.monotonic() + 2 * REJOIN_S)  # no router up: nothing can be judged
+    assert picture.arms["a"].alive is None
+    # Restarted on its endpoint (a new zid): one row, connected; a comes back, b never does.
+    picture.on_router("z2", True, "tcp/127.0.0.1:7447")
+    picture.on_alive("malc/a/alive", True)
+    assert picture.router_rows() == [
+        {"router": "tcp/127.0.0.1:7447", "zid": "z2", "connected": True}]
+    picture.expire()
+    assert (picture.arms["a"].alive, picture.arms["b"].alive) == (True, None)
+    picture.expire(time.monotonic() + REJOIN_S + 0.1)
+    assert (picture.arms["a"].alive, picture.arms["b"].alive) == (True, False)
+
+
+def test_a_status_from_a_publishers_cache_ages_from_when_it_was_sent():
+    picture = Picture()
+    now = time.time_ns()
+    picture.on_status("malc/a/status", json.dumps(
+        {"arm": "a", "state": "idle", "time_ns": now - 30 * 10**9}).encode(), now)
+    picture.on_status("malc/b/status", json.dumps(
+        {"arm": "b", "state": "idle", "time_ns": now - 10**8}).encode(), now)
+    ages = {r["arm"]: r["age_s"] for r in picture.rows(now)}
+    assert ages == {"a": 30.0, "b": 0.0}

@@ -128,7 +128,6 @@ class RouterView:
     zid: str
     endpoint: str | None
     connected: bool
-    since: float = field(default_factory=time.monotonic)
 
     def row(self) -> dict[str, Any]:
         return {"router": self.endpoint, "zid": self.zid, "connected": self.connected}
@@ -220,7 +219,7 @@ class Picture:
             where = endpoint or (self.routers[known].endpoint if known else None)
             if known is not None:
                 del self.routers[known]
-            self.routers[where or zid] = RouterView(zid, where, connected, now)
+            self.routers[where or zid] = RouterView(zid, where, connected)
             if connected:
                 self._router_up_at = now
             else:
