@@ -23,6 +23,7 @@ opens a session of its own from ``[status]``) and is driven exactly like it.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import threading
 import time
@@ -61,9 +62,12 @@ class _Topic:
         self.token = session.liveliness().declare_token(self.token_key)
 
     def put(self, message: Any) -> None:
+        """Encode and send ``message``; a put zenoh refuses (a session closing) is a sample
+        dropped, as congestion control DROP would drop it."""
         self.sequence += 1
-        self.publisher.put(ros.encode(message, self.msgtype),
-                           attachment=rmw.attachment(self.sequence, time.time_ns(), self.gid))
+        with contextlib.suppress(zenoh.ZError):
+            self.publisher.put(ros.encode(message, self.msgtype),
+                               attachment=rmw.attachment(self.sequence, time.time_ns(), self.gid))
 
     def undeclare(self) -> None:
         self.token.undeclare()
@@ -120,6 +124,8 @@ class Ros2Status:
         self._thread = threading.Thread(target=self._run, name=f"malc-ros2-{self.arm}",
                                         daemon=True)
         self._thread.start()
+        # Before the inner publisher's own exit hook (registered earlier, so run later).
+        atexit.register(self.close)
 
     def __enter__(self) -> Ros2Status:
         return self
@@ -202,6 +208,7 @@ class Ros2Status:
         """Stop the bridge, withdraw the node's tokens, then close what it wraps. Twice is safe."""
         if self._closed:
             return
+        atexit.unregister(self.close)
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=2.0)
