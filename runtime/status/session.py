@@ -133,8 +133,14 @@ def monitor_config(
     A peer, so that it holds a link to every endpoint given: daemons listening on their ports
     and routers alike (a peer behind a router is served by it; two routers give two links).
     """
-    return build_config([], list(connect) if connect else LOCAL_ENDPOINTS, lease_ms=lease_ms,
-                        zenoh_config=zenoh_config, what="monitor")
+    config = build_config([], list(connect) if connect else LOCAL_ENDPOINTS, lease_ms=lease_ms,
+                          zenoh_config=zenoh_config, what="monitor")
+    # An endpoint not up yet is tried again every 0.1 s at first, then at most every second
+    # (zenoh's default backs off from 1 s to 4 s: a daemon that opens its port a moment after
+    # `malc monitor --once --timeout 5` started could be missed).
+    config.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    return config
 
 
 def open_session(config: zenoh.Config, what: str) -> zenoh.Session:
