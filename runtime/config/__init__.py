@@ -6,6 +6,8 @@ tools every section (a driver's too) is declared with.
 
 from runtime.config.sections import ARM_NAME as ARM_NAME  # noqa: F401
 from runtime.config.sections import PER_JOINT as PER_JOINT
+from runtime.config.sections import ROS_NAME as ROS_NAME
+from runtime.config.sections import ROS_NAMESPACE as ROS_NAMESPACE
 from runtime.config.sections import TEMPLATE_HEADER as TEMPLATE_HEADER
 from runtime.config.sections import ArmConfig as ArmConfig
 from runtime.config.sections import CartesianConfig as CartesianConfig
@@ -16,6 +18,7 @@ from runtime.config.sections import LogsConfig as LogsConfig
 from runtime.config.sections import LoopConfig as LoopConfig
 from runtime.config.sections import ModelConfig as ModelConfig
 from runtime.config.sections import ResetConfig as ResetConfig
+from runtime.config.sections import Ros2Config as Ros2Config
 from runtime.config.sections import RunConfig as RunConfig
 from runtime.config.sections import SafetyConfig as SafetyConfig
 from runtime.config.sections import StatusConfig as StatusConfig
