@@ -134,6 +134,15 @@ class DriverCapabilities:
 
     ``carrier`` names what sets each joint's bounds (``"motor AK10-9"``) and ``reason`` says why
     a value beyond them is refused; the runtime's message names the key, the value and both.
+
+    Where the impedance law runs, for a model of the loop (``malc check``): ``law_at_drive``
+    True (the default) means at the motor or simulation, at its own inner rate on its own
+    measurement, as the MIT motors do; False means in the driver, once per control period on
+    the latest feedback, its torque then held for the period (cyclic synchronous torque).
+    ``control_delay_periods`` is how many periods the state the law acts on (the one ``read``
+    returns) is older than the start of the period its torque acts over: 0 for a law at the
+    drive; 1 for ``cia402-can`` (the TPDOs of SYNC k carry the state at k, the torque computed
+    from it goes out before SYNC k + 1 and acts from k + 1 to k + 2).
     """
 
     kp_max: tuple[float, ...]
@@ -141,6 +150,8 @@ class DriverCapabilities:
     torque_max: tuple[float, ...]
     carrier: tuple[str, ...]
     reason: str = "the driver cannot carry it"
+    control_delay_periods: int = 0
+    law_at_drive: bool = True
 
     @classmethod
     def unbounded(cls, joints: int, carrier: str = "the driver") -> DriverCapabilities:

@@ -162,6 +162,12 @@ class RotorPlant:
         pass
 
 
+class ArmMember(Protocol):
+    """One bus's emulator in front of a ``SharedArm`` in lockstep: told when the arm stepped."""
+
+    def _stepped(self) -> None: ...
+
+
 class SharedArm:
     """One plant (the arm, in joint terms) behind the motors of several buses, each motor geared
     to its joint (``drivers.can.mapping``: the driver's mapping the other way round).
@@ -192,7 +198,7 @@ class SharedArm:
         plant.read(self._q, self._qd, self._tau)
         self._lock = threading.Lock()  # the plant and the buffers
         self._ready: set[int] = set()
-        self._members: dict[int, MotorEmulator] = {}
+        self._members: dict[int, ArmMember] = {}
         self.views = [BusView(self, b, s) for b, s in enumerate(joints_of)]
         self._open = len(self.views)
         self.ticks = 0
@@ -217,7 +223,7 @@ class SharedArm:
         self.plant.read(self._q, self._qd, self._tau)
         self.ticks += 1
 
-    def submit(self, b: int, emulator: MotorEmulator) -> None:
+    def submit(self, b: int, emulator: ArmMember) -> None:
         """Lockstep: bus ``b``'s motors all have this tick's command; when every bus's have,
         the arm steps and every bus's emulator answers (outside this lock: the emulators' own
         locks are never taken while it is held)."""
@@ -272,7 +278,7 @@ class BusView:
              tau_ff: np.ndarray) -> None:
         self.arm._store(self.index, q_ref, qd_ref, kp, kd, tau_ff)
 
-    def submit(self, emulator: MotorEmulator) -> None:
+    def submit(self, emulator: ArmMember) -> None:
         self.arm.submit(self.index, emulator)
 
     def read(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:

@@ -29,18 +29,31 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import can
 
-if TYPE_CHECKING:
-    from drivers.can.emulator import MotorEmulator
 
-_SERVED: dict[str, Callable[[], MotorEmulator]] = {}
+class BusEmulator(Protocol):
+    """What answers on a served channel: the MIT motors (``drivers.can.emulator``) or the CiA
+    402 drives (``drivers.can.cia402.drive``) of one bus."""
+
+    error: BaseException | None
+
+    def connect(self, deliver: Callable[[can.Message], None]) -> None: ...
+
+    def start(self) -> object: ...
+
+    def handle(self, msg: can.Message) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+_SERVED: dict[str, Callable[[], BusEmulator]] = {}
 _LOCK = threading.Lock()
 
 
-def serve(channel: str, make: Callable[[], MotorEmulator]) -> None:
+def serve(channel: str, make: Callable[[], BusEmulator]) -> None:
     """Answer buses opened on ``channel`` with the emulator ``make()`` builds (one per bus)."""
     with _LOCK:
         _SERVED[channel] = make
@@ -53,7 +66,7 @@ def served(channel: str) -> bool:
 
 
 class EmulatorBus(can.BusABC):
-    """The host's end of a bus whose other end is a ``MotorEmulator`` (module docstring)."""
+    """The host's end of a bus whose other end is a ``BusEmulator`` (module docstring)."""
 
     def __init__(self, channel: Any = None, **kwargs: Any) -> None:
         name = str(channel)
@@ -68,7 +81,7 @@ class EmulatorBus(can.BusABC):
         self._ready = threading.Condition()
         self._mirror = can.Bus(interface="virtual", channel=name)
         try:
-            self.emulator: MotorEmulator = make()
+            self.emulator: BusEmulator = make()
             self.emulator.connect(self._deliver)
             self.emulator.start()
         except BaseException:
