@@ -1,7 +1,8 @@
 """malc drivers: the hardware boundary.
 
 Drivers are found by name in a registry (``get_driver``). The built-in table names ``sim`` (a
-PyBullet arm) and ``mit-can`` (MIT-protocol motors on python-can); packages extend it through the
+PyBullet arm), ``mit-can`` (MIT-protocol motors on python-can) and ``cia402-can`` (CiA 402 drives
+over CANopen, cyclic synchronous torque); packages extend it through the
 ``malc.drivers`` entry-point group. A driver module is imported only when asked for, so that the
 CAN driver never imports PyBullet and vice versa.
 """
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
 BUILTIN_DRIVERS: dict[str, str] = {
     "sim": "drivers.sim.driver:SimDriver",
     "mit-can": "drivers.can.driver:MitCanDriver",
+    "cia402-can": "drivers.can.cia402.driver:Cia402Driver",
 }
 
 
