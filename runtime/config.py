@@ -856,7 +856,8 @@ def _broadcast_key(table: dict[str, Any], key: str, default: list[Any], n: int) 
 
 def _driver_tables(driver: dict[str, Any]) -> list[tuple[str, type[Any]]]:
     """The ``[driver]`` tables a run parses as settings, with their settings types: the
-    selected driver's, and for ``mit-can`` the ``sim`` table of its in-process emulator's arm."""
+    selected driver's, and for ``mit-can`` and ``cia402-can`` the ``sim`` table of their
+    in-process emulator's arm."""
     from drivers import get_driver
 
     name = driver.get("name", DriverConfig.name)
@@ -867,7 +868,7 @@ def _driver_tables(driver: dict[str, Any]) -> list[tuple[str, type[Any]]]:
     except MalcError:
         return []  # parse_driver_section says what is wrong with it
     found = [selected]
-    if name == "mit-can":
+    if name in ("mit-can", "cia402-can"):
         found.append(get_driver("sim"))
     return [(d.table_name(), d.settings_type) for d in found
             if isinstance(d.settings_type, type) and dataclasses.is_dataclass(d.settings_type)]

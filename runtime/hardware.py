@@ -10,7 +10,9 @@ never the run configuration. This module is where the two meet:
   learner's, the reset's and the stop's gains and the torque limit against what the driver
   says it can carry. No I/O: ``malc check`` and ``malc run`` both call it before anything moves;
 - the in-process CAN motor emulator's plant: the simulated arm of ``[driver.sim]`` with the
-  motors' own torque ranges as its clamp (the command starts the emulator, not the driver).
+  motors' own torque ranges as its clamp (the command starts the emulator, not the driver);
+  for ``cia402-can`` the emulated drives (``drivers.can.cia402.drive.serve_drives``) in front
+  of the same arm.
 """
 
 from __future__ import annotations
@@ -89,18 +91,26 @@ def emulator_plant(
     """What builds the CAN emulator's physics: the arm of ``[driver.sim]`` (its URDF, friction,
     payload) clamped, joint by joint, to its motor's torque range through its gear (``t_max``
     times ``gear_ratio``), not to the controller's limits."""
+    ranges = mc.motor_ranges()
+    gears = list(mc.gear_ratio) or [1.0] * len(ranges)
+    torque = [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
+    make = sim_plant(config, start)
+    return lambda: make(torque)
+
+
+def sim_plant(config: RunConfig, start: Sequence[float] = ()) -> Callable[[Sequence[float]],
+                                                                          Plant]:
+    """What builds the arm of ``[driver.sim]`` behind emulated motors or drives, clamped to
+    the given torque per joint (theirs, through their gears)."""
     from drivers.sim.config import SimConfig
 
     sim = config.driver.table_settings("sim", SimConfig)
     arm = arm_description(config, start)
-    ranges = mc.motor_ranges()
-    gears = list(mc.gear_ratio) or [1.0] * len(ranges)
-    torque = [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
 
-    def make() -> Plant:
+    def make(torque: Sequence[float]) -> Plant:
         from drivers.sim.physics import PyBulletArm
 
-        return PyBulletArm(arm, sim, torque_limit=torque)
+        return PyBulletArm(arm, sim, torque_limit=list(torque))
 
     return make
 
@@ -160,6 +170,18 @@ def build_driver(
                 "(a lockstep loop does not wait for the emulator's clock)"
             )
         settings = start_emulator(config, settings, start)
+    if config.driver.name == "cia402-can":
+        from drivers.can.cia402.driver import resolve_buses
+
+        settings = resolve_buses(settings)
+        if settings.emulator:
+            if settings.emulator_mode == "realtime" and config.loop.clock == "lockstep":
+                raise ConfigError(
+                    "driver.cia402_can.emulator_mode: 'realtime' needs loop.clock = 'realtime'"
+                )
+            from drivers.can.cia402.drive import serve_drives
+
+            settings = serve_drives(settings, arm, sim_plant(config, start))
     driver: Driver = cls.from_settings(settings, arm, gui=gui)
     if driver.joints != config.joints:
         raise ConfigError(

@@ -16,6 +16,11 @@ as the config's mapping says. Each bus is its table's interface and channel when
 real interface, else ``socketcan`` on ``vcan0``, ``vcan1``, ... in the buses' order;
 ``--interface`` and ``--bitrate`` apply to every bus, and ``--channel``, which names one bus,
 is refused (exit 2). A bus that cannot be opened is a one-line error, exit 2.
+
+A ``cia402-can`` config is served with emulated CiA 402 drives instead
+(``drivers.can.cia402.drive``: canopen's LocalNode, the arm stepping on the emulator's clock),
+on each bus's own interface and channel when it names a reachable one, else ``socketcan`` on
+``vcan0``, ``vcan1``, ....
 """
 
 from __future__ import annotations
@@ -172,9 +177,75 @@ def serve_buses(
     return [dict(vars(emulator.stats)) for emulator in emulators]
 
 
+def cia402_buses_of(
+    config: RunConfig, interface: str | None, channel: str | None, bitrate: int | None = None
+) -> list[tuple[str, str, int]]:
+    """The buses to serve a ``cia402-can`` config's drives on: each bus's own interface and
+    channel when it names one other processes can reach, else ``socketcan`` on ``vcan<i>``;
+    ``--interface`` and ``--bitrate`` on every bus, ``--channel`` for a one-bus config only."""
+    from drivers.can.cia402.config import Cia402Config
+
+    buses = config.driver.table_settings("cia402_can", Cia402Config).bus_list()
+    if channel is not None and len(buses) > 1:
+        raise BadInput(f"emulate: --channel: the config has {len(buses)} buses "
+                       "([[driver.cia402_can.buses]]); name each bus's channel there")
+    found = []
+    for i, bus in enumerate(buses):
+        named = bus.interface not in ("", "virtual")  # python-can's virtual is in-process only
+        found.append((
+            interface or (bus.interface if named else DEFAULT_INTERFACE),
+            channel or (bus.channel if named and bus.channel else f"{DEFAULT_CHANNEL[:-1]}{i}"),
+            int(bitrate or bus.bitrate or 1_000_000),
+        ))
+    return found
+
+
+def serve_cia402(
+    config: RunConfig, buses: list[tuple[str, str, int]], stop: threading.Event, *,
+    on_ready: Any = None,
+) -> list[dict[str, int]]:
+    """Emulate a ``cia402-can`` config's drives on ``buses`` in real time until ``stop`` is set,
+    one arm behind all of them (``drivers.can.cia402.drive``); each bus's counters."""
+    import can
+
+    from drivers.can.cia402.config import Cia402Config
+    from drivers.can.cia402.drive import drives_on_buses
+    from runtime.hardware import arm_description, sim_plant
+
+    settings = config.driver.table_settings("cia402_can", Cia402Config)
+    opened: list[can.BusABC] = []
+    try:
+        for interface, channel, bitrate in buses:
+            try:
+                opened.append(can.Bus(interface=interface, channel=channel, bitrate=bitrate))
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise BadInput(f"emulate: cannot open CAN bus {interface}:{channel}: "
+                               f"{exc}") from exc
+        drives = drives_on_buses(settings, arm_description(config), sim_plant(config), opened)
+    except BaseException:
+        for bus in opened:
+            bus.shutdown()
+        raise
+    try:
+        for drive_bus in drives:
+            drive_bus.start()
+        if on_ready is not None:
+            on_ready(drives)
+        while not stop.wait(0.2):
+            for drive_bus in drives:
+                if not drive_bus.alive:
+                    raise BadInput(f"emulate: the emulated drives stopped: {drive_bus.error!r}")
+    finally:
+        for drive_bus in drives:
+            drive_bus.stop()
+    return [dict(vars(drive_bus.stats)) for drive_bus in drives]
+
+
 def main(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    buses = buses_of(config, args.interface, args.channel, args.bitrate)
+    cia402 = config.driver.name == "cia402-can"
+    buses = (cia402_buses_of if cia402 else buses_of)(
+        config, args.interface, args.channel, args.bitrate)
     stop = threading.Event()
     stopped_by: list[int] = []
 
@@ -184,6 +255,16 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    if cia402:
+        def drives_ready(drive_buses: object) -> None:
+            print(f"malc emulate: CiA 402 drives on "
+                  f"{', '.join(f'{i}:{c}' for i, c, _ in buses)}, real time at "
+                  f"{config.loop.rate_hz:g} Hz; Ctrl-C to stop", file=sys.stderr, flush=True)
+
+        counts = serve_cia402(config, buses, stop, on_ready=drives_ready)
+        print(f"malc emulate: stopped after {sum(c['syncs'] for c in counts)} SYNCs, "
+              f"{sum(c['tpdos'] for c in counts)} TPDOs", file=sys.stderr)
+        return EXIT_INTERRUPTED if stopped_by else EXIT_OK
     mc = can_settings(config)
     models = iter(mc.models)
     described = []
