@@ -6,8 +6,10 @@ The probe runs ``runtime.cli.main`` in this process, after patching three things
 
 - what the arm is doing when it is let go, measured on the plant, not by malc: the joint
   speeds of the PyBullet arm (sim) or of the emulator's plant (CAN) when the driver's
-  ``_disable`` hook begins, for every motor still in motor mode; and on the emulator a motor
-  its own firmware fault lets go (``by: firmware fault``), whatever the host does;
+  ``_disable`` hook begins, for every motor still in motor mode (every CiA 402 drive still
+  powered); and on the emulator a motor its own firmware fault lets go (``by: firmware fault``;
+  a CiA 402 drive at the end of its fault reaction: ``by: drive fault``), whatever the host
+  does;
 - which phase the sequencer is in (``reset``, ``settle``, ``trial``, ``learning``, ``brake``),
   by wrapping its methods, and how many commands each phase has written so far;
 - faults delivered at a phase and command count, from the ``MALC_PROBE`` environment variable
@@ -228,6 +230,46 @@ def main() -> int:
                 })
 
     emu.MotorEmulator._read_plant = emulator_advance
+
+    from drivers.can.cia402 import drive as cia402_drive
+    from drivers.can.cia402.driver import Cia402Driver
+    from drivers.can.cia402.objects import POWERED
+
+    cia402_disable = Cia402Driver._disable
+
+    def cia402_driver_disable(self):
+        # The release begins with the disable's first SYNC (the 402 quick stop or shutdown):
+        # the shared arm's state then is what the host let go of, joint by joint, for every
+        # drive whose power stage was still on.
+        buses = [bus for bus in self.emulators if bus is not None]
+        if buses and not getattr(self, "_probe_released", False) and self._cycling:
+            self._probe_released = True
+            _, qd, _ = buses[0].arm.joint_state()
+            for bus in buses:
+                for k, drive in enumerate(bus.drives):
+                    j = bus.plant.joints.start + k
+                    if drive.state in POWERED:
+                        report["released"].append({
+                            "driver": "cia402-can", "phase": phase[-1], "motor": drive.node_id,
+                            "joint": j, "by": "host", "speed": abs(float(qd[j])),
+                            "state": drive.state,
+                        })
+        return cia402_disable(self)
+
+    Cia402Driver._disable = cia402_driver_disable
+    end_stops = cia402_drive.EmulatedDrive.end_stops
+
+    def drive_end_stops(self, qd_m, period):
+        # A drive whose own fault reaction ends powers its motor off, whatever the host does.
+        was = self.state
+        end_stops(self, qd_m, period)
+        if was in POWERED and self.state not in POWERED and self.state == "FAULT":
+            report["released"].append({
+                "driver": "cia402-can", "phase": phase[-1], "motor": self.node_id,
+                "by": "drive fault", "speed": abs(float(qd_m)),
+            })
+
+    cia402_drive.EmulatedDrive.end_stops = drive_end_stops
 
     from runtime.cli import main as malc_main
 

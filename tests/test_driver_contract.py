@@ -2,6 +2,8 @@
 
 - ``sim``: the PyBullet arm;
 - ``mit-can``: the MIT motors on the in-process emulator's python-can bus (lockstep);
+- ``cia402-can``: CiA 402 drives in cyclic synchronous torque, emulated in process on canopen's
+  LocalNode (lockstep);
 - ``example-rotors``: the example third-party driver of ``tests/plugin_driver`` (its class, built
   from its own settings type as the registry would; ``tests/test_plugin_driver.py`` installs the
   package and runs it through its entry point).
@@ -26,7 +28,7 @@ from drivers.errors import DriverFault
 from runtime.config import load_config
 from runtime.hardware import arm_description, build_driver
 
-BACKENDS = ("sim", "mit-can", "example-rotors")
+BACKENDS = ("sim", "mit-can", "cia402-can", "example-rotors")
 
 
 def make(backend: str) -> Driver:
@@ -36,6 +38,11 @@ def make(backend: str) -> Driver:
         return build_driver(load_config("can-emulated").replace(**{
             "arm.plane": "horizontal",
             "driver.mit_can.channel": f"contract-{uuid.uuid4().hex}",
+        }))
+    if backend == "cia402-can":
+        return build_driver(load_config("cia402-emulated").replace(**{
+            "arm.plane": "horizontal",
+            "driver.cia402_can.channel": f"contract-{uuid.uuid4().hex}",
         }))
     sys.path.insert(0, str(ROOT / "tests" / "plugin_driver"))
     try:

@@ -364,3 +364,102 @@ def test_a_fault_in_the_closing_disable_keeps_the_runs_result_and_exits_3(tmp_pa
     assert final["converged"] == trials[-1]["converged"]
     assert f"malc: aborted: {why}" in out.stderr
     assert out.released_speeds() and max(out.released_speeds()) < REST
+
+
+# -- driver faults on the emulated CiA 402 drives ------------------------------------------------
+
+CIA402 = (resources.files("runtime") / "configs" / "cia402-emulated.toml").read_text(
+    encoding="utf-8")
+# The enable's walk, the reset move and the settle take about 4,390 SYNCs of the packaged
+# cia402-emulated run (lockstep, so the same every time): a fault after 4,900 lands in the middle
+# of trial 0. If the sequencer's reset timing changes, the faults land elsewhere (the tests say).
+MID_TRIAL = 4900
+
+
+def cia402_config(tmp_path: Path, extra: str = "") -> Path:
+    """The packaged cia402-emulated run on a bus of its own, with ``extra`` TOML appended."""
+    text = CIA402.replace('channel = "malc-cia402-emulated"', f'channel = "f-{uuid.uuid4().hex}"')
+    path = tmp_path / f"cia402-{uuid.uuid4().hex[:6]}.toml"
+    path.write_text(text + "\n" + textwrap.dedent(extra), encoding="utf-8")
+    return path
+
+
+def assert_cia402_fault(out: Outcome, pattern: str, *, bound: float = REST) -> dict:
+    """Exit 3 in trial 0, its reason (matching ``pattern``) in the final line, on stderr, in
+    the trial's summary and log and in run.json; the drives the host let go slower than
+    ``bound`` at the plant; the first stop's record. The record names node, joint and code."""
+    assert_stopped(out, 3, "cia402-can: node 2 (joint elbow) on malc-emulator:", bound=bound)
+    assert re.search(pattern, out.final["reason"]), out.final["reason"]
+    (trial,) = [t for t in out.lines[:-1] if t["aborted"]]
+    assert trial["trial"] == 0 and 0 < trial["ticks"] < 1001, trial  # mid-trial
+    assert re.search(pattern, trial["abort_reason"]), trial["abort_reason"]
+    assert re.search(pattern, read_trial(out.run_dir / "trial-0000.mcap").brake["why"])
+    released = [e for e in out.report["released"] if e["by"] == "host"]
+    assert {e["motor"] for e in released} >= {1}, released  # the healthy shoulder's drive
+    return out.run_json()["stops"][0]
+
+
+def test_cia402_emcy_mid_trial_brakes_the_healthy_drive(tmp_path):
+    extra = f"""
+    [driver.cia402_can.faults]
+    error_node = 2
+    error_code = 0x2310
+    error_after = {MID_TRIAL}
+    """
+    out = run_probe(tmp_path, cia402_config(tmp_path, extra))
+    # The faulted drive's own fault reaction holds its joint, then powers it off (FAULT);
+    # the host brakes the shoulder, whose speed the stop logged, not at rest while the free
+    # elbow swings on it.
+    by_drive = [e for e in out.report["released"] if e["by"] == "drive fault"]
+    assert [e["motor"] for e in by_drive] == [2]
+    bound = max(REST, out.run_json()["stops"][-1]["speed_released"][0] + 0.03)
+    first = assert_cia402_fault(
+        out, r"EMCY 0x2310 \(continuous over-current\), error register 0x03 \(generic, "
+             r"current\)$", bound=bound)
+    assert first["lost_joints"] == ["elbow"]
+
+
+def test_cia402_fault_bit_without_emcy_is_read_from_the_statusword(tmp_path):
+    extra = f"""
+    [driver.cia402_can.faults]
+    error_node = 2
+    error_code = 0x4310
+    error_after = {MID_TRIAL}
+    error_emcy = false
+    """
+    out = run_probe(tmp_path, cia402_config(tmp_path, extra))
+    bound = max(REST, out.run_json()["stops"][-1]["speed_released"][0] + 0.03)
+    first = assert_cia402_fault(
+        out, r"FAULT REACTION ACTIVE \(statusword 0x023F\), error code 0x4310 \(excess "
+             r"temperature of the drive\) in 0x603F \(error code\)$", bound=bound)
+    assert first["lost_joints"] == ["elbow"]
+
+
+def test_cia402_heartbeat_lost_quick_stops_that_drive_and_brakes_the_other(tmp_path):
+    extra = f"""
+    [driver.cia402_can.faults]
+    heartbeat_node = 2
+    heartbeat_after = {MID_TRIAL - 300}
+    """
+    out = run_probe(tmp_path, cia402_config(tmp_path, extra))
+    # The drive still hears the bus: the driver's quick stop makes it hold its joint itself,
+    # and both drives are let go at rest.
+    first = assert_cia402_fault(out, r": heartbeat lost: none for \d+ ticks and \d+ ms "
+                                     r"\(heartbeat_timeout_ms = 100\)$")
+    assert first["lost_joints"] == ["elbow"]
+    states = {e["motor"]: e["state"] for e in out.report["released"] if e["by"] == "host"}
+    assert states == {1: "OPERATION ENABLED", 2: "QUICK STOP ACTIVE"}, states
+
+
+def test_cia402_silent_drive_trips_the_tpdo_watchdog(tmp_path):
+    extra = f"""
+    [driver.cia402_can.faults]
+    silent_node = 2
+    silent_after = {MID_TRIAL}
+    """
+    out = run_probe(tmp_path, cia402_config(tmp_path, extra))
+    # Deaf and mute, the drive stops itself as it would on losing its master (its own quick
+    # stop); the host brakes the shoulder and lets it go at rest.
+    first = assert_cia402_fault(out, r": 6 consecutive SYNCs without its TPDOs \(watchdog, "
+                                     r"max_missed = 5\)$")
+    assert first["lost_joints"] == ["elbow"]
