@@ -16,10 +16,10 @@ samples). These are the lifted conditions of Bristow, Tharayil and Alleyne ("A s
 iterative learning control", IEEE Control Systems Magazine 26(3), 2006), the arm's counterpart of
 the paper's condition (14), which ``runtime.check`` estimates for linear plants.
 
-The plant is the arm the driver drives: for the ``sim`` driver, and for ``mit-can`` against its
-emulated motors, the simulated arm itself (the packaged URDF's true values, its viscous
-friction); for real motors the configured model with every term kept
-(``runtime.preflight.full_model``), which is the best knowledge of the real arm there is.
+The plant is the arm the driver drives: for the ``sim`` driver, and for ``mit-can`` and
+``cia402-can`` against their emulated motors or drives, the simulated arm itself (the packaged
+URDF's true values, its viscous friction); for real motors the configured model with every term
+kept (``runtime.preflight.full_model``), which is the best knowledge of the real arm there is.
 Coulomb friction, a payload and sensor noise are not in the linearisation (the soak of
 ``malc bench --soak`` covers them). Linearisation: the continuous dynamics under the motor law
 ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` by central differences at every tick of the
@@ -344,7 +344,7 @@ def learning_map(learner: Learner, held: HeldArm) -> LearningMap:
 
 def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
     """The plant the check linearises: (model, viscous friction or None, what it is)."""
-    emulated = config.driver.name == "mit-can" and config.driver.settings.emulator
+    emulated = config.driver.name in ("mit-can", "cia402-can") and config.driver.settings.emulator
     if config.driver.name == "sim" or emulated:
         from drivers.pybullet_tools import is_packaged_urdf
         from drivers.sim.config import SimConfig

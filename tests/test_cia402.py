@@ -115,6 +115,17 @@ def test_the_state_machine_is_canopens():
 
 # -- the driver's checks before anything is sent ------------------------------------------------
 
+def test_the_driver_is_registered_by_name_and_by_its_entry_point():
+    from importlib.metadata import entry_points
+
+    import drivers
+    from drivers.can.cia402.driver import Cia402Driver
+
+    (entry,) = [e for e in entry_points(group="malc.drivers") if e.name == "cia402-can"]
+    assert entry.load() is drivers.get_driver("cia402-can") is Cia402Driver
+    assert Cia402Driver.table_name() == "cia402_can"
+
+
 def test_a_bus_over_its_budget_is_refused_naming_it():
     config = load_config("iiwa-cia402-emulated")
     build_driver(config)  # 2 + 2 + 2 + 1 fit at 1 kHz
@@ -388,3 +399,24 @@ def test_the_drives_served_by_malc_emulate_in_real_time():
     (counts,) = served[0]
     assert counts["syncs"] >= 400 and counts["tpdos"] >= 2 * 2 * 400 - counts["dropped"]
     assert counts["ticks"] > 0  # the plant stepped on the emulator's clock
+
+
+def test_malc_run_cia402_emulated_learns_the_default_task(tmp_path):
+    """The acceptance: the default task through two emulated CST drives, lockstep, learned as
+    through the MIT motors of can-emulated (same task, gains and reset; 9 trials each here)."""
+    import subprocess
+    import sys
+
+    import orjson
+
+    done = subprocess.run(
+        [sys.executable, "-m", "runtime", "run", "cia402-emulated", "--fast", "--no-status",
+         "--json", "--logs", str(tmp_path / "logs")],
+        capture_output=True, text=True, timeout=1200)
+    assert done.returncode == 0, done.stderr
+    lines = [orjson.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    trials, run = lines[:-1], lines[-1]
+    assert run["converged"] and trials[-1]["converged"] and len(trials) <= 12
+    assert max(trials[-1]["max_error"]) <= math.radians(1.0)
+    assert max(trials[-1]["max_error"]) < 0.5 * max(trials[0]["max_error"])
+    assert sum(t["missed_replies"] for t in trials) == 0

@@ -10,7 +10,7 @@ from runtime.errors import BadInput
 
 
 def test_builtin_drivers_are_driver_subclasses():
-    for name in ("sim", "mit-can"):
+    for name in ("sim", "mit-can", "cia402-can"):
         assert issubclass(drivers.get_driver(name), Driver)
 
 
