@@ -365,6 +365,18 @@ def test_a_fault_is_raised_once_then_the_healthy_drive_is_still_commanded(tapped
     assert words == {1: 0x000F, 2: 0x0002}  # the lost drive gets a quick stop
     assert nodes[1].state == "FAULT"
     assert nodes[1].sdo[0x603F].raw == 0x3210 and nodes[1].sdo[0x1001].raw == 0x05
+    # Enabled again, the driver resets the fault (bit 7's rising edge) before its walk.
+    driver.disable()
+    frames(tap)
+    driver.enable()
+    resets = []
+    for msg in frames(tap):
+        if msg.arbitration_id == nodes[1].rpdo[1].cob_id:
+            nodes[1].rpdo[1].data = bytearray(msg.data)
+            resets.append(nodes[1].rpdo[1][0].raw)
+    assert 0x0080 in resets and resets.index(0x0080) < resets.index(0x0006)
+    assert driver.states == ("OPERATION ENABLED", "OPERATION ENABLED") and driver.fault is None
+    assert nodes[1].sdo[0x603F].raw == 0
 
 
 def test_the_drives_served_by_malc_emulate_in_real_time():
@@ -420,3 +432,36 @@ def test_malc_run_cia402_emulated_learns_the_default_task(tmp_path):
     assert max(trials[-1]["max_error"]) <= math.radians(1.0)
     assert max(trials[-1]["max_error"]) < 0.5 * max(trials[0]["max_error"])
     assert sum(t["missed_replies"] for t in trials) == 0
+
+
+@pytest.mark.parametrize("fault", ["warning", "heartbeat", "drop"])
+def test_the_emulated_drives_fault_controls(fault):
+    """A warning EMCY (the drive runs on), a heartbeat that stops, every TPDO dropped: each
+    found by the driver within its bound and named (node, joint, code)."""
+    config, _ = cia402_config(**{"arm.plane": "horizontal"})
+    with build_driver(config) as driver:
+        driver.enable()
+        bus = driver.emulator
+        state = JointState.zeros(2)
+        driver.read(state)
+        hold = JointCommand(state.q.copy(), np.zeros(2), KP, KD, np.zeros(2))
+        {"warning": lambda: bus.set_warning(1, 0x4210),
+         "heartbeat": lambda: bus.set_heartbeat_lost(2),
+         "drop": lambda: bus.set_drop(1.0)}[fault]()
+        began = time.monotonic()
+        with pytest.raises(DriverFault) as caught:
+            for _ in range(10_000):
+                driver.write(hold)
+                time.sleep(0.001 if fault == "heartbeat" else 0.0)
+    problem = caught.value
+    if fault == "warning":
+        assert (problem.motor_id, problem.joint, problem.code) == (1, 0, 0x4210)
+        assert "EMCY 0x4210 (excess temperature of the device), error register 0x09" in str(
+            problem)
+    elif fault == "heartbeat":
+        assert (problem.motor_id, problem.joint, problem.code) == (2, 1, 0x8130)
+        assert time.monotonic() - began >= 0.1  # not before heartbeat_timeout_ms
+        assert "heartbeat lost" in str(problem)
+    else:
+        assert "6 consecutive SYNCs without its TPDOs (watchdog, max_missed = 5)" in str(problem)
+        assert problem.joint == 0 and driver.missed_replies >= 12

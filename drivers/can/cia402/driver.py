@@ -320,7 +320,6 @@ class Cia402Driver(Driver):
         self._qd = np.zeros(n)
         self._tau = np.zeros(n)
         self._tau_cmd = np.zeros(n)  # the last torque commanded (joint terms), N m
-        self._raw = [[0, 0, 0, 0, 0] for _ in range(n)]  # counts: p, v, t, statusword, error
         self._statusword = [0] * n
         self._error_code = [0] * n
         self._emcy: list[tuple[int, int] | None] = [None] * n
@@ -474,6 +473,9 @@ class Cia402Driver(Driver):
         n = self.joints
         self._consecutive = [0] * n
         self._emcy = [None] * n
+        self._statusword = [0] * n
+        self._error_code = [0] * n
+        self._heartbeat_state = [-1] * n
         self._window_ticks = self._window_missed = 0
         for axis in self._axes:
             self._nmt(axis, NMT_PRE_OPERATIONAL)
@@ -488,9 +490,10 @@ class Cia402Driver(Driver):
         self._heartbeat_time = [now] * n
         self._heartbeat_tick = [tick] * n
         self._emcy = [None] * n
-        self._cycle_until(lambda a: True, {}, "answer its first SYNC", check_emcy=False)
-        faulted = [a for a in self._axes
-                   if state_of(self._statusword[a.j]) in (FAULT, FAULT_REACTION_ACTIVE)]
+        self._cycle_until(lambda a: state_of(self._statusword[a.j]) != FAULT_REACTION_ACTIVE,
+                          {}, "answer its first SYNC (and end its fault reaction)",
+                          check_emcy=False)
+        faulted = [a for a in self._axes if state_of(self._statusword[a.j]) == FAULT]
         if faulted:
             # A fault left from before: one reset (the rising edge of bit 7), then the walk.
             self._cycle_until(lambda a: state_of(self._statusword[a.j]) == SWITCH_ON_DISABLED,
