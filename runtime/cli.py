@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "--foxglove=PORT, or put CONFIG first")
     run.add_argument("--gui", action="store_true", help="open the PyBullet window (sim driver)")
     run.add_argument("--interface", metavar="NAME",
-                     help="mit-can: python-can interface, e.g. socketcan (overrides "
+                     help="mit-can, cia402-can: python-can interface, e.g. socketcan (overrides "
                      "driver.mit_can.interface; unset: python-can's own configuration)")
     run.add_argument("--channel", metavar="NAME",
                      help="mit-can: python-can channel, e.g. can0 (driver.mit_can.channel; "

@@ -164,6 +164,15 @@ def test_a_drive_file_without_what_cst_needs_is_refused(tmp_path):
         describe_drive(str(geared), 2, "x")
     assert describe_drive(str(geared), 2, "x", position_resolution=4096.0).units.position_per_rev \
         == 4096.0
+    # A DCF's ParameterValue (the drive as commissioned) before the EDS's DefaultValue.
+    dcf = tmp_path / "commissioned.dcf"
+    dcf.write_text(text.replace("ParameterName=Motor rated torque\nObjectType=0x7\n"
+                                "DataType=0x0007\nAccessType=rw\nDefaultValue=10000",
+                                "ParameterName=Motor rated torque\nObjectType=0x7\n"
+                                "DataType=0x0007\nAccessType=rw\nDefaultValue=10000\n"
+                                "ParameterValue=15000"), encoding="utf-8")
+    units = describe_drive(str(dcf), 2, "x").units
+    assert (units.rated_torque, units.max_torque) == (15.0, 45.0)  # 0x6072: 3000 per mille
     config, _ = cia402_config(**{"driver.cia402_can.eds": [str(tmp_path / "none.eds"), ""]})
     with pytest.raises(ConfigError, match=r"^driver\.cia402_can\.eds\[0\]: .*none.eds: no such "
                        r"file$"):
@@ -465,3 +474,24 @@ def test_the_emulated_drives_fault_controls(fault):
     else:
         assert "6 consecutive SYNCs without its TPDOs (watchdog, max_missed = 5)" in str(problem)
         assert problem.joint == 0 and driver.missed_replies >= 12
+
+
+def test_the_command_lines_bus_flags_apply_as_for_mit_can():
+    import argparse
+
+    from runtime.commands.run import with_bus_flags
+    from runtime.errors import BadInput
+
+    def flags(interface=None, channel=None, bitrate=None):
+        return argparse.Namespace(interface=interface, channel=channel, bitrate=bitrate)
+
+    one = with_bus_flags(load_config("cia402-emulated"), flags("socketcan", "can3", 500_000))
+    assert (one.driver.settings.interface, one.driver.settings.channel,
+            one.driver.settings.bitrate) == ("socketcan", "can3", 500_000)
+    four = with_bus_flags(load_config("iiwa-cia402-emulated"), flags("socketcan", None, 500_000))
+    assert {(b.interface, b.bitrate) for b in four.driver.settings.buses} == {
+        ("socketcan", 500_000)}
+    assert [b.channel for b in four.driver.settings.buses] == [
+        f"malc-iiwa-cia402-{i}" for i in range(4)]
+    with pytest.raises(BadInput, match=r"^--channel: the config has 4 buses"):
+        with_bus_flags(load_config("iiwa-cia402-emulated"), flags(channel="can0"))

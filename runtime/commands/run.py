@@ -62,12 +62,14 @@ def configure(args: argparse.Namespace) -> RunConfig:
 
 
 def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
-    """``--interface``, ``--channel``, ``--bitrate`` over ``[driver.mit_can]`` (also on a
-    resumed run: the arm may be on another adapter now)."""
+    """``--interface``, ``--channel``, ``--bitrate`` over ``[driver.mit_can]`` or
+    ``[driver.cia402_can]`` (also on a resumed run: the arm may be on another adapter now)."""
     bus = {key: value for key in ("interface", "channel", "bitrate")
            if (value := getattr(args, key, None)) is not None}
     if not bus:
         return config
+    if config.driver.name == "cia402-can":
+        return cia402_bus_flags(config, bus)
     if config.driver.name != "mit-can":
         flags = ", ".join(f"--{key}" for key in bus)
         raise BadInput(f"{flags}: only for the mit-can driver (driver.name is "
@@ -80,6 +82,21 @@ def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
     if not mc.buses:
         return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()})
     return config.replace(**{"driver.mit_can.buses": [dataclasses.asdict(b) for b in mc.buses]})
+
+
+def cia402_bus_flags(config: RunConfig, bus: dict[str, Any]) -> RunConfig:
+    """The bus flags over ``[driver.cia402_can]``, as mit-can's: on its one bus, or with several
+    ``--interface`` and ``--bitrate`` on every bus and ``--channel`` refused."""
+    import dataclasses
+
+    settings = config.driver.settings
+    if not settings.buses:
+        return config.replace(**{f"driver.cia402_can.{key}": value for key, value in bus.items()})
+    if "channel" in bus:
+        raise BadInput(f"--channel: the config has {len(settings.buses)} buses "
+                       "([[driver.cia402_can.buses]]); name each bus's channel there")
+    return config.replace(**{"driver.cia402_can.buses": [
+        {**dataclasses.asdict(b), **bus} for b in settings.buses]})
 
 
 def new_run_id(root: Path, arm: str) -> str:
