@@ -582,7 +582,7 @@ def test_wait_handled_returns_when_the_frame_is_handled_not_before():
 
 
 class SimulatedTime:
-    """Stands for ``time`` in ``drivers.can.emulator``: a clock that moves only when the
+    """Stands for ``time`` in ``drivers.can.emulator.motors``: a clock that moves only when the
     emulator's clock thread sleeps, so its schedule is exact and the same on any host. The
     first sleep that starts at ``stall_at`` or later lasts ``stall_s`` longer (the host stalls
     the thread). Frames are handed in (``emu.handle``) at set instants while the thread sleeps
@@ -671,7 +671,7 @@ def simulated_clock(monkeypatch, where: str, until: float, stall_at: float = mat
     thread; frames handed in) or on a bus of its own (its reading thread), with an
     ENTER_MOTOR_MODE frame at each of ``frames_at``; its plant, and the replies sent, each with
     its simulated time (us)."""
-    import drivers.can.emulator as emulator_module
+    import drivers.can.emulator.motors as emulator_module
 
     sim = SimulatedTime(until, stall_at, stall_s)
     monkeypatch.setattr(emulator_module, "time", sim)
