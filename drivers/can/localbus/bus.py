@@ -1,0 +1,487 @@
+"""``LocalBus``: the python-can interface ``malc-local``, CAN buses between processes of one host.
+
+Every bus opened on a channel is a node of it; each node sees every frame the others send, in
+the one order all see (and its own too with ``receive_own_messages``), stamped with the time it
+went on the bus. Nodes are connected pairwise by Unix SOCK_SEQPACKET sockets in a per-user
+folder (``drivers.can.localbus.folder``); a node sends a frame to all others while it holds the
+channel's lock, which is the bus: one frame on it at a time, as on the wire. A node that leaves
+or dies does not disturb the others; a node that does not read loses frames once its queue is
+full (``overruns``), and nobody waits for it.
+
+A node opened with ``lockstep=True`` (``malc emulate`` in lockstep) acknowledges each frame when
+it asks for the next one, having answered it by then; a frame sent by any other node waits for
+those acknowledgements before ``send`` returns, so the answers are queued when it returns, as on
+the in-process ``malc-emulator`` bus. LOCAL_BUS.md has the design, the wire format and limits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import itertools
+import os
+import select
+import socket
+import threading
+import time
+from typing import Any
+
+import can
+from can.bus import CanProtocol
+from can.typechecking import AutoDetectedConfig
+
+from drivers.can.localbus import wire
+from drivers.can.localbus.folder import (
+    ChannelFolder,
+    channels,
+    check_channel,
+    is_lockstep,
+    node_name,
+    refused,
+    runtime_folder,
+)
+
+INTERFACE = "malc-local"
+DEFAULT_CHANNEL = "malc0"
+BUFFER_BYTES = 1 << 20
+"""Send buffer of each connection: about 1,300 frames queued towards one node before it loses
+frames (a small frame costs about 768 bytes of kernel memory)."""
+JOIN_TIMEOUT_S = 5.0
+"""The longest a node waits for the bus to join or leave."""
+_SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+
+
+class _Peer:
+    """One connection: to another node, or (``loop``) from this node to itself."""
+
+    __slots__ = ("sock", "fd", "pid", "name", "lockstep", "acked", "dropped", "handled",
+                 "told", "loop")
+
+    def __init__(self, sock: socket.socket, pid: int, name: str, lockstep: bool,
+                 loop: bool = False) -> None:
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.pid = pid
+        self.name = name
+        self.lockstep = lockstep
+        self.loop = loop
+        self.acked = 0  # the highest frame it acknowledged (it is a lockstep node)
+        self.dropped = 0  # frames it could not be given since the last one it was
+        self.handled = 0  # we are a lockstep node: the last of its frames we returned
+        self.told = 0  # ... and acknowledged
+
+
+class LocalBus(can.BusABC):
+    """A node of a ``malc-local`` channel (module docstring).
+
+    Parameters
+    ----------
+    channel:
+        The channel's name: 1-64 letters, digits, ``_``, ``.``, ``-`` (default ``malc0``).
+    receive_own_messages:
+        Also receive the frames this node sends (``is_rx`` False), in their place in the order.
+    fd:
+        CAN FD frames allowed (up to 64 bytes); without it they are refused on send and not
+        received, as socketcan does.
+    lockstep:
+        This node acknowledges every frame when it next calls ``recv``; other nodes' ``send``
+        waits for that (an emulator that answers in lockstep).
+    lockstep_timeout:
+        The longest ``send`` waits for a lockstep node's acknowledgement (s); then
+        ``CanOperationError``.
+    runtime_dir:
+        The folder of the channels (default ``$XDG_RUNTIME_DIR/malc-can``, else
+        ``<tmp>/malc-can-<uid>``), mode 0700.
+    """
+
+    def __init__(
+        self,
+        channel: Any = None,
+        can_filters: Any = None,
+        *,
+        receive_own_messages: bool = False,
+        fd: bool = False,
+        lockstep: bool = False,
+        lockstep_timeout: float = 10.0,
+        runtime_dir: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        try:
+            name = check_channel(DEFAULT_CHANNEL if channel is None else channel)
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+        self.channel_name = name
+        self.receive_own_messages = bool(receive_own_messages)
+        self.lockstep = bool(lockstep)
+        self.lockstep_timeout = float(lockstep_timeout)
+        self._fd_frames = bool(fd)
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._lock = threading.Lock()  # the connections, the pending frames, the counters
+        self._peers: dict[int, _Peer] = {}
+        self._pending: list[tuple[int, int, can.Message, _Peer]] = []  # by sequence number
+        self._order = itertools.count()
+        self._seen = 0  # the highest sequence number read
+        self._confirmed = 0  # every frame up to it that this node gets has been read
+        self._overruns = 0
+        self._woken = False  # a wake message is on the loop connection
+        self._closed = False
+        self._folder = ChannelFolder(runtime_folder(runtime_dir), name)
+        self._own = node_name(self.lockstep)
+        self._epoll = select.epoll()
+        rx, tx = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for sock in (rx, tx):
+            sock.setblocking(False)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
+        self._loop_tx = tx
+        self._loop = _Peer(rx, os.getpid(), self._own, False, loop=True)
+        self._epoll.register(rx.fileno(), select.EPOLLIN)
+        self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._members = -1
+        try:
+            self._join()
+        except BaseException:
+            self._close_sockets()
+            self._folder.close(None, held=False)
+            raise
+        self.channel_info = f"malc-local channel {name!r}"
+        super().__init__(channel=name, can_filters=can_filters, **kwargs)
+
+    # -- joining and leaving ---------------------------------------------------------------------
+
+    def _join(self) -> None:
+        """Listen on our socket file, connect to every node already there (a file nobody listens
+        on is a stale node's, removed), all while holding the bus, so no frame goes out half
+        way through."""
+        folder = self._folder
+        folder.take(JOIN_TIMEOUT_S)
+        try:
+            self._listener.bind(os.fspath(folder.path / self._own))
+            self._listener.listen(128)
+            self._listener.setblocking(False)
+            self._epoll.register(self._listener.fileno(), select.EPOLLIN)
+            hello = wire.pack_hello(os.getpid(), self._own, self.lockstep)
+            for name in folder.nodes():
+                if name == self._own:
+                    continue
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+                sock.settimeout(1.0)  # a listener with a full backlog: a node that never reads
+                try:
+                    sock.connect(os.fspath(folder.path / name))
+                except OSError as exc:
+                    sock.close()
+                    if refused(exc):
+                        folder.remove_stale(name)
+                    continue
+                sock.setblocking(False)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
+                sock.send(hello)
+                pid = int(name.split("-", 1)[0]) if name.split("-", 1)[0].isdigit() else 0
+                self._add(_Peer(sock, pid, name, is_lockstep(name)))
+            folder.count_member()
+            self._members = folder.members
+        finally:
+            folder.release()
+
+    def _add(self, peer: _Peer) -> None:
+        self._peers[peer.fd] = peer
+        self._epoll.register(peer.fd, select.EPOLLIN)
+
+    def _remove(self, peer: _Peer) -> None:
+        if self._peers.pop(peer.fd, None) is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._epoll.unregister(peer.fd)
+            peer.sock.close()
+
+    def _admit(self) -> None:
+        """Accept the nodes that joined since we last looked (hold the bus: their hello is
+        there, since a node joins holding it)."""
+        while True:
+            try:
+                conn, _ = self._listener.accept()
+            except OSError:
+                break
+            conn.setblocking(False)
+            try:
+                pid, name, lockstep = wire.unpack_hello(conn.recv(wire.MAX_MESSAGE))
+            except (OSError, ValueError):
+                conn.close()
+                continue
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
+            self._add(_Peer(conn, pid, name, lockstep))
+        self._members = self._folder.members
+
+    def _check_members(self) -> None:
+        if self._folder.members != self._members:
+            self._folder.take(JOIN_TIMEOUT_S)
+            try:
+                self._admit()
+            finally:
+                self._folder.release()
+
+    def shutdown(self) -> None:
+        """Leave the channel: the others see this node's connections close; its socket file,
+        and the channel's folder if it was the last node, are removed."""
+        if self._closed:
+            return
+        with self._lock:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                self._tell_handled()
+            held = True
+            try:
+                self._folder.take(JOIN_TIMEOUT_S)
+            except can.CanOperationError:
+                held = False  # leave anyway; the folder is left to the next node to join
+            try:
+                self._close_sockets()
+            finally:
+                self._folder.close(self._own, held=held)
+        super().shutdown()
+
+    def _close_sockets(self) -> None:
+        for peer in list(self._peers.values()):
+            self._remove(peer)
+        for sock in (self._listener, self._loop.sock, self._loop_tx):
+            sock.close()
+        self._epoll.close()
+
+    # -- sending ---------------------------------------------------------------------------------
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put ``msg`` on the bus: to every other node (and to this one with
+        ``receive_own_messages``), stamped now. Waits only for the bus (another node's frame
+        going out: microseconds; ``timeout``, at least 1 ms) and, when lockstep nodes are on
+        the channel, for their acknowledgements (``lockstep_timeout``)."""
+        if self._closed:
+            raise can.CanOperationError(f"malc-local: {self.channel_name}: the bus is shut down")
+        data = bytes(msg.data)
+        self._check_frame(msg, data)
+        waiting: list[_Peer] = []
+        with self._lock:
+            folder = self._folder
+            folder.take(timeout)
+            try:
+                if folder.members != self._members:
+                    self._admit()
+                seq = folder.next_sequence()
+                message = wire.pack_frame(msg, data, seq, time.time())
+                for peer in list(self._peers.values()):
+                    out = message
+                    if peer.dropped:
+                        out = bytearray(message)
+                        wire.set_overruns(out, peer.dropped)
+                    try:
+                        peer.sock.send(out, _SEND_FLAGS)
+                    except BlockingIOError:
+                        peer.dropped += 1  # its queue is full: it loses this frame
+                        continue
+                    except OSError:
+                        self._remove(peer)  # gone (closed, killed)
+                        continue
+                    peer.dropped = 0
+                    if peer.lockstep and not self.lockstep:
+                        waiting.append(peer)
+                if self.receive_own_messages:
+                    with contextlib.suppress(BlockingIOError):
+                        self._loop_tx.send(message, _SEND_FLAGS)
+            finally:
+                folder.release()
+        if waiting:
+            self._wait_handled(waiting, seq)
+
+    def _check_frame(self, msg: can.Message, data: bytes) -> None:
+        if msg.is_fd:
+            if not self._fd_frames:
+                raise can.CanOperationError(
+                    f"malc-local: {self.channel_name}: a CAN FD frame on a bus opened without fd")
+            if len(data) not in _FD_LENGTHS:
+                raise ValueError(f"malc-local: a CAN FD frame cannot carry {len(data)} bytes")
+        elif len(data) > 8:
+            raise ValueError(f"malc-local: a classic CAN frame carries 8 bytes at most, "
+                             f"not {len(data)}")
+        if not 0 <= msg.arbitration_id < (1 << (29 if msg.is_extended_id else 11)):
+            raise ValueError(f"malc-local: identifier 0x{msg.arbitration_id:X} out of range")
+
+    def _wait_handled(self, peers: list[_Peer], seq: int) -> None:
+        """Until every lockstep node in ``peers`` acknowledged frame ``seq`` (or left); what
+        else comes meanwhile (their answers) is kept for ``recv``."""
+        end = time.monotonic() + self.lockstep_timeout
+        while True:
+            with self._lock:
+                self._pass()
+                waiting = [p for p in peers if p.acked < seq and p.fd in self._peers]
+                if not waiting:
+                    if self._pending:
+                        self._wake()
+                    return
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                names = ", ".join(f"{p.name} (pid {p.pid})" for p in waiting)
+                raise can.CanOperationError(
+                    f"malc-local: {self.channel_name}: lockstep node {names} did not handle a "
+                    f"frame within {self.lockstep_timeout:g} s"
+                )
+            # Short waits: another thread of ours (a Notifier) may take the acknowledgement.
+            with contextlib.suppress(OSError, ValueError):
+                select.select([p.sock for p in waiting], [], [], min(remaining, 0.002))
+
+    def _wake(self) -> None:
+        """Make our descriptor readable while frames wait in ``_pending`` (asyncio, select)."""
+        if not self._woken:
+            with contextlib.suppress(BlockingIOError):
+                self._loop_tx.send(wire.WAKE_MESSAGE, _SEND_FLAGS)
+                self._woken = True
+
+    # -- receiving -------------------------------------------------------------------------------
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError(f"malc-local: {self.channel_name}: the bus is shut down")
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._lock:
+            self._tell_handled()
+        while True:
+            with self._lock:
+                msg = self._take()
+                if msg is None:
+                    got = self._pass(one=True)
+                    msg = self._take()
+                    if msg is None and got:
+                        continue  # frames came that the next pass confirms
+                if msg is not None:
+                    if self._pending:
+                        self._wake()
+                    return msg, False
+            remaining = None if end is None else end - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None, False
+            try:
+                events = self._epoll.poll(-1 if remaining is None else remaining)
+            except (OSError, ValueError) as exc:
+                if self._closed:
+                    raise can.CanOperationError(
+                        f"malc-local: {self.channel_name}: the bus is shut down") from None
+                raise can.CanOperationError(f"malc-local: {self.channel_name}: {exc}") from exc
+            if any(fd == self._listener.fileno() for fd, _ in events):
+                with self._lock:
+                    self._folder.take(JOIN_TIMEOUT_S)
+                    try:
+                        self._admit()
+                    finally:
+                        self._folder.release()
+            if not events:
+                return None, False
+
+    def _take(self) -> can.Message | None:
+        """The oldest frame read, if nothing older can still come."""
+        if self._pending and self._pending[0][0] <= self._confirmed:
+            seq, _, msg, source = heapq.heappop(self._pending)
+            if self.lockstep and not source.loop:
+                source.handled = seq
+            return msg
+        return None
+
+    def _tell_handled(self) -> None:
+        """A lockstep node asks for the next frame: the ones it was given are handled."""
+        if not self.lockstep:
+            return
+        for peer in list(self._peers.values()):
+            if peer.handled > peer.told:
+                try:
+                    peer.sock.send(wire.pack_ack(peer.handled), _SEND_FLAGS)
+                    peer.told = peer.handled
+                except BlockingIOError:
+                    pass  # its queue is full; the next acknowledgement covers this one
+                except OSError:
+                    self._remove(peer)
+
+    def _pass(self, one: bool = False) -> int:
+        """Read what every connection has (``one``: a single frame when only one connection
+        carries frames); how many frames.
+
+        The order: a node sends a frame to everyone before the next frame can go out, so once
+        a frame is read every earlier one is in its connection's queue; so everything read
+        before a pass over all connections began is complete after it (``_confirmed``).
+        """
+        self._check_members()
+        before = self._seen
+        sources = len(self._peers) + (1 if self.receive_own_messages else 0)
+        got = 0
+        for peer in list(self._peers.values()):
+            got += self._read(peer, one and sources == 1)
+        if self.receive_own_messages or self._woken:
+            got += self._read(self._loop, False)
+        self._check_members()
+        if sources == 1 and len(self._peers) + (1 if self.receive_own_messages else 0) == 1:
+            self._confirmed = self._seen  # one connection: its order is the bus's
+        elif before > self._confirmed:
+            self._confirmed = before
+        return got
+
+    def _read(self, peer: _Peer, one: bool) -> int:
+        got = 0
+        recv = peer.sock.recv
+        while True:
+            try:
+                message = recv(wire.MAX_MESSAGE)
+            except BlockingIOError:
+                return got
+            except OSError:
+                self._remove(peer)
+                return got
+            if not message:
+                self._remove(peer)  # the node left (or its process died)
+                return got
+            kind = message[0]
+            if kind == wire.FRAME:
+                try:
+                    msg, seq, overruns = wire.unpack_frame(message, self.channel_name,
+                                                           is_rx=not peer.loop)
+                except ValueError:
+                    continue
+                self._overruns += overruns
+                if seq > self._seen:
+                    self._seen = seq
+                if msg.is_fd and not self._fd_frames:
+                    continue  # not for a classic node, as on socketcan without CAN FD
+                heapq.heappush(self._pending, (seq, next(self._order), msg, peer))
+                got += 1
+                if one:
+                    return got
+            elif kind == wire.ACK:
+                peer.acked = max(peer.acked, wire.unpack_ack(message))
+            elif kind == wire.WAKE:
+                self._woken = False
+
+    # -- what python-can asks of an interface ----------------------------------------------------
+
+    def fileno(self) -> int:
+        """Readable while ``recv`` has a frame, and once when a node joins (an epoll
+        descriptor over the connections); ``recv(0)`` until None before waiting on it."""
+        return self._epoll.fileno()
+
+    @property
+    def overruns(self) -> int:
+        """Frames this node lost because its queue was full when they went out."""
+        return self._overruns
+
+    @property
+    def nodes(self) -> tuple[tuple[int, str, bool], ...]:
+        """The other nodes connected now: ``(pid, socket file, lockstep)`` each."""
+        with self._lock:
+            return tuple((p.pid, p.name, p.lockstep) for p in self._peers.values())
+
+    @property
+    def folder(self) -> str:
+        """The channel's folder (its lock and the nodes' sockets)."""
+        return os.fspath(self._folder.path)
+
+    @staticmethod
+    def _detect_available_configs() -> list[AutoDetectedConfig]:
+        """The channels with nodes on them now, in the default folder."""
+        try:
+            root = runtime_folder()
+        except can.CanError:
+            return []
+        return [{"interface": INTERFACE, "channel": name} for name in channels(root)]

@@ -1,0 +1,257 @@
+"""Where the ``malc-local`` buses live: a per-user folder, one folder per channel, and the lock
+that is the bus.
+
+::
+
+    $XDG_RUNTIME_DIR/malc-can/          (else /tmp/malc-can-<uid>), mode 0700, the user's own
+        <channel>/                      mode 0700, one per channel
+            bus.lock                    the bus: flock'ed while a frame goes out to every node;
+                                        16 bytes, the frame sequence and the membership count
+            <pid>-<hex>.sock            one listening socket per node (SOCK_SEQPACKET)
+            <pid>-<hex>.L.sock          ... of a lockstep node (it acknowledges what it handled)
+
+A folder that exists but is not the user's own, or that others may open (mode & 0o077), is
+refused: a socket there could be anyone's. LOCAL_BUS.md has the design.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import mmap
+import os
+import re
+import stat
+import struct
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+LOCK_NAME = "bus.lock"
+LOCK_SIZE = 16
+"""The lock file's bytes: the last frame sequence number (u64) and the membership count (u64)."""
+SOCKET_SUFFIX = ".sock"
+LOCKSTEP_SUFFIX = ".L.sock"
+SUN_PATH_MAX = 107
+"""Linux's ``sockaddr_un.sun_path`` holds 108 bytes with the terminating NUL."""
+CHANNEL_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+
+_COUNTERS = struct.Struct("<QQ")
+
+
+def runtime_folder(given: str | os.PathLike[str] | None = None) -> Path:
+    """The folder of every ``malc-local`` channel of this user, created (mode 0700) if missing.
+
+    ``given`` (the bus's ``runtime_dir``), else ``$XDG_RUNTIME_DIR/malc-can``, else
+    ``<tmp>/malc-can-<uid>``. A folder that is a symlink, not the user's, or open to others is a
+    ``CanInitializationError`` naming it."""
+    if given:
+        root = Path(given)
+    elif os.environ.get("XDG_RUNTIME_DIR"):
+        root = Path(os.environ["XDG_RUNTIME_DIR"]) / "malc-can"
+    else:
+        root = Path(tempfile.gettempdir()) / f"malc-can-{os.getuid()}"
+    _own_folder(root)
+    return root
+
+
+def _own_folder(path: Path) -> None:
+    """Create ``path`` with mode 0700, or check that the one there is a private folder of ours."""
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise can.CanInitializationError(f"malc-local: cannot create {path}: {exc}") from exc
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        raise can.CanInitializationError(f"malc-local: cannot use {path}: {exc}") from exc
+    if not stat.S_ISDIR(st.st_mode):
+        raise can.CanInitializationError(f"malc-local: {path} is not a folder (a symlink?)")
+    if st.st_uid != os.getuid():
+        raise can.CanInitializationError(
+            f"malc-local: {path} belongs to uid {st.st_uid}, not to this user; remove it or "
+            "set XDG_RUNTIME_DIR"
+        )
+    if st.st_mode & 0o077:
+        raise can.CanInitializationError(
+            f"malc-local: {path} is open to other users (mode {stat.S_IMODE(st.st_mode):o}); "
+            "it must be 0700"
+        )
+
+
+def check_channel(channel: object) -> str:
+    """The channel's name as its folder is named; a ``ValueError`` if it cannot be one."""
+    name = str(channel)
+    if not CHANNEL_PATTERN.fullmatch(name):
+        raise ValueError(
+            f"malc-local: channel {name!r}: use 1-64 letters, digits, '_', '.' or '-', "
+            "not starting with '.' or '-'"
+        )
+    return name
+
+
+def node_name(lockstep: bool) -> str:
+    """A node's socket file name: its process id and a random tag (``1234-9f3a01bc.sock``)."""
+    suffix = LOCKSTEP_SUFFIX if lockstep else SOCKET_SUFFIX
+    return f"{os.getpid()}-{os.urandom(4).hex()}{suffix}"
+
+
+def is_lockstep(name: str) -> bool:
+    return name.endswith(LOCKSTEP_SUFFIX)
+
+
+def channels(root: Path) -> list[str]:
+    """The channels of ``root`` with at least one node's socket in their folder."""
+    found = []
+    with contextlib.suppress(OSError):
+        for entry in sorted(os.scandir(root), key=lambda e: e.name):
+            if entry.is_dir(follow_symlinks=False) and any(
+                name.endswith(SOCKET_SUFFIX) for name in os.listdir(entry.path)
+            ):
+                found.append(entry.name)
+    return found
+
+
+class ChannelFolder:
+    """One channel's folder and its bus lock (module docstring), opened by one node."""
+
+    def __init__(self, root: Path, channel: str) -> None:
+        self.path = root / channel
+        self.lock_path = self.path / LOCK_NAME
+        self._fd = -1
+        self._map: mmap.mmap | None = None
+        if len(os.fsencode(self.path / node_name(True))) + 8 > SUN_PATH_MAX:
+            raise can.CanInitializationError(
+                f"malc-local: {self.path} is too long for a socket address "
+                f"({SUN_PATH_MAX} bytes); use a shorter channel or runtime_dir"
+            )
+        self._open_lock()
+
+    def _open_lock(self) -> None:
+        """Open the lock file, the folder created if needed; the one we lock must be the one at
+        the path (a leaving node may remove both: LOCAL_BUS.md, Joining and leaving)."""
+        for _ in range(100):
+            _own_folder(self.path)
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC
+                             | os.O_NOFOLLOW, 0o600)
+            except FileNotFoundError:
+                continue  # the folder went away between mkdir and open: again
+            except OSError as exc:
+                raise can.CanInitializationError(
+                    f"malc-local: cannot open {self.lock_path}: {exc}") from exc
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            try:
+                same = os.stat(self.lock_path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                if os.fstat(fd).st_size < LOCK_SIZE:
+                    os.ftruncate(fd, LOCK_SIZE)
+                self._fd = fd
+                self._map = mmap.mmap(fd, LOCK_SIZE)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+                return
+            os.close(fd)
+        raise can.CanInitializationError(f"malc-local: {self.path} keeps changing; cannot join")
+
+    # -- the bus lock --------------------------------------------------------------------------
+
+    def take(self, timeout: float | None) -> None:
+        """Hold the bus: at once if free; else wait up to ``timeout`` (at least 1 ms; None:
+        forever) while another node sends, then ``CanOperationError``."""
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            pass
+        if timeout is None:
+            fcntl.flock(self._fd, fcntl.LOCK_EX)
+            return
+        # Another node holds it for the few microseconds of its frame's fan-out: yield, then
+        # poll ever less often. A blocking flock cannot time out, and a node stopped while it
+        # holds the bus (a debugger, SIGSTOP) must not hang this one for ever.
+        end = time.monotonic() + max(timeout, 1e-3)
+        tries = 0
+        while True:
+            if tries < 50:
+                os.sched_yield()
+            else:
+                time.sleep(1e-4)
+            tries += 1
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                if time.monotonic() > end:
+                    raise can.CanOperationError(
+                        f"malc-local: {self.path.name}: another node has held the bus for "
+                        f"{max(timeout, 1e-3) * 1e3:.0f} ms (stopped while sending?)"
+                    ) from None
+
+    def release(self) -> None:
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def next_sequence(self) -> int:
+        """The next frame's number on the bus (hold the bus)."""
+        assert self._map is not None
+        seq, members = _COUNTERS.unpack_from(self._map)
+        _COUNTERS.pack_into(self._map, 0, seq + 1, members)
+        return int(seq + 1)
+
+    @property
+    def members(self) -> int:
+        """How many times nodes joined: a change means new connections to accept. Read without
+        the bus held; a torn read only makes the node look once more."""
+        assert self._map is not None
+        return int(_COUNTERS.unpack_from(self._map)[1])
+
+    def count_member(self) -> None:
+        """A node joined (hold the bus)."""
+        assert self._map is not None
+        seq, members = _COUNTERS.unpack_from(self._map)
+        _COUNTERS.pack_into(self._map, 0, seq, members + 1)
+
+    # -- nodes ---------------------------------------------------------------------------------
+
+    def nodes(self) -> list[str]:
+        """The socket files of the channel's nodes (some may be stale: their process died)."""
+        try:
+            return sorted(n for n in os.listdir(self.path) if n.endswith(SOCKET_SUFFIX))
+        except FileNotFoundError:
+            return []
+
+    def remove_stale(self, name: str) -> None:
+        """A socket file nobody listens on any more (its process was killed): gone."""
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path / name)
+
+    def close(self, own: str | None, *, held: bool) -> None:
+        """Leave: our socket file removed; the channel's folder and lock too if we were the
+        last node and ``held`` the bus (a node joining would otherwise lose its lock)."""
+        try:
+            if own is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path / own)
+            if held and not self.nodes():
+                with contextlib.suppress(OSError):
+                    os.unlink(self.lock_path)
+                with contextlib.suppress(OSError):
+                    os.rmdir(self.path)
+        finally:
+            if self._map is not None:
+                self._map.close()
+                self._map = None
+            if self._fd >= 0:
+                os.close(self._fd)  # releases the bus too
+                self._fd = -1
+
+
+def refused(exc: OSError) -> bool:
+    """A connect that found a socket file with no listener behind it (a stale node)."""
+    return exc.errno in (errno.ECONNREFUSED, errno.ENOENT)
