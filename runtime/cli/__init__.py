@@ -106,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "--foxglove=PORT, or put CONFIG first")
     run.add_argument("--gui", action="store_true", help="open the PyBullet window (sim driver)")
     run.add_argument("--interface", metavar="NAME",
-                     help="mit-can: python-can interface, e.g. socketcan (overrides "
-                     "driver.mit_can.interface; unset: python-can's own configuration)")
+                     help="mit-can: python-can interface, e.g. socketcan, or malc-local for "
+                     "malc emulate's motors (overrides driver.mit_can.interface and sets "
+                     "emulator = false; unset: python-can's own configuration)")
     run.add_argument("--channel", metavar="NAME",
                      help="mit-can: python-can channel, e.g. can0 (driver.mit_can.channel; "
                      "one bus only)")
@@ -198,27 +199,42 @@ def build_parser() -> argparse.ArgumentParser:
                          help="--once: seconds to wait for answers (default 1)")
 
     emulate = sub.add_parser(
-        "emulate", help="emulate the arm's MIT motors on a CAN bus",
+        "emulate", help="emulate the arm's MIT motors on CAN buses, in a process of their own",
         description=_wrap(
-            "Answer on a CAN bus as the arm's MIT-protocol motors would "
-            "(drivers/can/PROTOCOL.md), the PyBullet arm behind them, until SIGINT or SIGTERM. "
-            "A config with several buses is served on all of them, one arm behind every bus "
+            "Answer on CAN buses as the arm's MIT-protocol motors would "
+            "(drivers/can/PROTOCOL.md), the PyBullet arm behind them, until SIGINT or SIGTERM; "
+            "a malc run of the same config with --interface then drives them from another "
+            "process. The buses are malc-local (drivers/can/localbus/LOCAL_BUS.md: between the "
+            "processes of this host) unless the config or --interface names another. A config "
+            "with several buses is served on all of them, one arm behind every bus "
             "(--interface and --bitrate apply to each; --channel is refused)."
         ),
-        epilog="examples (need Linux vcan):\n"
-        "  malc emulate can-emulated --interface socketcan --channel vcan0\n"
-        "  malc emulate iiwa-can-emulated      # its two buses: socketcan vcan0 and vcan1\n",
+        epilog="examples:\n"
+        "  malc emulate can-emulated               # then: malc run can-emulated "
+        "--interface malc-local\n"
+        "  malc emulate iiwa-can-emulated          # its two buses, one arm behind them\n"
+        "  malc emulate can-emulated --mode realtime   # for a run with loop.clock = "
+        "\"realtime\"\n"
+        "  malc emulate can-emulated --interface socketcan --channel vcan0   # Linux vcan\n",
     )
     emulate.add_argument("config", nargs="?", metavar="CONFIG",
                          help="TOML file or packaged config name (default: default)")
     emulate.add_argument("--interface", metavar="NAME",
                          help="python-can interface (default: the config's, python-can's "
-                         "configuration, else socketcan)")
+                         "configuration, else malc-local)")
     emulate.add_argument("--channel", metavar="NAME",
                          help="python-can channel (default: the config's, python-can's, "
-                         "else vcan0; one bus only)")
+                         "else malc0, or vcan0 for another interface; one bus only)")
     emulate.add_argument("--bitrate", type=int, metavar="BIT/S",
                          help="bus bit rate (default: the config's, python-can's, else 1000000)")
+    emulate.add_argument("--mode", choices=("lockstep", "realtime"),
+                         help="lockstep: the arm steps when every command is in (malc-local "
+                         "only; for a lockstep run, --fast); realtime: its own clock "
+                         "(default: the config's emulator_mode on malc-local, else realtime)")
+    emulate.add_argument("--priority", type=int, metavar="N",
+                         help="SCHED_FIFO priority of the emulator, on the CPUs the loop does "
+                         "not use (default: the config's loop.realtime_priority; 0: normal "
+                         "scheduling)")
 
     check = sub.add_parser(
         "check", help="validate a config and estimate convergence (14)",

@@ -1,21 +1,34 @@
-"""``malc emulate [CONFIG] [--interface NAME --channel NAME]``: the arm's motors on CAN buses.
+"""``malc emulate [CONFIG] [--interface NAME --channel NAME] [--mode MODE] [--priority N]``: the
+arm's motors on CAN buses, in a process of their own.
 
-Runs the motor emulator (``drivers.can.emulator``) in real time as its own process, the arm's
-PyBullet physics behind it, until SIGINT or SIGTERM; a ``malc run`` with the ``mit-can`` driver
-and ``emulator = false`` then drives it as it would drive real motors. The bus is
+Runs the motor emulator (``drivers.can.emulator``), the arm's PyBullet physics behind it, until
+SIGINT or SIGTERM; a ``malc run`` of the same config with ``--interface`` (the ``mit-can``
+driver with ``emulator = false``) then drives it as it would drive real motors. The bus is
 ``--interface``/``--channel``/``--bitrate``, else the config's when it names a real interface,
-else python-can's own configuration (``CAN_INTERFACE``, ``~/.canrc``, ...), else ``socketcan`` on
-``vcan0`` (python-can's ``virtual`` bus does not cross processes, so it is never a default).
-Setting up vcan on Linux::
+else python-can's own configuration (``CAN_INTERFACE``, ``~/.canrc``, ...), else ``malc-local``
+(``drivers.can.localbus``: buses between the processes of this host) on the config's channel.
+python-can's ``virtual`` bus does not cross processes, so it is never a default. On Linux
+hosts with vcan, ``--interface socketcan --channel vcan0`` serves real socketcan buses::
 
     sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
+
+``--mode`` is the config's ``emulator_mode`` unless given: ``lockstep`` (the arm steps when
+every motor on every bus has its tick's command; a run in lockstep, ``--fast``, is then
+deterministic) needs ``malc-local``, whose lockstep node acknowledges each frame it answered
+before the driver's ``send`` returns; ``realtime`` (the emulator's own clock, for a run with
+``loop.clock = "realtime"``) works on any bus and is the default on the others.
+
+Motor firmware answers in microseconds whatever else the host does; the emulator process asks
+for SCHED_FIFO at ``--priority`` (default the config's ``loop.realtime_priority``; 0: normal
+scheduling) on the CPUs the loop does not use (``realtime_emulator``), and says what it got.
 
 A config with several buses (``[[driver.mit_can.buses]]``) is served on all of them at once,
 one arm behind every bus (``drivers.can.emulator.SharedArm``), each motor geared to its joint
 as the config's mapping says. Each bus is its table's interface and channel when it names a
-real interface, else ``socketcan`` on ``vcan0``, ``vcan1``, ... in the buses' order;
-``--interface`` and ``--bitrate`` apply to every bus, and ``--channel``, which names one bus,
-is refused (exit 2). A bus that cannot be opened is a one-line error, exit 2.
+real interface, else ``malc-local`` on its channel (default ``malc0``, ``malc1``, ...), or with
+another ``--interface`` the channels ``vcan0``, ``vcan1``, ...; ``--interface`` and
+``--bitrate`` apply to every bus, and ``--channel``, which names one bus, is refused (exit 2).
+A bus that cannot be opened is a one-line error, exit 2.
 """
 
 from __future__ import annotations
@@ -24,6 +37,7 @@ import argparse
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from runtime.config import RunConfig, load_config
@@ -33,8 +47,11 @@ from runtime.errors import EXIT_INTERRUPTED, EXIT_OK, BadInput
 if TYPE_CHECKING:
     from drivers.can.config import MitCanConfig
 
-DEFAULT_INTERFACE = "socketcan"
-DEFAULT_CHANNEL = "vcan0"
+DEFAULT_INTERFACE = "malc-local"
+DEFAULT_CHANNEL = "malc0"
+VCAN_CHANNEL = "vcan0"
+IN_PROCESS = ("", "virtual", "malc-emulator")
+"""Interfaces a config may name that no other process can reach."""
 
 
 def can_settings(config: RunConfig) -> MitCanConfig:
@@ -50,14 +67,15 @@ def bus_of(
 ) -> tuple[str, str, int]:
     """The interface, channel and bit rate to emulate on (see the module docstring): the command
     line's, else the config's when it names a bus other processes can reach, else python-can's
-    own configuration, else socketcan on vcan0 at 1 Mbit/s."""
+    own configuration, else malc-local on the config's channel (``malc0`` if it names none) at
+    1 Mbit/s; another interface without a channel is on vcan0."""
     import can
 
     from drivers.can.config import DEFAULT_BITRATE
     from drivers.can.driver import python_can_config
 
     mc = can_settings(config)
-    named = mc.interface not in ("", "virtual")  # python-can's virtual bus is in-process only
+    named = mc.interface not in IN_PROCESS
     given = {key: value for key, value in (
         ("interface", interface or (mc.interface if named else "")),
         ("channel", channel or (mc.channel if named else "")),
@@ -66,11 +84,12 @@ def bus_of(
         found = python_can_config(given)
     except can.CanInterfaceNotImplementedError as exc:
         raise BadInput(f"emulate: cannot use interface {given['interface']!r}: {exc}") from exc
-    if interface is None and found.get("interface") == "virtual":  # python-can's: same reason
+    if interface is None and found.get("interface") in IN_PROCESS[1:]:  # same reason
         found.pop("interface")
         found.pop("channel", None)
-    return (str(found.get("interface") or DEFAULT_INTERFACE),
-            str(found.get("channel") or DEFAULT_CHANNEL),
+    chosen = str(found.get("interface") or DEFAULT_INTERFACE)
+    default = (mc.channel or DEFAULT_CHANNEL) if chosen == DEFAULT_INTERFACE else VCAN_CHANNEL
+    return (chosen, str(found.get("channel") or default),
             int(found.get("bitrate") or DEFAULT_BITRATE))
 
 
@@ -79,7 +98,8 @@ def buses_of(
 ) -> list[tuple[str, str, int]]:
     """The interface, channel and bit rate of every bus to emulate on: ``bus_of``'s for a
     one-bus config; with several buses, each bus's own when it names a bus other processes can
-    reach, else ``socketcan`` on ``vcan<i>`` (module docstring)."""
+    reach, else malc-local on its channel (``malc<i>`` if it names none), or another
+    ``interface`` on ``vcan<i>`` (module docstring)."""
     from drivers.can.config import DEFAULT_BITRATE
 
     mc = can_settings(config)
@@ -92,13 +112,28 @@ def buses_of(
         )
     found = []
     for i, bus in enumerate(mc.buses):
-        named = bus.interface not in ("", "virtual")
-        found.append((
-            interface or (bus.interface if named else DEFAULT_INTERFACE),
-            bus.channel if named and bus.channel else f"{DEFAULT_CHANNEL[:-1]}{i}",
-            int(bitrate or bus.bitrate or DEFAULT_BITRATE),
-        ))
+        named = bus.interface not in IN_PROCESS
+        chosen = interface or (bus.interface if named else DEFAULT_INTERFACE)
+        if named and bus.channel or chosen == DEFAULT_INTERFACE:
+            on = bus.channel or f"{DEFAULT_CHANNEL[:-1]}{i}"
+        else:
+            on = f"{VCAN_CHANNEL[:-1]}{i}"
+        found.append((chosen, on, int(bitrate or bus.bitrate or DEFAULT_BITRATE)))
     return found
+
+
+def mode_of(config: RunConfig, buses: list[tuple[str, str, int]], mode: str | None) -> str:
+    """The emulator's mode: ``mode``, else the config's ``emulator_mode`` on malc-local buses
+    and ``realtime`` on others; lockstep on any other bus is a ``BadInput``."""
+    local = all(interface == DEFAULT_INTERFACE for interface, _, _ in buses)
+    chosen = mode or (can_settings(config).emulator_mode if local else "realtime")
+    if chosen == "lockstep" and not local:
+        other = next(f"{i}:{c}" for i, c, _ in buses if i != DEFAULT_INTERFACE)
+        raise BadInput(
+            f"emulate: --mode lockstep needs interface {DEFAULT_INTERFACE} on every bus, not "
+            f"{other}: only there does the driver's send wait for the emulator's answer"
+        )
+    return chosen
 
 
 def serve(
@@ -109,13 +144,15 @@ def serve(
     *,
     on_ready: Any = None,
     bitrate: int | None = None,
+    mode: str = "realtime",
 ) -> dict[str, int]:
-    """Emulate the config's motors on ``interface:channel`` in real time until ``stop`` is set
-    (a one-bus config; ``serve_buses`` for several). Returns the emulator's counters.
+    """Emulate the config's motors on ``interface:channel`` until ``stop`` is set (a one-bus
+    config; ``serve_buses`` for several). Returns the emulator's counters.
     ``on_ready(emulator)`` is called once it answers."""
     mc = can_settings(config)
     stats = serve_buses(config, [(interface, channel, bitrate or mc.bitrate or 0)], stop,
-                        on_ready=(lambda emulators: on_ready(emulators[0])) if on_ready else None)
+                        on_ready=(lambda emulators: on_ready(emulators[0])) if on_ready else None,
+                        mode=mode)
     return stats[0]
 
 
@@ -125,11 +162,18 @@ def serve_buses(
     stop: threading.Event,
     *,
     on_ready: Any = None,
+    mode: str = "realtime",
+    start: Sequence[float] = (),
 ) -> list[dict[str, int]]:
     """Emulate the config's motors on ``buses`` (``(interface, channel, bitrate)`` per bus, in
-    the config's bus order) in real time until ``stop`` is set, one arm behind all of them.
+    the config's bus order) in ``mode`` until ``stop`` is set, one arm behind all of them,
+    placed at ``start`` (the task's first pose, as ``malc run``'s in-process emulator places
+    it; default the arm's own).
 
-    Returns each bus's emulator's counters. ``on_ready(emulators)`` is called once they answer.
+    In lockstep the malc-local buses are opened as lockstep nodes (``drivers.can.localbus``):
+    each frame is acknowledged once answered, so the driver's ``send`` returns with the replies
+    queued. Returns each bus's emulator's counters. ``on_ready(emulators)`` is called once
+    they answer.
     """
     import can
 
@@ -142,14 +186,18 @@ def serve_buses(
     opened: list[can.BusABC] = []
     try:
         for interface, channel, bitrate in buses:
+            extra: dict[str, Any] = {"lockstep": True} if mode == "lockstep" else {}
             try:
                 opened.append(can.Bus(interface=interface, channel=channel,
-                                      bitrate=bitrate or None))
+                                      bitrate=bitrate or None, **extra))
             except (can.CanError, OSError, ValueError, ImportError) as exc:
                 raise BadInput(
                     f"emulate: cannot open CAN bus {interface}:{channel}: {exc}"
                 ) from exc
-        arm = shared_arm(mc, emulator_plant(config, mc)(), mode="realtime")
+        # In real time the arm is parked while no run drives it (SharedArm): it waits for
+        # runs as long as it serves, and an undamped arm would swing all that while.
+        arm = shared_arm(mc, emulator_plant(config, mc, start)(), mode=mode,
+                         park=mode == "realtime")
     except BaseException:
         for bus in opened:
             bus.shutdown()
@@ -157,7 +205,7 @@ def serve_buses(
     emulators = []
     try:
         for b, bus in enumerate(opened):
-            emulators.append(bus_emulator_for(mc, arm, b, bus, mode="realtime").start())
+            emulators.append(bus_emulator_for(mc, arm, b, bus, mode=mode).start())
         if on_ready is not None:
             on_ready(emulators)
         while not stop.wait(0.2):
@@ -172,9 +220,66 @@ def serve_buses(
     return [dict(vars(emulator.stats)) for emulator in emulators]
 
 
+def realtime_emulator(priority: int, loop_cpu: int = -1) -> str:
+    """Ask SCHED_FIFO ``priority`` for this thread and the emulator threads it starts next
+    (they inherit it), on the CPUs other than the loop's (``loop.cpu``, -1: the last), so
+    replies are not queued behind a busy host's other work nor behind the loop's own spin;
+    what was obtained, for the ready line. 0: neither (normal scheduling, any CPU).
+
+    The garbage collector stays on: the process serves for days, and only its threads'
+    waits (no spinning) run at that priority."""
+    import os
+
+    said: list[str] = []
+    if priority <= 0:
+        return "normal scheduling"
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            loop = cpus[-1] if loop_cpu < 0 else loop_cpu
+            others = [c for c in cpus if c != loop]
+            if others and len(cpus) > 1:
+                os.sched_setaffinity(0, others)
+                said.append(f"CPU {','.join(map(str, others))}")
+        except (OSError, ValueError) as exc:
+            said.append(f"CPU affinity refused ({getattr(exc, 'strerror', None) or exc})")
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            said.insert(0, f"SCHED_FIFO {priority}")
+        except OSError as exc:
+            said.insert(0, f"SCHED_FIFO refused ({exc.strerror or exc}): normal scheduling")
+    return ", ".join(said) or "normal scheduling"
+
+
+def run_hint(name: str, config: RunConfig, buses: list[tuple[str, str, int]], mode: str) -> str:
+    """The ``malc run`` command line that drives what is served (printed when it is ready)."""
+    mc = can_settings(config)
+    words = ["malc", "run", name]
+    interfaces = sorted({interface for interface, _, _ in buses})
+    if len(interfaces) == 1:
+        words += ["--interface", interfaces[0]]
+    channels = [channel for _, channel, _ in buses]
+    configured = [bus.channel for bus in mc.bus_list()]
+    note = ""
+    if not mc.buses and channels != configured:
+        words += ["--channel", channels[0]]
+    elif mc.buses and channels != configured:
+        note = f" (each bus's channel in the config: {', '.join(channels)})"
+    if mode == "lockstep" and config.loop.clock != "lockstep":
+        words.append("--fast")
+    if mode == "realtime" and config.loop.clock == "lockstep":
+        note += ' (with loop.clock = "realtime" in the config)'
+    return " ".join(words) + note
+
+
 def main(args: argparse.Namespace) -> int:
+    from runtime.paths import desired_path
+
     config = load_config(args.config)
     buses = buses_of(config, args.interface, args.channel, args.bitrate)
+    mode = mode_of(config, buses, getattr(args, "mode", None))
+    start = desired_path(config).start.tolist()
     stop = threading.Event()
     stopped_by: list[int] = []
 
@@ -184,22 +289,30 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    priority = config.loop.realtime_priority if args.priority is None else args.priority
+    if priority < 0 or priority > 99:
+        raise BadInput(f"emulate: --priority: {priority} is outside 0..99")
+    scheduling = realtime_emulator(priority, config.loop.cpu)
     mc = can_settings(config)
     models = iter(mc.models)
     described = []
     for (interface, channel, _), bus in zip(buses, mc.bus_list(), strict=True):
         motors = ", ".join(f"{m} ({next(models, '?')})" for m in bus.motor_ids)
         described.append(f"motors {motors} on {interface}:{channel}")
+    timing = ("lockstep (the arm steps when every motor has its tick's command)"
+              if mode == "lockstep" else f"real time at {config.loop.rate_hz:g} Hz")
 
     def ready(emulators: object) -> None:
         print(
             f"malc emulate: {'; '.join(described)}, replies on "
-            f"0x{mc.host_id:03X}, real time at {config.loop.rate_hz:g} Hz; Ctrl-C to stop",
+            f"0x{mc.host_id:03X}, {timing}, {scheduling}; Ctrl-C to stop",
             file=sys.stderr,
             flush=True,
         )
+        hint = run_hint(args.config or "default", config, buses, mode)
+        print(f"malc emulate: drive them with: {hint}", file=sys.stderr, flush=True)
 
-    stats = serve_buses(config, buses, stop, on_ready=ready)
+    stats = serve_buses(config, buses, stop, on_ready=ready, mode=mode, start=start)
     print(
         f"malc emulate: stopped after {stats[0]['ticks']} ticks, "
         f"{sum(s['frames'] for s in stats)} frames, {sum(s['replies'] for s in stats)} replies",

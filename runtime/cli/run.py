@@ -24,6 +24,7 @@ import orjson
 
 from drivers import get_driver
 from runtime.config import RunConfig, load_config
+from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
 from runtime.control.preflight import TaskRefused, preflight
 from runtime.control.sequencer import RunResult, Sequencer
@@ -63,7 +64,9 @@ def configure(args: argparse.Namespace) -> RunConfig:
 
 def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
     """``--interface``, ``--channel``, ``--bitrate`` over ``[driver.mit_can]`` (also on a
-    resumed run: the arm may be on another adapter now)."""
+    resumed run: the arm may be on another adapter now). ``--interface`` names the bus to
+    drive, so the in-process emulator is off (``emulator = false``) unless it is
+    ``malc-emulator``, the emulator's own."""
     bus = {key: value for key in ("interface", "channel", "bitrate")
            if (value := getattr(args, key, None)) is not None}
     if not bus:
@@ -77,9 +80,13 @@ def with_bus_flags(config: RunConfig, args: argparse.Namespace) -> RunConfig:
     from drivers.can.driver import with_bus_override
 
     mc = with_bus_override(config.driver.settings, **bus)  # several buses: see its docstring
+    emulated = {} if bus.get("interface", "malc-emulator") == "malc-emulator" else {
+        "driver.mit_can.emulator": False}
     if not mc.buses:
-        return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()})
-    return config.replace(**{"driver.mit_can.buses": [dataclasses.asdict(b) for b in mc.buses]})
+        return config.replace(**{f"driver.mit_can.{key}": value for key, value in bus.items()},
+                              **emulated)
+    return config.replace(**{"driver.mit_can.buses": [dataclasses.asdict(b) for b in mc.buses]},
+                          **emulated)
 
 
 def new_run_id(root: Path, arm: str) -> str:
@@ -475,6 +482,7 @@ def drive(
     try:
         # Leaving the ``with`` closes the driver on every path, which leaves the arm safe.
         with driver:
+            check_lockstep_buses(sequencer.config, driver)
             driver.enable()
             try:
                 assert decision.plan is not None

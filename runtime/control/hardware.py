@@ -141,6 +141,26 @@ def start_emulator(
     return dataclasses.replace(mc, buses=buses)
 
 
+def check_lockstep_buses(config: RunConfig, driver: Driver) -> None:
+    """A lockstep loop needs motors that step with it. On a ``malc-local`` bus with motors on
+    it (another process's), one of them must be a lockstep node (``malc emulate`` in
+    lockstep): else they run on their own clock and a loop that does not wait would outrun
+    them. A ``ConfigError`` naming the bus, before the driver enables (exit 2)."""
+    if config.loop.clock != "lockstep":
+        return
+    from drivers.can.localbus import LocalBus
+
+    for bus in getattr(driver, "can_buses", ()):
+        inner = getattr(bus, "bus", bus)  # the frame log's RecordingBus wraps the bus
+        if isinstance(inner, LocalBus) and inner.nodes and not any(
+                lockstep for *_, lockstep in inner.nodes):
+            raise ConfigError(
+                f"loop.clock: 'lockstep' on malc-local:{inner.channel_name}, whose motors run "
+                "on their own clock (malc emulate --mode realtime): serve them with --mode "
+                "lockstep, or run with loop.clock = 'realtime'"
+            )
+
+
 def build_driver(
     config: RunConfig, *, gui: bool = False, start: Sequence[float] = ()
 ) -> Driver:

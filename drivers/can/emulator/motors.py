@@ -175,14 +175,21 @@ class SharedArm:
 
     ``joints_of[b]`` is the slice of joints bus ``b`` drives (the driver's joint order: the
     buses' motors in turn). The plant is closed when every view is.
+
+    ``park``: while no motor on any bus is in motor mode the arm holds still where it is, at
+    rest (as joints with holding brakes do), instead of falling and, undamped, swinging for
+    ever; ``malc emulate`` parks its real-time arm, which waits for runs for hours.
     """
 
     def __init__(
-        self, plant: Plant, mapping: JointMapping, joints_of: Sequence[slice], *, mode: str
+        self, plant: Plant, mapping: JointMapping, joints_of: Sequence[slice], *, mode: str,
+        park: bool = False,
     ) -> None:
         self.plant = plant
         self.mapping = mapping
         self.mode = mode
+        self.park = park
+        self.parked = False
         self.period = float(plant.period)
         n = mapping.joints
         self._command = np.zeros((5, n))
@@ -212,6 +219,14 @@ class SharedArm:
 
     def _step(self) -> None:
         self._ready.clear()
+        if self.park and not any(view.driving for view in self.views):
+            if not self.parked:
+                self.parked = True
+                self.plant.reset_state(self._q.copy(), np.zeros_like(self._qd))
+                self.plant.read(self._q, self._qd, self._tau)
+            self.ticks += 1
+            return
+        self.parked = False
         c = self._command
         self.plant.step(c[0], c[1], c[2], c[3], c[4])
         self.plant.read(self._q, self._qd, self._tau)
@@ -264,6 +279,7 @@ class BusView:
         self.index = index
         self.joints = joints
         self.period = arm.period
+        self.driving = False  # a motor of this bus is in motor mode (its emulator says)
 
     def reset_state(self, q: np.ndarray, qd: np.ndarray) -> None:
         self.arm._reset(self.index, np.asarray(q, float), np.asarray(qd, float))
@@ -680,7 +696,10 @@ class MotorEmulator:
 
     def _command_plant(self) -> None:
         active = self._active
-        np.multiply(self._command, self._mode_mask(), out=active)
+        mask = self._mode_mask()
+        if self._view is not None:
+            self._view.driving = bool(mask.any())
+        np.multiply(self._command, mask, out=active)
         np.add(active[0], self._zero_offset, out=self._q_ref)
         self.plant.step(self._q_ref, active[1], active[2], active[3], active[4])
 
@@ -773,14 +792,16 @@ def bus_faults(settings: MitCanConfig, b: int) -> EmulatorFaults | None:
     return faults if faults.bus in (0, b + 1) else None
 
 
-def shared_arm(settings: MitCanConfig, plant: Plant, *, mode: str | None = None) -> SharedArm:
+def shared_arm(
+    settings: MitCanConfig, plant: Plant, *, mode: str | None = None, park: bool = False
+) -> SharedArm:
     """The arm behind every bus of ``settings``, with its joint mapping (``SharedArm``)."""
     joints_of, start = [], 0
     for bus in settings.bus_list():
         joints_of.append(slice(start, start + len(bus.motor_ids)))
         start += len(bus.motor_ids)
     mapping = JointMapping.of(settings, start)
-    return SharedArm(plant, mapping, joints_of, mode=mode or settings.emulator_mode)
+    return SharedArm(plant, mapping, joints_of, mode=mode or settings.emulator_mode, park=park)
 
 
 def bus_emulator_for(

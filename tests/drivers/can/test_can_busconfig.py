@@ -101,13 +101,14 @@ def test_a_real_bus_named_nowhere_is_one_line_saying_where_to_name_it(canless):
 
 def test_emulate_takes_python_cans_bus_but_never_an_in_process_one(canless):
     config = unnamed()
-    assert bus_of(config, None, None) == ("socketcan", "vcan0", 1_000_000)
+    # Nothing named: malc-local (between processes), on the emulated default channel.
+    assert bus_of(config, None, None) == ("malc-local", "malc0", 1_000_000)
     canless.setenv("CAN_INTERFACE", "socketcan")
     canless.setenv("CAN_CHANNEL", "vcan3")
     assert bus_of(config, None, None) == ("socketcan", "vcan3", 1_000_000)
     assert bus_of(config, None, "vcan9", 500_000) == ("socketcan", "vcan9", 500_000)
     canless.setenv("CAN_INTERFACE", "virtual")  # python-can's virtual bus is in-process only
-    assert bus_of(config, None, None)[:2] == ("socketcan", "vcan0")
+    assert bus_of(config, None, None)[:2] == ("malc-local", "malc0")
 
 
 def test_run_flags_name_the_bus_and_the_header_says_which(tmp_path):

@@ -368,8 +368,12 @@ def test_serve_buses_answers_a_driver_on_several_buses_with_one_arm():
 
 def test_emulate_picks_a_bus_per_config_bus_and_refuses_channel():
     cfg = load_config("iiwa-can-emulated")
-    assert buses_of(cfg, None, None) == [("socketcan", "vcan0", 1_000_000),
-                                         ("socketcan", "vcan1", 1_000_000)]
+    # malc-local on the config's own channels (the ones a run with --interface malc-local
+    # opens); another interface on vcan<i>.
+    assert buses_of(cfg, None, None) == [("malc-local", "malc-iiwa-can0", 1_000_000),
+                                         ("malc-local", "malc-iiwa-can1", 1_000_000)]
+    assert buses_of(cfg, "socketcan", None) == [("socketcan", "vcan0", 1_000_000),
+                                                ("socketcan", "vcan1", 1_000_000)]
     assert buses_of(cfg, "virtual", None, 500_000) == [("virtual", "vcan0", 500_000),
                                                       ("virtual", "vcan1", 500_000)]
     with pytest.raises(BadInput, match=r"^emulate: --channel: the config has 2 buses"):

@@ -272,7 +272,11 @@ def test_emulate_serves_a_driver_until_stopped() -> None:
             "driver.mit_can.enable_timeout_ms": 5_000,
         }
     )
-    assert bus_of(config, None, None) == ("socketcan", "vcan0", 1_000_000)  # virtual: in-process
+    # The config's virtual bus is in-process only: malc-local on its channel, the one a run
+    # with --interface malc-local opens; another interface without a channel: vcan0.
+    assert bus_of(config, None, None) == (
+        "malc-local", config.driver.settings.channel, 1_000_000)
+    assert bus_of(config, "socketcan", None) == ("socketcan", "vcan0", 1_000_000)
     assert bus_of(config, "virtual", "x", 500_000) == ("virtual", "x", 500_000)
     stop, ready = threading.Event(), threading.Event()
     result: dict = {}
@@ -386,7 +390,8 @@ def test_emulate_process_answers_a_driver_over_vcan() -> None:
         pytest.skip("no socketcan vcan0 on this host")
     probe.shutdown()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "runtime", "emulate", "can-emulated"],
+        [sys.executable, "-m", "runtime", "emulate", "can-emulated", "--interface", "socketcan",
+         "--channel", "vcan0"],
         stderr=subprocess.PIPE,
         text=True,
     )
