@@ -35,7 +35,7 @@ from drivers.can.localbus.folder import (
     ChannelFolder,
     channels,
     check_channel,
-    is_lockstep,
+    flags_of,
     node_name,
     refused,
     runtime_folder,
@@ -48,6 +48,9 @@ BUFFER_BYTES = 1 << 20
 frames (a small frame costs about 768 bytes of kernel memory)."""
 JOIN_TIMEOUT_S = 5.0
 """The longest a node waits for the bus to join or leave."""
+BUS_WAIT_S = 5e-3
+"""The longest a frame waits for another node's fan-out (microseconds, unless that node was
+descheduled in it); then it goes out unsequenced rather than hold a real-time sender up."""
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 
@@ -55,20 +58,24 @@ _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 class _Peer:
     """One connection: to another node, or (``loop``) from this node to itself."""
 
-    __slots__ = ("sock", "fd", "pid", "name", "lockstep", "acked", "dropped", "handled",
-                 "told", "loop")
+    __slots__ = ("sock", "fd", "pid", "name", "lockstep", "own", "loop", "sent", "acked",
+                 "dropped", "received", "handled", "told")
 
     def __init__(self, sock: socket.socket, pid: int, name: str, lockstep: bool,
-                 loop: bool = False) -> None:
+                 own: bool = False, loop: bool = False) -> None:
         self.sock = sock
         self.fd = sock.fileno()
         self.pid = pid
         self.name = name
         self.lockstep = lockstep
+        self.own = own  # it receives its own frames: it merges two connections
         self.loop = loop
-        self.acked = 0  # the highest frame it acknowledged (it is a lockstep node)
+        # Frames counted per connection (each is in order), for the acknowledgements:
+        self.sent = 0  # frames given to it
+        self.acked = 0  # of those, how many it acknowledged handled (it is a lockstep node)
         self.dropped = 0  # frames it could not be given since the last one it was
-        self.handled = 0  # we are a lockstep node: the last of its frames we returned
+        self.received = 0  # frames it gave us
+        self.handled = 0  # we are a lockstep node: of those, how many we returned (or dropped)
         self.told = 0  # ... and acknowledged
 
 
@@ -119,15 +126,18 @@ class LocalBus(can.BusABC):
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._lock = threading.Lock()  # the connections, the pending frames, the counters
         self._peers: dict[int, _Peer] = {}
-        self._pending: list[tuple[int, int, can.Message, _Peer]] = []  # by sequence number
+        # Frames read, in the bus's order: (seq, 0 or 1 if unsequenced: after frame seq,
+        # arrival, message or None if not for us, the connection, its count on that one).
+        self._pending: list[tuple[int, int, int, can.Message | None, _Peer, int]] = []
         self._order = itertools.count()
-        self._seen = 0  # the highest sequence number read
+        self._top = 0  # the highest place read (a frame's number, or the one it goes after)
         self._confirmed = 0  # every frame up to it that this node gets has been read
         self._overruns = 0
+        self._unsequenced = 0
         self._woken = False  # a wake message is on the loop connection
         self._closed = False
         self._folder = ChannelFolder(runtime_folder(runtime_dir), name)
-        self._own = node_name(self.lockstep)
+        self._own = node_name(self.lockstep, self.receive_own_messages)
         self._epoll = select.epoll()
         rx, tx = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         for sock in (rx, tx):
@@ -160,7 +170,8 @@ class LocalBus(can.BusABC):
             self._listener.listen(128)
             self._listener.setblocking(False)
             self._epoll.register(self._listener.fileno(), select.EPOLLIN)
-            hello = wire.pack_hello(os.getpid(), self._own, self.lockstep)
+            hello = wire.pack_hello(os.getpid(), self._own, self.lockstep,
+                                    self.receive_own_messages)
             for name in folder.nodes():
                 if name == self._own:
                     continue
@@ -177,7 +188,7 @@ class LocalBus(can.BusABC):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
                 sock.send(hello)
                 pid = int(name.split("-", 1)[0]) if name.split("-", 1)[0].isdigit() else 0
-                self._add(_Peer(sock, pid, name, is_lockstep(name)))
+                self._add(_Peer(sock, pid, name, *flags_of(name)))
             folder.count_member()
             self._members = folder.members
         finally:
@@ -194,30 +205,26 @@ class LocalBus(can.BusABC):
             peer.sock.close()
 
     def _admit(self) -> None:
-        """Accept the nodes that joined since we last looked (hold the bus: their hello is
-        there, since a node joins holding it)."""
+        """Accept the nodes that connected since we last looked. Their hello (who they are:
+        lockstep, receiving their own frames) is the first message on the connection, read in
+        its turn; until then they are plain nodes."""
+        self._members = self._folder.members
         while True:
             try:
                 conn, _ = self._listener.accept()
             except OSError:
                 break
             conn.setblocking(False)
-            try:
-                pid, name, lockstep = wire.unpack_hello(conn.recv(wire.MAX_MESSAGE))
-            except (OSError, ValueError):
-                conn.close()
-                continue
             conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
-            self._add(_Peer(conn, pid, name, lockstep))
-        self._members = self._folder.members
+            peer = _Peer(conn, 0, "?", False)
+            self._add(peer)
+            self._read(peer, False)  # its hello, there unless it is still joining
 
     def _check_members(self) -> None:
+        """Let in the nodes that joined since we last looked (the count is in shared memory:
+        reading it costs no system call)."""
         if self._folder.members != self._members:
-            self._folder.take(JOIN_TIMEOUT_S)
-            try:
-                self._admit()
-            finally:
-                self._folder.release()
+            self._admit()
 
     def shutdown(self) -> None:
         """Leave the channel: the others see this node's connections close; its socket file,
@@ -250,22 +257,33 @@ class LocalBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Put ``msg`` on the bus: to every other node (and to this one with
-        ``receive_own_messages``), stamped now. Waits only for the bus (another node's frame
-        going out: microseconds; ``timeout``, at least 1 ms) and, when lockstep nodes are on
-        the channel, for their acknowledgements (``lockstep_timeout``)."""
+        ``receive_own_messages``), stamped now. Never waits for a receiver (one whose queue is
+        full loses the frame) and at most ``BUS_WAIT_S`` for another node's frame going out;
+        when lockstep nodes are on the channel, it waits for their acknowledgements
+        (``lockstep_timeout``). ``timeout`` is not needed: nothing else waits."""
         if self._closed:
             raise can.CanOperationError(f"malc-local: {self.channel_name}: the bus is shut down")
         data = bytes(msg.data)
         self._check_frame(msg, data)
-        waiting: list[_Peer] = []
+        waiting: list[tuple[_Peer, int]] = []
         with self._lock:
             folder = self._folder
-            folder.take(timeout)
+            # Two nodes need no common order (each sees only the other's frames, in the order
+            # they were sent): no lock. With more, the frame takes the bus and its number in
+            # the one order, unless another node has held the bus too long: then it goes out
+            # unsequenced rather than wait (LOCAL_BUS.md, Order).
+            if folder.members != self._members:
+                self._admit()
+            alone = (len(self._peers) <= 1 and not self.receive_own_messages
+                     and not any(p.own for p in self._peers.values()))
+            sequenced = not alone and folder.try_take(BUS_WAIT_S)
             try:
-                if folder.members != self._members:
-                    self._admit()
-                seq = folder.next_sequence()
-                message = wire.pack_frame(msg, data, seq, time.time())
+                if sequenced:
+                    seq = folder.next_sequence()
+                else:
+                    seq = folder.last_sequence
+                    self._unsequenced += not alone
+                message = wire.pack_frame(msg, data, seq, time.time(), sequenced)
                 for peer in list(self._peers.values()):
                     out = message
                     if peer.dropped:
@@ -280,15 +298,17 @@ class LocalBus(can.BusABC):
                         self._remove(peer)  # gone (closed, killed)
                         continue
                     peer.dropped = 0
+                    peer.sent += 1
                     if peer.lockstep and not self.lockstep:
-                        waiting.append(peer)
+                        waiting.append((peer, peer.sent))
                 if self.receive_own_messages:
                     with contextlib.suppress(BlockingIOError):
                         self._loop_tx.send(message, _SEND_FLAGS)
             finally:
-                folder.release()
+                if sequenced:
+                    folder.release()
         if waiting:
-            self._wait_handled(waiting, seq)
+            self._wait_handled(waiting)
 
     def _check_frame(self, msg: can.Message, data: bytes) -> None:
         if msg.is_fd:
@@ -303,28 +323,29 @@ class LocalBus(can.BusABC):
         if not 0 <= msg.arbitration_id < (1 << (29 if msg.is_extended_id else 11)):
             raise ValueError(f"malc-local: identifier 0x{msg.arbitration_id:X} out of range")
 
-    def _wait_handled(self, peers: list[_Peer], seq: int) -> None:
-        """Until every lockstep node in ``peers`` acknowledged frame ``seq`` (or left); what
-        else comes meanwhile (their answers) is kept for ``recv``."""
+    def _wait_handled(self, waiting: list[tuple[_Peer, int]]) -> None:
+        """Until every lockstep node in ``waiting`` acknowledged the frames it was given up to
+        its count there (or left); what else comes meanwhile (their answers) is kept for
+        ``recv``."""
         end = time.monotonic() + self.lockstep_timeout
         while True:
             with self._lock:
                 self._pass()
-                waiting = [p for p in peers if p.acked < seq and p.fd in self._peers]
-                if not waiting:
+                late = [p for p, count in waiting if p.acked < count and p.fd in self._peers]
+                if not late:
                     if self._pending:
                         self._wake()
                     return
             remaining = end - time.monotonic()
             if remaining <= 0:
-                names = ", ".join(f"{p.name} (pid {p.pid})" for p in waiting)
+                names = ", ".join(f"{p.name} (pid {p.pid})" for p in late)
                 raise can.CanOperationError(
                     f"malc-local: {self.channel_name}: lockstep node {names} did not handle a "
                     f"frame within {self.lockstep_timeout:g} s"
                 )
             # Short waits: another thread of ours (a Notifier) may take the acknowledgement.
             with contextlib.suppress(OSError, ValueError):
-                select.select([p.sock for p in waiting], [], [], min(remaining, 0.002))
+                select.select([p.sock for p in late], [], [], min(remaining, 0.002))
 
     def _wake(self) -> None:
         """Make our descriptor readable while frames wait in ``_pending`` (asyncio, select)."""
@@ -365,21 +386,18 @@ class LocalBus(can.BusABC):
                 raise can.CanOperationError(f"malc-local: {self.channel_name}: {exc}") from exc
             if any(fd == self._listener.fileno() for fd, _ in events):
                 with self._lock:
-                    self._folder.take(JOIN_TIMEOUT_S)
-                    try:
-                        self._admit()
-                    finally:
-                        self._folder.release()
+                    self._admit()
             if not events:
                 return None, False
 
     def _take(self) -> can.Message | None:
         """The oldest frame read, if nothing older can still come."""
-        if self._pending and self._pending[0][0] <= self._confirmed:
-            seq, _, msg, source = heapq.heappop(self._pending)
-            if self.lockstep and not source.loop:
-                source.handled = seq
-            return msg
+        while self._pending and self._pending[0][0] <= self._confirmed:
+            _, _, _, msg, source, count = heapq.heappop(self._pending)
+            if source.handled < count:
+                source.handled = count
+            if msg is not None:
+                return msg
         return None
 
     def _tell_handled(self) -> None:
@@ -387,7 +405,7 @@ class LocalBus(can.BusABC):
         if not self.lockstep:
             return
         for peer in list(self._peers.values()):
-            if peer.handled > peer.told:
+            if peer.handled > peer.told and not peer.loop:
                 try:
                     peer.sock.send(wire.pack_ack(peer.handled), _SEND_FLAGS)
                     peer.told = peer.handled
@@ -405,7 +423,7 @@ class LocalBus(can.BusABC):
         before a pass over all connections began is complete after it (``_confirmed``).
         """
         self._check_members()
-        before = self._seen
+        before = self._top
         sources = len(self._peers) + (1 if self.receive_own_messages else 0)
         got = 0
         for peer in list(self._peers.values()):
@@ -414,7 +432,7 @@ class LocalBus(can.BusABC):
             got += self._read(self._loop, False)
         self._check_members()
         if sources == 1 and len(self._peers) + (1 if self.receive_own_messages else 0) == 1:
-            self._confirmed = self._seen  # one connection: its order is the bus's
+            self._confirmed = self._top  # one connection: its order is the bus's
         elif before > self._confirmed:
             self._confirmed = before
         return got
@@ -436,21 +454,30 @@ class LocalBus(can.BusABC):
             kind = message[0]
             if kind == wire.FRAME:
                 try:
-                    msg, seq, overruns = wire.unpack_frame(message, self.channel_name,
-                                                           is_rx=not peer.loop)
+                    msg, seq, sequenced, overruns = wire.unpack_frame(
+                        message, self.channel_name, is_rx=not peer.loop)
                 except ValueError:
                     continue
+                peer.received += 1
                 self._overruns += overruns
-                if seq > self._seen:
-                    self._seen = seq
-                if msg.is_fd and not self._fd_frames:
-                    continue  # not for a classic node, as on socketcan without CAN FD
-                heapq.heappush(self._pending, (seq, next(self._order), msg, peer))
+                if seq > self._top:
+                    self._top = seq
+                keep = msg if self._fd_frames or not msg.is_fd else None  # as socketcan
+                # An unsequenced frame (sent without the bus) goes right after the frame whose
+                # number it carries, the last placed when it went out.
+                heapq.heappush(self._pending, (seq, 0 if sequenced else 1, next(self._order),
+                                               keep, peer, peer.received))
                 got += 1
                 if one:
                     return got
             elif kind == wire.ACK:
                 peer.acked = max(peer.acked, wire.unpack_ack(message))
+            elif kind == wire.HELLO:
+                try:
+                    peer.pid, peer.name, peer.lockstep, peer.own = wire.unpack_hello(message)
+                except ValueError:
+                    self._remove(peer)  # another version of malc-local: not a node of ours
+                    return got
             elif kind == wire.WAKE:
                 self._woken = False
 
@@ -460,6 +487,12 @@ class LocalBus(can.BusABC):
         """Readable while ``recv`` has a frame, and once when a node joins (an epoll
         descriptor over the connections); ``recv(0)`` until None before waiting on it."""
         return self._epoll.fileno()
+
+    @property
+    def unsequenced(self) -> int:
+        """Frames this node sent without a place in the one order (another node held the
+        bus longer than ``BUS_WAIT_S``: three or more nodes only)."""
+        return self._unsequenced
 
     @property
     def overruns(self) -> int:

@@ -9,6 +9,7 @@ that is the bus.
                                         16 bytes, the frame sequence and the membership count
             <pid>-<hex>.sock            one listening socket per node (SOCK_SEQPACKET)
             <pid>-<hex>.L.sock          ... of a lockstep node (it acknowledges what it handled)
+            <pid>-<hex>.O.sock          ... of a node that receives its own frames (.LO both)
 
 A folder that exists but is not the user's own, or that others may open (mode & 0o077), is
 refused: a socket there could be anyone's. LOCAL_BUS.md has the design.
@@ -34,7 +35,6 @@ LOCK_NAME = "bus.lock"
 LOCK_SIZE = 16
 """The lock file's bytes: the last frame sequence number (u64) and the membership count (u64)."""
 SOCKET_SUFFIX = ".sock"
-LOCKSTEP_SUFFIX = ".L.sock"
 SUN_PATH_MAX = 107
 """Linux's ``sockaddr_un.sun_path`` holds 108 bytes with the terminating NUL."""
 CHANNEL_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -95,14 +95,18 @@ def check_channel(channel: object) -> str:
     return name
 
 
-def node_name(lockstep: bool) -> str:
-    """A node's socket file name: its process id and a random tag (``1234-9f3a01bc.sock``)."""
-    suffix = LOCKSTEP_SUFFIX if lockstep else SOCKET_SUFFIX
-    return f"{os.getpid()}-{os.urandom(4).hex()}{suffix}"
+def node_name(lockstep: bool, own: bool = False) -> str:
+    """A node's socket file name: its process id, a random tag and what it is
+    (``1234-9f3a01bc.L.sock``: lockstep; ``.O``: receives its own frames)."""
+    flags = ("L" if lockstep else "") + ("O" if own else "")
+    return f"{os.getpid()}-{os.urandom(4).hex()}{'.' + flags if flags else ''}{SOCKET_SUFFIX}"
 
 
-def is_lockstep(name: str) -> bool:
-    return name.endswith(LOCKSTEP_SUFFIX)
+def flags_of(name: str) -> tuple[bool, bool]:
+    """``(lockstep, own)`` of a node by its socket file's name."""
+    parts = name[: -len(SOCKET_SUFFIX)].split(".")
+    flags = parts[1] if len(parts) > 1 else ""
+    return "L" in flags, "O" in flags
 
 
 def channels(root: Path) -> list[str]:
@@ -125,7 +129,7 @@ class ChannelFolder:
         self.lock_path = self.path / LOCK_NAME
         self._fd = -1
         self._map: mmap.mmap | None = None
-        if len(os.fsencode(self.path / node_name(True))) + 8 > SUN_PATH_MAX:
+        if len(os.fsencode(self.path / node_name(True, True))) + 8 > SUN_PATH_MAX:
             raise can.CanInitializationError(
                 f"malc-local: {self.path} is too long for a socket address "
                 f"({SUN_PATH_MAX} bytes); use a shorter channel or runtime_dir"
@@ -162,37 +166,37 @@ class ChannelFolder:
 
     # -- the bus lock --------------------------------------------------------------------------
 
-    def take(self, timeout: float | None) -> None:
-        """Hold the bus: at once if free; else wait up to ``timeout`` (at least 1 ms; None:
-        forever) while another node sends, then ``CanOperationError``."""
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return
-        except BlockingIOError:
-            pass
-        if timeout is None:
-            fcntl.flock(self._fd, fcntl.LOCK_EX)
-            return
-        # Another node holds it for the few microseconds of its frame's fan-out: yield, then
-        # poll ever less often. A blocking flock cannot time out, and a node stopped while it
-        # holds the bus (a debugger, SIGSTOP) must not hang this one for ever.
-        end = time.monotonic() + max(timeout, 1e-3)
-        tries = 0
-        while True:
-            if tries < 50:
-                os.sched_yield()
-            else:
-                time.sleep(1e-4)
-            tries += 1
+    def take(self, timeout: float) -> None:
+        """Hold the bus, waiting up to ``timeout`` (to join or leave), else
+        ``CanOperationError``."""
+        if not self.try_take(timeout):
+            raise can.CanOperationError(
+                f"malc-local: {self.path.name}: another node has held the bus for "
+                f"{timeout:g} s (stopped while sending?)"
+            )
+
+    def try_take(self, wait_s: float) -> bool:
+        """Hold the bus if it is free within ``wait_s``; whether it was.
+
+        Another node holds it for the few microseconds of one frame's fan-out: a couple of
+        yields catch a holder on another CPU; then short sleeps, which let a holder that was
+        preempted on this CPU finish. A blocking flock could not time out, and a node stopped
+        while it holds the bus (a debugger, SIGSTOP) must not stop the others."""
+        for tries in range(1_000_000):
             try:
                 fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                return
+                return True
             except BlockingIOError:
-                if time.monotonic() > end:
-                    raise can.CanOperationError(
-                        f"malc-local: {self.path.name}: another node has held the bus for "
-                        f"{max(timeout, 1e-3) * 1e3:.0f} ms (stopped while sending?)"
-                    ) from None
+                pass
+            if tries == 0:
+                end = time.monotonic() + wait_s
+            elif time.monotonic() > end:
+                return False
+            if tries < 3:
+                os.sched_yield()
+            else:
+                time.sleep(5e-5)
+        return False
 
     def release(self) -> None:
         fcntl.flock(self._fd, fcntl.LOCK_UN)
@@ -203,6 +207,13 @@ class ChannelFolder:
         seq, members = _COUNTERS.unpack_from(self._map)
         _COUNTERS.pack_into(self._map, 0, seq + 1, members)
         return int(seq + 1)
+
+    @property
+    def last_sequence(self) -> int:
+        """The number of the last frame given its place, read without the bus held (a frame
+        that cannot wait for the bus goes out after it)."""
+        assert self._map is not None
+        return int(_COUNTERS.unpack_from(self._map)[0])
 
     @property
     def members(self) -> int:

@@ -3,15 +3,18 @@
 ::
 
     frame   b"F" flags:u8 dlc:u8 length:u8 id:u32 seq:u64 timestamp:f64 overruns:u32 data
-    ack     b"A" seq:u64                     a lockstep node handled every frame up to seq
+    ack     b"A" count:u64                   a lockstep node handled that many frames of this
+                                             connection
     hello   b"H" version:u8 flags:u8 pid:u32 name       first message of a new connection
     wake    b"W"                             from a node to itself: a frame is waiting
 
 Frame flags: 1 extended id, 2 remote, 4 error, 8 CAN FD, 16 bit rate switch, 32 error state
-indicator. ``seq`` numbers the frames of a channel in the one order every node sees them;
+indicator, 64 unsequenced. ``seq`` numbers the frames of a channel in the one order every node
+sees them; an unsequenced frame (sent without the bus: one of two nodes, or past a bus held too
+long) carries the number of the last frame placed when it was sent, and goes after it;
 ``timestamp`` is when it went on the bus (the sender's ``time.time()``); ``overruns`` counts
 the frames the sender could not give this node since the last one it did (its queue was full).
-Hello flags: 1 lockstep.
+Hello flags: 1 lockstep, 2 receives its own frames.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ ACK = ord("A")
 HELLO = ord("H")
 WAKE = ord("W")
 
-EXTENDED, REMOTE, ERROR, FD, BRS, ESI = 1, 2, 4, 8, 16, 32
-HELLO_LOCKSTEP = 1
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI, UNSEQUENCED = 1, 2, 4, 8, 16, 32, 64
+HELLO_LOCKSTEP, HELLO_OWN = 1, 2
 
 FRAME_HEADER = struct.Struct("<BBBBIQdI")
 ACK_FORMAT = struct.Struct("<BQ")
@@ -48,10 +51,12 @@ def frame_flags(msg: can.Message) -> int:
     )
 
 
-def pack_frame(msg: can.Message, data: bytes, seq: int, timestamp: float) -> bytearray:
+def pack_frame(msg: can.Message, data: bytes, seq: int, timestamp: float,
+               sequenced: bool = True) -> bytearray:
     """A frame's message with ``overruns`` 0 (``set_overruns`` patches it per receiver)."""
     out = bytearray(FRAME_HEADER.size + len(data))
-    FRAME_HEADER.pack_into(out, 0, FRAME, frame_flags(msg), msg.dlc, len(data),
+    flags = frame_flags(msg) | (0 if sequenced else UNSEQUENCED)
+    FRAME_HEADER.pack_into(out, 0, FRAME, flags, msg.dlc, len(data),
                            msg.arbitration_id, seq, timestamp, 0)
     out[FRAME_HEADER.size:] = data
     return out
@@ -63,8 +68,8 @@ def set_overruns(message: bytearray, overruns: int) -> None:
 
 def unpack_frame(
     message: bytes, channel: str, *, is_rx: bool = True
-) -> tuple[can.Message, int, int]:
-    """``(message, seq, overruns)``; ``ValueError`` if it is not a whole frame."""
+) -> tuple[can.Message, int, bool, int]:
+    """``(message, seq, sequenced, overruns)``; ``ValueError`` if it is not a whole frame."""
     if len(message) < FRAME_HEADER.size:
         raise ValueError("short frame")
     _, flags, dlc, length, arbitration_id, seq, timestamp, overruns = (
@@ -86,28 +91,28 @@ def unpack_frame(
         data=data,
         is_rx=is_rx,
     )
-    return msg, seq, overruns
+    return msg, seq, not flags & UNSEQUENCED, overruns
 
 
-def pack_ack(seq: int) -> bytes:
-    return ACK_FORMAT.pack(ACK, seq)
+def pack_ack(count: int) -> bytes:
+    return ACK_FORMAT.pack(ACK, count)
 
 
 def unpack_ack(message: bytes) -> int:
     return int(ACK_FORMAT.unpack_from(message)[1])
 
 
-def pack_hello(pid: int, name: str, lockstep: bool) -> bytes:
-    return HELLO_HEADER.pack(HELLO, VERSION, HELLO_LOCKSTEP if lockstep else 0,
-                             pid) + name.encode()
+def pack_hello(pid: int, name: str, lockstep: bool, own: bool) -> bytes:
+    flags = (HELLO_LOCKSTEP if lockstep else 0) | (HELLO_OWN if own else 0)
+    return HELLO_HEADER.pack(HELLO, VERSION, flags, pid) + name.encode()
 
 
-def unpack_hello(message: bytes) -> tuple[int, str, bool]:
-    """``(pid, name, lockstep)``; ``ValueError`` if it is not a hello of this version."""
+def unpack_hello(message: bytes) -> tuple[int, str, bool, bool]:
+    """``(pid, name, lockstep, own)``; ``ValueError`` if it is not a hello of this version."""
     if len(message) < HELLO_HEADER.size or message[0] != HELLO:
         raise ValueError("not a hello")
     _, version, flags, pid = HELLO_HEADER.unpack_from(message)
     if version != VERSION:
         raise ValueError(f"malc-local version {version}, this is {VERSION}")
-    return int(pid), message[HELLO_HEADER.size:].decode(errors="replace"), bool(
-        flags & HELLO_LOCKSTEP)
+    return (int(pid), message[HELLO_HEADER.size:].decode(errors="replace"),
+            bool(flags & HELLO_LOCKSTEP), bool(flags & HELLO_OWN))

@@ -85,17 +85,24 @@ def wait_for_nodes(bus: LocalBus, count: int, timeout: float = 60.0) -> None:
 
 
 SENDER = """
-import sys, can
+import sys, time, can
 bus = can.Bus(interface="malc-local", channel=sys.argv[1])
 print("ready", flush=True)
 sys.stdin.readline()
+unsequenced = []
 for i in range(int(sys.argv[3])):
+    time.sleep(0.0002)  # the three senders' frames interleave
+    before = bus.unsequenced
     bus.send(can.Message(arbitration_id=int(sys.argv[2]), data=i.to_bytes(2, "little"),
                          is_extended_id=False))
-print("done", flush=True)
+    if bus.unsequenced > before:
+        unsequenced.append(i)
+print("done", *unsequenced, flush=True)
 sys.stdin.readline()
 bus.shutdown()
 """
+"""Sends argv[3] frames on id argv[2] when told, then says ``done`` and which of them went out
+unsequenced (another sender held the bus over 5 ms: a loaded host)."""
 
 
 # -- one bus, several nodes ----------------------------------------------------------------------
@@ -145,8 +152,9 @@ def test_own_frames_come_back_with_receive_own_messages_in_their_place(channel):
 
 def test_frames_of_several_processes_reach_every_node_in_one_order(channel):
     """Three processes send at once; two nodes here and python-can's own logger in a process
-    of its own see the same frames in the same order, each sender's in the order it sent
-    them, stamped in that order."""
+    of its own see the same frames, each sender's in the order it sent them, and every frame
+    that got its place in the one order (all, but on a host loaded enough to deschedule a
+    sender inside its fan-out for 5 ms) in the same order."""
     count = 300
     seen = [can.Bus(interface="malc-local", channel=channel) for _ in range(2)]
     logger = subprocess.Popen(
@@ -162,8 +170,11 @@ def test_frames_of_several_processes_reach_every_node_in_one_order(channel):
             for proc in senders:
                 proc.stdin.write("go\n")
                 proc.stdin.flush()
-            for proc in senders:
-                assert proc.stdout.readline().strip() == "done"
+            unsequenced = set()
+            for k, proc in zip((1, 2, 3), senders, strict=True):
+                words = proc.stdout.readline().split()
+                assert words[0] == "done"
+                unsequenced |= {(k, int(i).to_bytes(2, "little")) for i in words[1:]}
             seen[0].send(frame(0x7FF))  # the end, for the logger
             orders = [[(m.arbitration_id, bytes(m.data)) for m in drain(bus)
                        if m.arbitration_id != 0x7FF] for bus in seen]
@@ -189,11 +200,18 @@ def test_frames_of_several_processes_reach_every_node_in_one_order(channel):
             logger.wait(30)
         for bus in seen:
             bus.shutdown()
-    assert len(orders[0]) == 3 * count
-    assert orders[0] == orders[1] == logged
-    for k in (1, 2, 3):
-        mine = [int.from_bytes(data, "little") for ident, data in orders[0] if ident == k]
-        assert mine == list(range(count))
+    assert len(orders[0]) == 3 * count, (len(orders[0]), len(orders[1]), len(logged))
+    assert sorted(orders[0]) == sorted(orders[1]) == sorted(logged), (
+        len(orders[0]), len(orders[1]), len(logged), set(orders[0]) ^ set(orders[1]),
+        set(orders[0]) ^ set(logged), sorted(unsequenced))
+    assert len(unsequenced) < count  # a few at most, on a loaded host
+    ordered = [[f for f in order if f not in unsequenced] for order in (orders[0], orders[1],
+                                                                         logged)]
+    assert ordered[0] == ordered[1] == ordered[2]
+    for order in (orders[0], orders[1], logged):
+        for k in (1, 2, 3):
+            mine = [int.from_bytes(data, "little") for ident, data in order if ident == k]
+            assert mine == list(range(count))
     # Interleaved, not one sender after another (they went out at once) - or the order would
     # be trivially the same everywhere.
     assert len({ident for ident, _ in orders[0][:count]}) > 1
@@ -351,23 +369,34 @@ def test_a_node_that_does_not_read_loses_frames_and_counts_them_and_nobody_waits
         idle.shutdown()
 
 
-def test_a_node_stopped_while_holding_the_bus_fails_the_others_sends_after_their_timeout(
-        channel):
-    a = LocalBus(channel)
-    b = LocalBus(channel)
+def test_a_node_stopped_while_holding_the_bus_holds_the_others_up_1_ms_at_most(channel):
+    """With three nodes a frame takes the bus for its place in the one order; a node frozen
+    while it holds the bus (a debugger, SIGSTOP) costs the others a millisecond, after which
+    their frames go out unsequenced. Two nodes never take it."""
+    a, b = LocalBus(channel), LocalBus(channel)
+    fd = os.open(os.path.join(a.folder, "bus.lock"), os.O_RDWR)
     try:
-        fd = os.open(os.path.join(a.folder, "bus.lock"), os.O_RDWR)
+        fcntl.flock(fd, fcntl.LOCK_EX)  # as a node frozen mid-send would
+        a.send(frame(1))
+        assert b.recv(5).arbitration_id == 1 and a.unsequenced == 0  # two nodes: no lock
+        fcntl.flock(fd, fcntl.LOCK_UN)  # joining needs the bus
+        c = LocalBus(channel)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)  # as a node frozen mid-send would
+            assert b.recv(0) is None and a.recv(0) is None  # both let c in
+            fcntl.flock(fd, fcntl.LOCK_EX)
             start = time.monotonic()
-            with pytest.raises(can.CanOperationError, match="held the bus for 50 ms"):
-                a.send(frame(1), timeout=0.05)
-            assert time.monotonic() - start >= 0.05
+            a.send(frame(2))
+            assert time.monotonic() - start < 5.0  # about 1 ms; a loaded host may stall more
+            assert a.unsequenced == 1
+            assert b.recv(5).arbitration_id == 2 and c.recv(5).arbitration_id == 2
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            a.send(frame(3))
+            assert a.unsequenced == 1
+            assert b.recv(5).arbitration_id == 3 and c.recv(5).arbitration_id == 3
         finally:
-            os.close(fd)
-        a.send(frame(2), timeout=0.05)
-        assert b.recv(5).arbitration_id == 2
+            c.shutdown()
     finally:
+        os.close(fd)
         a.shutdown()
         b.shutdown()
 
@@ -511,3 +540,25 @@ def test_the_default_folder_is_under_xdg_runtime_dir(channel, folder, monkeypatc
 def test_a_channel_that_cannot_be_a_folder_name_is_refused(name):
     with pytest.raises(can.CanInitializationError, match="letters, digits"):
         can.Bus(interface="malc-local", channel=name)
+
+
+def test_two_nodes_left_of_three_go_on_without_the_bus_and_lose_nothing(channel):
+    """Three nodes number their frames; once two are left they go on without the bus, their
+    frames placed after the last numbered one, which a node that joined since never saw."""
+    a, b, c = (LocalBus(channel) for _ in range(3))
+    try:
+        a.send(frame(1))  # numbered: three nodes
+        assert b.recv(5).arbitration_id == 1 and c.recv(5).arbitration_id == 1
+    finally:
+        b.shutdown()
+    d = LocalBus(channel)
+    c.shutdown()
+    try:
+        assert a.recv(0) is None  # a lets d in, sees c gone
+        for i in range(2, 5):
+            a.send(frame(i))  # two nodes now: after frame 1, which d never saw
+        assert [m.arbitration_id for m in drain(d)] == [2, 3, 4]
+        assert a.unsequenced == 0  # two nodes need no order: no place was lost
+    finally:
+        a.shutdown()
+        d.shutdown()
