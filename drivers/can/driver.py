@@ -15,8 +15,8 @@ replies are collected from all the buses until every motor has answered or the d
 ``reply_timeout_us`` after sending (and, past the deadline, what is already queued: a host
 stall does not make a reply late). With several buses none waits behind another: each is
 drained in turn, then all are waited on with ``select`` where every bus has a descriptor
-(socketcan), else one with replies due for at most ``POLL_S``. Faults name the motor and its
-bus (``motor 3 on socketcan:can1``).
+(socketcan, malc-local), else one with replies due for at most ``POLL_S``. Faults name the
+motor and its bus (``motor 3 on socketcan:can1``).
 A motor that did not answer is a missed reply (``missed_replies``); its last state is kept.
 More than ``max_missed`` consecutive misses of one motor is a ``DriverFault`` (watchdog), and
 so is a share of missed replies above ``max_late_fraction`` within ``late_window`` ticks (the
@@ -633,12 +633,15 @@ class MitCanDriver(Driver):
 
         One bus waiting (the only one, or the last with replies due) is waited on in
         ``recv``; several are drained in turn without blocking, then waited on together with
-        ``select`` where every bus has a descriptor (socketcan), else by a short ``recv`` on
-        the first of them (``POLL_S``), so no bus waits behind another for long."""
+        ``select`` where every bus has a descriptor (socketcan, malc-local), else by a short
+        ``recv`` on the first of them (``POLL_S``), so no bus waits behind another for long.
+        After a ``select`` only the buses it found readable are drained: asking the others
+        costs a system call each and finds nothing."""
         got = self._got
         buses = self._buses
         deadline = time.perf_counter() + timeout
         deadline_stamp = time.time() + timeout  # python-can's receive timestamps' clock
+        ready: set[int] | None = None  # the descriptors select found readable (None: all)
         while not all(got):
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
@@ -653,21 +656,26 @@ class MitCanDriver(Driver):
                 continue
             took = False
             for b in pending:
+                if ready is not None and b.fd not in ready:
+                    continue
                 while (msg := self._recv(b, 0.0)) is not None:
                     self._take(b, msg)
                     took = True
-            if took:
-                continue
             if self._selectable:
+                if took and all(got):
+                    break
+                pending = [b for b in pending if not all(got[b.joints])]
                 try:
-                    select.select([b.fd for b in pending], [], [], remaining)
+                    ready = set(select.select([b.fd for b in pending], [], [], remaining)[0])
                 except (OSError, ValueError) as exc:
                     raise DriverFault(f"mit-can: cannot wait on {self._where}: {exc}") from exc
-            else:
-                b = pending[0]
-                msg = self._recv(b, min(remaining, POLL_S))
-                if msg is not None:
-                    self._take(b, msg)
+                continue
+            if took:
+                continue
+            b = pending[0]
+            msg = self._recv(b, min(remaining, POLL_S))
+            if msg is not None:
+                self._take(b, msg)
         # Then what is already queued, without waiting: a reply stamped before the deadline
         # came in time and only the host was late to read it (a stall of this process, not
         # of the bus); one stamped after it is late (used as state, not counted for the

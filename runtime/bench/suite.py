@@ -13,6 +13,9 @@ Sections (each a function returning a dict of plain numbers):
 - ``logging`` and ``status``: the real-time loop with MCAP logging (or Zenoh status) on and
   off, side by side.
 - ``can``: per-tick round trip through python-can's virtual bus with 2 and 6 emulated motors.
+- ``can_process``: the same path with the emulated motors in a process of their own on
+  ``malc-local`` buses, beside the same motors in the driver's process, and the driver's own
+  CPU per tick (``runtime.bench.can_process``).
 - ``tick_cost_7``, ``lockstep_7``: the same two on a 7-joint arm (the packaged ``iiwa``, upright
   with gravity), and ``learning_update_7``: the learning update's time between trials (model
   inverse dynamics, filter, checks) for a 10 s trial at 1 kHz on that arm, with the URDF model's
@@ -103,6 +106,15 @@ TARGETS = (
     Target("can", "motors_7_buses_2.round_trip_us.p99",
            "CAN round trip p99, 7 motors on 2 buses, within the reply deadline", "<", 600.0,
            "us"),
+    *(target
+      for case, what in (("mit_2", "2 MIT motors"), ("mit_7_buses_2", "7 MIT motors on 2 buses"),
+                         ("cia402_2", "2 CiA 402 axes"))
+      for target in (
+          Target("can_process", f"{case}.own_process.round_trip_us.p99",
+                 f"CAN round trip p99, {what}, motors in their own process", "<", 600.0, "us"),
+          Target("can_process", f"{case}.own_process.missed_fraction",
+                 f"CAN missed replies, {what}, motors in their own process", "<", 0.001),
+      )),
     Target("tick_cost_7", "runtime_per_tick_us",
            "runtime's own work per tick, 7 joints (null driver)", "<", 15.0, "us"),
     Target("lockstep_7", "ratio_vs_bare_impedance",

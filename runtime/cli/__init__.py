@@ -290,6 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n"
         "  malc bench --quick    a few seconds per part\n"
         "  malc bench --json     every number, and the verdicts\n"
+        "  malc bench --section can_process   only the CAN path with the motors in their\n"
+        "                        own process, beside the same motors in the driver's\n"
         "  malc bench --soak     1000 lockstep trials on each two-link case (default, waypoints,\n"
         "                        can-emulated, paper-example-2, the perturbed plants)\n"
         "  malc bench --soak --soak-case panda --soak-trials 200\n"
@@ -298,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument("--quick", action="store_true", help="short runs (seconds, not minutes)")
+    bench.add_argument("--section", action="append", metavar="NAME",
+                       help="run only this section (repeatable): tick_cost, lockstep, loop, "
+                       "logging, status, foxglove, can, can_process, tick_cost_7, lockstep_7, "
+                       "learning_update_7")
     bench.add_argument("--soak", action="store_true",
                        help="the learning law's long runs instead: the packaged two-link arms "
                        "and plants unlike their model, N trials each in lockstep")

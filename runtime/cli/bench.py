@@ -1,4 +1,4 @@
-"""``malc bench [--json] [--quick] [--soak [--soak-trials N] [--soak-case NAME]]``.
+"""``malc bench [--json] [--quick] [--section NAME] [--soak [--soak-trials N] [--soak-case NAME]]``.
 
 The runtime's paths side by side.
 
@@ -11,6 +11,7 @@ the packaged 7-joint arms among them.
 Every comparison is measured in the same run, one right after the other, so the ratios hold on
 a shared machine where absolute numbers drift. ``--quick`` runs each part for a few seconds
 (a smoke check); the default runs the real-time loop for 60 s as the README's targets state.
+``--section NAME`` (repeatable) runs only the sections named.
 
 After the sections come the verdicts: every figure with a target (``runtime.bench.suite.TARGETS``),
 its value, and whether it met the target; a real-time figure that misses says whether the bare
@@ -47,13 +48,21 @@ def main(args: argparse.Namespace) -> int:
         "status": lambda: bench.bench_status(config, side_s),
         "foxglove": lambda: bench.bench_foxglove(config, side_s),
         "can": lambda: _can(can_s),
+        "can_process": lambda: _can_process(can_s, config),
         "tick_cost_7": lambda: bench.bench_tick_cost(seven, ticks),
         "lockstep_7": lambda: bench.bench_lockstep(seven, ticks),
         "learning_update_7": lambda: bench.bench_learning_update(seven, rounds=1 if args.quick
                                                                  else 3),
     }
+    chosen = getattr(args, "section", None) or list(sections)
+    unknown = [name for name in chosen if name not in sections]
+    if unknown:
+        from runtime.errors import BadInput
+
+        raise BadInput(f"--section: no section {unknown[0]!r} (known: {', '.join(sections)})")
     results: dict[str, Any] = {"quick": bool(args.quick)}
-    for name, run in sections.items():
+    for name in chosen:
+        run = sections[name]
         print(f"malc bench: {name} ...", file=sys.stderr, flush=True)
         results[name] = run()
         if not args.json:
@@ -114,6 +123,15 @@ def _can(seconds: float) -> dict[str, Any]:
     results = {f"motors_{n}": bench_can(n, seconds) for n in (2, 6)}
     results["motors_7_buses_2"] = bench_can(7, seconds, buses=2)
     return results
+
+
+def _can_process(seconds: float, config: Any) -> dict[str, Any]:
+    from runtime.bench.can_process import bench_can_process
+
+    # The motors in their own process beside the same motors in the driver's, alternating;
+    # the loop scheduled as malc run schedules it.
+    return bench_can_process(seconds, priority=config.loop.realtime_priority,
+                             cpu=config.loop.cpu)
 
 
 def format_section(name: str, data: object, indent: str = "  ") -> str:

@@ -20,7 +20,8 @@ before the driver's ``send`` returns; ``realtime`` (the emulator's own clock, fo
 
 Motor firmware answers in microseconds whatever else the host does; the emulator process asks
 for SCHED_FIFO at ``--priority`` (default the config's ``loop.realtime_priority``; 0: normal
-scheduling) on the CPUs the loop does not use (``realtime_emulator``), and says what it got.
+scheduling) on the CPUs the loop does not use (``runtime.control.hardware.emulator_scheduling``),
+and says what it got.
 
 A config with several buses (``[[driver.mit_can.buses]]``) is served on all of them at once,
 one arm behind every bus (``drivers.can.emulator.SharedArm``), each motor geared to its joint
@@ -41,7 +42,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from runtime.config import RunConfig, load_config
-from runtime.control.hardware import emulator_plant
+from runtime.control.hardware import emulator_plant, emulator_scheduling
 from runtime.errors import EXIT_INTERRUPTED, EXIT_OK, BadInput
 
 if TYPE_CHECKING:
@@ -220,38 +221,6 @@ def serve_buses(
     return [dict(vars(emulator.stats)) for emulator in emulators]
 
 
-def realtime_emulator(priority: int, loop_cpu: int = -1) -> str:
-    """Ask SCHED_FIFO ``priority`` for this thread and the emulator threads it starts next
-    (they inherit it), on the CPUs other than the loop's (``loop.cpu``, -1: the last), so
-    replies are not queued behind a busy host's other work nor behind the loop's own spin;
-    what was obtained, for the ready line. 0: neither (normal scheduling, any CPU).
-
-    The garbage collector stays on: the process serves for days, and only its threads'
-    waits (no spinning) run at that priority."""
-    import os
-
-    said: list[str] = []
-    if priority <= 0:
-        return "normal scheduling"
-    if hasattr(os, "sched_setaffinity"):
-        try:
-            cpus = sorted(os.sched_getaffinity(0))
-            loop = cpus[-1] if loop_cpu < 0 else loop_cpu
-            others = [c for c in cpus if c != loop]
-            if others and len(cpus) > 1:
-                os.sched_setaffinity(0, others)
-                said.append(f"CPU {','.join(map(str, others))}")
-        except (OSError, ValueError) as exc:
-            said.append(f"CPU affinity refused ({getattr(exc, 'strerror', None) or exc})")
-    if hasattr(os, "sched_setscheduler"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            said.insert(0, f"SCHED_FIFO {priority}")
-        except OSError as exc:
-            said.insert(0, f"SCHED_FIFO refused ({exc.strerror or exc}): normal scheduling")
-    return ", ".join(said) or "normal scheduling"
-
-
 def run_hint(name: str, config: RunConfig, buses: list[tuple[str, str, int]], mode: str) -> str:
     """The ``malc run`` command line that drives what is served (printed when it is ready)."""
     mc = can_settings(config)
@@ -292,7 +261,7 @@ def main(args: argparse.Namespace) -> int:
     priority = config.loop.realtime_priority if args.priority is None else args.priority
     if priority < 0 or priority > 99:
         raise BadInput(f"emulate: --priority: {priority} is outside 0..99")
-    scheduling = realtime_emulator(priority, config.loop.cpu)
+    scheduling = emulator_scheduling(priority, config.loop.cpu)
     mc = can_settings(config)
     models = iter(mc.models)
     described = []

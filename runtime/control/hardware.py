@@ -10,11 +10,13 @@ never the run configuration. This module is where the two meet:
   learner's, the reset's and the stop's gains and the torque limit against what the driver
   says it can carry. No I/O: ``malc check`` and ``malc run`` both call it before anything moves;
 - the in-process CAN motor emulator's plant: the simulated arm of ``[driver.sim]`` with the
-  motors' own torque ranges as its clamp (the command starts the emulator, not the driver).
+  motors' own torque ranges as its clamp (the command starts the emulator, not the driver),
+  and the scheduling a process of emulated motors asks for (``emulator_scheduling``).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -103,6 +105,38 @@ def emulator_plant(
         return PyBulletArm(arm, sim, torque_limit=torque)
 
     return make
+
+
+def emulator_scheduling(priority: int, loop_cpu: int = -1) -> str:
+    """Ask SCHED_FIFO ``priority`` for this thread and the emulator threads it starts next
+    (they inherit it), on the CPUs other than the loop's (``loop.cpu``, -1: the last), so
+    replies are not queued behind a busy host's other work nor behind the loop's own spin;
+    what was obtained, for the ready line. 0: neither (normal scheduling, any CPU). For a
+    process that emulates motors (``malc emulate``, the CAN bench's own-process motors).
+
+    The garbage collector stays on: the process serves for days, and only its threads'
+    waits (no spinning) run at that priority."""
+
+    said: list[str] = []
+    if priority <= 0:
+        return "normal scheduling"
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            loop = cpus[-1] if loop_cpu < 0 else loop_cpu
+            others = [c for c in cpus if c != loop]
+            if others and len(cpus) > 1:
+                os.sched_setaffinity(0, others)
+                said.append(f"CPU {','.join(map(str, others))}")
+        except (OSError, ValueError) as exc:
+            said.append(f"CPU affinity refused ({getattr(exc, 'strerror', None) or exc})")
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            said.insert(0, f"SCHED_FIFO {priority}")
+        except OSError as exc:
+            said.insert(0, f"SCHED_FIFO refused ({exc.strerror or exc}): normal scheduling")
+    return ", ".join(said) or "normal scheduling"
 
 
 def start_emulator(

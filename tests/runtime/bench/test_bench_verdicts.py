@@ -53,7 +53,7 @@ def test_the_verdict_table_shows_target_measured_value_and_verdict():
 
 
 def test_every_target_names_a_figure_the_bench_reports():
-    sections = {"tick_cost", "lockstep", "loop", "logging", "status", "can", "tick_cost_7",
-                "lockstep_7", "learning_update_7"}
+    sections = {"tick_cost", "lockstep", "loop", "logging", "status", "can", "can_process",
+                "tick_cost_7", "lockstep_7", "learning_update_7"}
     assert {t.section for t in TARGETS} <= sections
     assert all(t.op in ("<", "<=", ">=") for t in TARGETS)
