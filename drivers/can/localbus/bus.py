@@ -126,6 +126,12 @@ class LocalBus(can.BusABC):
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._lock = threading.Lock()  # the connections, the pending frames, the counters
         self._peers: dict[int, _Peer] = {}
+        # What the hot paths look at instead of working it out per frame (``_reshape``): the
+        # connections, whether there is one other node only (no order needed, no lock), and
+        # that node's connection when frames come over it alone (``recv`` reads it directly).
+        self._peer_list: tuple[_Peer, ...] = ()
+        self._alone = True
+        self._direct: _Peer | None = None
         # Frames read, in the bus's order: (seq, 0 or 1 if unsequenced: after frame seq,
         # arrival, message or None if not for us, the connection, its count on that one).
         self._pending: list[tuple[int, int, int, can.Message | None, _Peer, int]] = []
@@ -197,12 +203,23 @@ class LocalBus(can.BusABC):
     def _add(self, peer: _Peer) -> None:
         self._peers[peer.fd] = peer
         self._epoll.register(peer.fd, select.EPOLLIN)
+        self._reshape()
 
     def _remove(self, peer: _Peer) -> None:
         if self._peers.pop(peer.fd, None) is not None:
             with contextlib.suppress(OSError, ValueError):
                 self._epoll.unregister(peer.fd)
             peer.sock.close()
+            self._reshape()
+
+    def _reshape(self) -> None:
+        """The connections changed (or a node said who it is): what the hot paths use."""
+        self._peer_list = tuple(self._peers.values())
+        own = self.receive_own_messages
+        self._alone = len(self._peer_list) <= 1 and not own and not any(
+            p.own for p in self._peer_list)
+        self._direct = (self._peer_list[0] if len(self._peer_list) == 1 and not own
+                        and not self.lockstep else None)
 
     def _admit(self) -> None:
         """Accept the nodes that connected since we last looked. Their hello (who they are:
@@ -274,8 +291,7 @@ class LocalBus(can.BusABC):
             # unsequenced rather than wait (LOCAL_BUS.md, Order).
             if folder.members != self._members:
                 self._admit()
-            alone = (len(self._peers) <= 1 and not self.receive_own_messages
-                     and not any(p.own for p in self._peers.values()))
+            alone = self._alone
             sequenced = not alone and folder.try_take(BUS_WAIT_S)
             try:
                 if sequenced:
@@ -284,11 +300,10 @@ class LocalBus(can.BusABC):
                     seq = folder.last_sequence
                     self._unsequenced += not alone
                 message = wire.pack_frame(msg, data, seq, time.time(), sequenced)
-                for peer in list(self._peers.values()):
+                for peer in self._peer_list:
                     out = message
                     if peer.dropped:
-                        out = bytearray(message)
-                        wire.set_overruns(out, peer.dropped)
+                        out = wire.with_overruns(message, peer.dropped)
                     try:
                         peer.sock.send(out, _SEND_FLAGS)
                     except BlockingIOError:
@@ -360,20 +375,16 @@ class LocalBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError(f"malc-local: {self.channel_name}: the bus is shut down")
         end = None if timeout is None else time.monotonic() + timeout
-        with self._lock:
-            self._tell_handled()
+        if self.lockstep:
+            with self._lock:
+                self._tell_handled()
         while True:
             with self._lock:
-                msg = self._take()
-                if msg is None:
-                    got = self._pass(one=True)
-                    msg = self._take()
-                    if msg is None and got:
-                        continue  # frames came that the next pass confirms
+                msg, again = self._next()
                 if msg is not None:
-                    if self._pending:
-                        self._wake()
                     return msg, False
+            if again:
+                continue
             remaining = None if end is None else end - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None, False
@@ -389,6 +400,28 @@ class LocalBus(can.BusABC):
                     self._admit()
             if not events:
                 return None, False
+
+    def _next(self) -> tuple[can.Message | None, bool]:
+        """The next frame if one can be given now; else whether to look again at once (hold
+        ``_lock``)."""
+        direct = self._direct
+        if direct is not None and not self._pending and not self._woken:
+            if self._folder.members != self._members:
+                self._admit()
+                return None, True
+            msg = self._read_direct(direct)
+            if msg is not None:
+                return msg, False
+            return None, self._direct is not direct or bool(self._pending)
+        msg = self._take()
+        if msg is None:
+            got = self._pass(one=True)
+            msg = self._take()
+            if msg is None:
+                return None, bool(got)  # frames came that the next pass confirms
+        if self._pending:
+            self._wake()
+        return msg, False
 
     def _take(self) -> can.Message | None:
         """The oldest frame read, if nothing older can still come."""
@@ -473,13 +506,57 @@ class LocalBus(can.BusABC):
             elif kind == wire.ACK:
                 peer.acked = max(peer.acked, wire.unpack_ack(message))
             elif kind == wire.HELLO:
-                try:
-                    peer.pid, peer.name, peer.lockstep, peer.own = wire.unpack_hello(message)
-                except ValueError:
-                    self._remove(peer)  # another version of malc-local: not a node of ours
+                if not self._hello(peer, message):
                     return got
             elif kind == wire.WAKE:
                 self._woken = False
+
+    def _hello(self, peer: _Peer, message: bytes) -> bool:
+        """Who the node at the other end is; False (and the connection closed) if it is not a
+        node of this version."""
+        try:
+            peer.pid, peer.name, peer.lockstep, peer.own = wire.unpack_hello(message)
+        except ValueError:
+            self._remove(peer)
+            return False
+        self._reshape()
+        return True
+
+    def _read_direct(self, peer: _Peer) -> can.Message | None:
+        """The next frame of the one connection frames come over (``_direct``), if one is
+        there: no merging, so no pending list."""
+        recv = peer.sock.recv
+        while True:
+            try:
+                message = recv(wire.MAX_MESSAGE)
+            except BlockingIOError:
+                return None
+            except OSError:
+                self._remove(peer)
+                return None
+            if not message:
+                self._remove(peer)
+                return None
+            kind = message[0]
+            if kind == wire.FRAME:
+                try:
+                    msg, seq, _, overruns = wire.unpack_frame(message, self.channel_name)
+                except ValueError:
+                    continue
+                peer.received += 1
+                self._overruns += overruns
+                if seq > self._top:
+                    self._top = seq
+                if msg.is_fd and not self._fd_frames:
+                    continue
+                self._confirmed = self._top
+                return msg
+            if kind == wire.ACK:
+                peer.acked = max(peer.acked, wire.unpack_ack(message))
+            elif kind == wire.HELLO and not self._hello(peer, message):
+                return None
+            if self._direct is not peer:
+                return None  # it said it receives its own frames: merging from now on
 
     # -- what python-can asks of an interface ----------------------------------------------------
 

@@ -24,7 +24,6 @@ import mmap
 import os
 import re
 import stat
-import struct
 import tempfile
 import time
 from pathlib import Path
@@ -39,7 +38,6 @@ SUN_PATH_MAX = 107
 """Linux's ``sockaddr_un.sun_path`` holds 108 bytes with the terminating NUL."""
 CHANNEL_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 
-_COUNTERS = struct.Struct("<QQ")
 
 
 def runtime_folder(given: str | os.PathLike[str] | None = None) -> Path:
@@ -129,6 +127,7 @@ class ChannelFolder:
         self.lock_path = self.path / LOCK_NAME
         self._fd = -1
         self._map: mmap.mmap | None = None
+        self._counters: memoryview | None = None  # the map as two u64: read with no call
         if len(os.fsencode(self.path / node_name(True, True))) + 8 > SUN_PATH_MAX:
             raise can.CanInitializationError(
                 f"malc-local: {self.path} is too long for a socket address "
@@ -159,6 +158,7 @@ class ChannelFolder:
                     os.ftruncate(fd, LOCK_SIZE)
                 self._fd = fd
                 self._map = mmap.mmap(fd, LOCK_SIZE)
+                self._counters = memoryview(self._map).cast("Q")
                 fcntl.flock(fd, fcntl.LOCK_UN)
                 return
             os.close(fd)
@@ -203,30 +203,29 @@ class ChannelFolder:
 
     def next_sequence(self) -> int:
         """The next frame's number on the bus (hold the bus)."""
-        assert self._map is not None
-        seq, members = _COUNTERS.unpack_from(self._map)
-        _COUNTERS.pack_into(self._map, 0, seq + 1, members)
-        return int(seq + 1)
+        assert self._counters is not None
+        seq = int(self._counters[0]) + 1
+        self._counters[0] = seq
+        return seq
 
     @property
     def last_sequence(self) -> int:
         """The number of the last frame given its place, read without the bus held (a frame
         that cannot wait for the bus goes out after it)."""
-        assert self._map is not None
-        return int(_COUNTERS.unpack_from(self._map)[0])
+        assert self._counters is not None
+        return int(self._counters[0])
 
     @property
     def members(self) -> int:
         """How many times nodes joined: a change means new connections to accept. Read without
         the bus held; a torn read only makes the node look once more."""
-        assert self._map is not None
-        return int(_COUNTERS.unpack_from(self._map)[1])
+        assert self._counters is not None
+        return int(self._counters[1])
 
     def count_member(self) -> None:
         """A node joined (hold the bus)."""
-        assert self._map is not None
-        seq, members = _COUNTERS.unpack_from(self._map)
-        _COUNTERS.pack_into(self._map, 0, seq, members + 1)
+        assert self._counters is not None
+        self._counters[1] = int(self._counters[1]) + 1
 
     # -- nodes ---------------------------------------------------------------------------------
 
@@ -255,6 +254,9 @@ class ChannelFolder:
                 with contextlib.suppress(OSError):
                     os.rmdir(self.path)
         finally:
+            if self._counters is not None:
+                self._counters.release()
+                self._counters = None
             if self._map is not None:
                 self._map.close()
                 self._map = None

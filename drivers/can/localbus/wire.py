@@ -52,18 +52,17 @@ def frame_flags(msg: can.Message) -> int:
 
 
 def pack_frame(msg: can.Message, data: bytes, seq: int, timestamp: float,
-               sequenced: bool = True) -> bytearray:
-    """A frame's message with ``overruns`` 0 (``set_overruns`` patches it per receiver)."""
-    out = bytearray(FRAME_HEADER.size + len(data))
+               sequenced: bool = True) -> bytes:
+    """A frame's message with ``overruns`` 0 (``with_overruns`` for a receiver that lost some)."""
     flags = frame_flags(msg) | (0 if sequenced else UNSEQUENCED)
-    FRAME_HEADER.pack_into(out, 0, FRAME, flags, msg.dlc, len(data),
-                           msg.arbitration_id, seq, timestamp, 0)
-    out[FRAME_HEADER.size:] = data
-    return out
+    return FRAME_HEADER.pack(FRAME, flags, msg.dlc, len(data), msg.arbitration_id, seq,
+                             timestamp, 0) + data
 
 
-def set_overruns(message: bytearray, overruns: int) -> None:
-    struct.pack_into("<I", message, OVERRUNS_OFFSET, min(overruns, 0xFFFFFFFF))
+def with_overruns(message: bytes, overruns: int) -> bytes:
+    out = bytearray(message)
+    struct.pack_into("<I", out, OVERRUNS_OFFSET, min(overruns, 0xFFFFFFFF))
+    return bytes(out)
 
 
 def unpack_frame(
