@@ -19,7 +19,7 @@ DOCUMENT = re.compile(r"(?<![\w/.-])((?:\.\.?/)*(?:[\w-]+/)*[\w-]+\.md)\b")
 #: A markdown link's target.
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 DOCUMENTS = ["README.md", "runtime/DESIGN.md", "runtime/FACTS.md", "runtime/paper/PAPER.md",
-             "drivers/FACTS.md", "drivers/can/PROTOCOL.md"]
+             "drivers/FACTS.md", "drivers/can/PROTOCOL.md", "drivers/can/localbus/LOCAL_BUS.md"]
 
 
 def tree_files() -> list[Path]:

@@ -44,8 +44,8 @@ from drivers.can.localbus.folder import (
 INTERFACE = "malc-local"
 DEFAULT_CHANNEL = "malc0"
 BUFFER_BYTES = 1 << 20
-"""Send buffer of each connection: about 1,300 frames queued towards one node before it loses
-frames (a small frame costs about 768 bytes of kernel memory)."""
+"""Send buffer of each connection: about 2,700 frames queued towards one node before it loses
+frames (a small frame costs about 768 bytes of the 2 MiB the kernel grants for this)."""
 JOIN_TIMEOUT_S = 5.0
 """The longest a node waits for the bus to join or leave."""
 BUS_WAIT_S = 5e-3

@@ -354,7 +354,7 @@ def test_a_node_that_does_not_read_loses_frames_and_counts_them_and_nobody_waits
     sender = can.Bus(interface="malc-local", channel=channel)
     idle = can.Bus(interface="malc-local", channel=channel)
     try:
-        total = 5000  # far beyond one connection's queue (about 1,300 frames)
+        total = 5000  # far beyond one connection's queue (about 2,700 frames)
         for i in range(total):
             sender.send(frame(1, i.to_bytes(2, "little")))  # never blocks, never raises
         queued = drain(idle, 0.05)
