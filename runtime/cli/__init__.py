@@ -233,8 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the config's emulator_mode on malc-local, else realtime)")
     emulate.add_argument("--priority", type=int, metavar="N",
                          help="SCHED_FIFO priority of the emulator, on the CPUs the loop does "
-                         "not use (default: the config's loop.realtime_priority; 0: normal "
-                         "scheduling)")
+                         "not use (default: in real time the config's loop.realtime_priority, "
+                         "in lockstep 0: normal scheduling)")
 
     check = sub.add_parser(
         "check", help="validate a config and estimate convergence (14)",
@@ -301,9 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument("--quick", action="store_true", help="short runs (seconds, not minutes)")
     bench.add_argument("--section", action="append", metavar="NAME",
-                       help="run only this section (repeatable): tick_cost, lockstep, loop, "
-                       "logging, status, foxglove, can, can_process, tick_cost_7, lockstep_7, "
-                       "learning_update_7")
+                       help="run only this section (repeatable): a name as the output heads "
+                       "it, e.g. can_process")
     bench.add_argument("--soak", action="store_true",
                        help="the learning law's long runs instead: the packaged two-link arms "
                        "and plants unlike their model, N trials each in lockstep")

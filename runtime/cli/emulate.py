@@ -18,9 +18,10 @@ deterministic) needs ``malc-local``, whose lockstep node acknowledges each frame
 before the driver's ``send`` returns; ``realtime`` (the emulator's own clock, for a run with
 ``loop.clock = "realtime"``) works on any bus and is the default on the others.
 
-Motor firmware answers in microseconds whatever else the host does; the emulator process asks
-for SCHED_FIFO at ``--priority`` (default the config's ``loop.realtime_priority``; 0: normal
-scheduling) on the CPUs the loop does not use (``runtime.control.hardware.emulator_scheduling``),
+Motor firmware answers in microseconds whatever else the host does; in real time the emulator
+process asks for SCHED_FIFO at ``--priority`` (default the config's ``loop.realtime_priority``;
+0: normal scheduling; lockstep's default is 0, it has no deadline) on the CPUs the loop does not
+use (``runtime.control.hardware.emulator_scheduling``),
 and says what it got.
 
 A config with several buses (``[[driver.mit_can.buses]]``) is served on all of them at once,
@@ -258,7 +259,9 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    priority = config.loop.realtime_priority if args.priority is None else args.priority
+    # Lockstep has no deadline to meet: only real time asks the host for priority.
+    default = config.loop.realtime_priority if mode == "realtime" else 0
+    priority = default if getattr(args, "priority", None) is None else args.priority
     if priority < 0 or priority > 99:
         raise BadInput(f"emulate: --priority: {priority} is outside 0..99")
     scheduling = emulator_scheduling(priority, config.loop.cpu)
