@@ -125,6 +125,8 @@ class LocalBus(can.BusABC):
         self._fd_frames = bool(fd)
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._lock = threading.Lock()  # the connections, the pending frames, the counters
+        self._waiters = 0  # threads in epoll's wait: shutdown lets them out before closing
+        self._waiting = threading.Condition()
         self._peers: dict[int, _Peer] = {}
         # What the hot paths look at instead of working it out per frame (``_reshape``): the
         # connections, whether there is one other node only (no order needed, no lock), and
@@ -248,8 +250,15 @@ class LocalBus(can.BusABC):
         and the channel's folder if it was the last node, are removed."""
         if self._closed:
             return
+        self._closed = True
+        # A thread waiting in recv: woken, and out of epoll's wait before the descriptors
+        # close (a closed descriptor's event is dropped, and closing an epoll descriptor does
+        # not wake its waiter: it would wait for ever).
+        with contextlib.suppress(OSError):
+            self._loop_tx.send(wire.WAKE_MESSAGE, _SEND_FLAGS)
+        with self._waiting:
+            self._waiting.wait_for(lambda: self._waiters == 0, JOIN_TIMEOUT_S)
         with self._lock:
-            self._closed = True
             with contextlib.suppress(OSError):
                 self._tell_handled()
             held = True
@@ -380,6 +389,9 @@ class LocalBus(can.BusABC):
                 self._tell_handled()
         while True:
             with self._lock:
+                if self._closed:
+                    raise can.CanOperationError(
+                        f"malc-local: {self.channel_name}: the bus is shut down")
                 msg, again = self._next()
                 if msg is not None:
                     return msg, False
@@ -388,6 +400,10 @@ class LocalBus(can.BusABC):
             remaining = None if end is None else end - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None, False
+            with self._waiting:
+                if self._closed:
+                    continue  # shut down meanwhile: said at the top of the loop
+                self._waiters += 1
             try:
                 events = self._epoll.poll(-1 if remaining is None else remaining)
             except (OSError, ValueError) as exc:
@@ -395,6 +411,10 @@ class LocalBus(can.BusABC):
                     raise can.CanOperationError(
                         f"malc-local: {self.channel_name}: the bus is shut down") from None
                 raise can.CanOperationError(f"malc-local: {self.channel_name}: {exc}") from exc
+            finally:
+                with self._waiting:
+                    self._waiters -= 1
+                    self._waiting.notify_all()
             if any(fd == self._listener.fileno() for fd, _ in events):
                 with self._lock:
                     self._admit()

@@ -562,3 +562,25 @@ def test_two_nodes_left_of_three_go_on_without_the_bus_and_lose_nothing(channel)
     finally:
         a.shutdown()
         d.shutdown()
+
+
+def test_a_thread_waiting_for_ever_in_recv_is_released_by_shutdown(channel):
+    bus = can.Bus(interface="malc-local", channel=channel)
+    other = can.Bus(interface="malc-local", channel=channel)
+    ended: list[BaseException] = []
+
+    def wait() -> None:
+        try:
+            bus.recv(None)
+        except can.CanOperationError as exc:
+            ended.append(exc)
+
+    thread = threading.Thread(target=wait, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.1)  # in its wait, most likely; either way it must end
+        bus.shutdown()
+        thread.join(30)
+        assert not thread.is_alive() and "shut down" in str(ended[0])
+    finally:
+        other.shutdown()
