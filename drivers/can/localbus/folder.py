@@ -182,7 +182,9 @@ class ChannelFolder:
         yields catch a holder on another CPU; then short sleeps, which let a holder that was
         preempted on this CPU finish. A blocking flock could not time out, and a node stopped
         while it holds the bus (a debugger, SIGSTOP) must not stop the others."""
-        for tries in range(1_000_000):
+        end = 0.0
+        tries = 0
+        while True:
             try:
                 fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 return True
@@ -196,7 +198,7 @@ class ChannelFolder:
                 os.sched_yield()
             else:
                 time.sleep(5e-5)
-        return False
+            tries += 1
 
     def release(self) -> None:
         fcntl.flock(self._fd, fcntl.LOCK_UN)
