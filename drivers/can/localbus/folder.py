@@ -250,6 +250,10 @@ class ChannelFolder:
             if own is not None:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(self.path / own)
+            if held:
+                for name in self.nodes():
+                    if not _alive(name):
+                        self.remove_stale(name)  # its process died without leaving
             if held and not self.nodes():
                 with contextlib.suppress(OSError):
                     os.unlink(self.lock_path)
@@ -265,6 +269,21 @@ class ChannelFolder:
             if self._fd >= 0:
                 os.close(self._fd)  # releases the bus too
                 self._fd = -1
+
+
+def _alive(name: str) -> bool:
+    """Whether the process a node's socket file names still exists (another process that got
+    its number keeps the file: it is removed by the next node that cannot connect to it)."""
+    pid = name.split("-", 1)[0]
+    if not pid.isdigit():
+        return True
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def refused(exc: OSError) -> bool:

@@ -62,7 +62,9 @@ def drain(bus: can.BusABC, timeout: float = 0.2) -> list[can.Message]:
 
 @contextlib.contextmanager
 def process(code: str, *args: str, env: dict | None = None) -> Iterator[subprocess.Popen]:
-    """``python -c code args`` with pipes; killed (by its PID) if still running at the end."""
+    """``python -c code args`` with pipes. At the end its stdin is closed so it can leave the
+    bus as a node does (a killed one leaves its socket file for the next node to remove), and
+    it is killed (by its PID) if it has not ended 30 s later."""
     proc = subprocess.Popen(
         [sys.executable, "-u", "-c", code, *args], stdin=subprocess.PIPE,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -71,9 +73,13 @@ def process(code: str, *args: str, env: dict | None = None) -> Iterator[subproce
     try:
         yield proc
     finally:
-        if proc.poll() is None:
+        with contextlib.suppress(OSError):
+            proc.stdin.close()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
             proc.kill()
-        proc.wait(30)
+            proc.wait(30)
 
 
 def wait_for_nodes(bus: LocalBus, count: int, timeout: float = 60.0) -> None:
@@ -178,9 +184,6 @@ def test_frames_of_several_processes_reach_every_node_in_one_order(channel):
             seen[0].send(frame(0x7FF))  # the end, for the logger
             orders = [[(m.arbitration_id, bytes(m.data)) for m in drain(bus)
                        if m.arbitration_id != 0x7FF] for bus in seen]
-            for proc in senders:
-                proc.stdin.write("bye\n")
-                proc.stdin.flush()
         logged = []
         for line in logger.stdout:
             if " ID: " in line or "ID:" in line:
@@ -234,8 +237,6 @@ def test_notifier_buffered_reader_and_can_logger_get_another_processes_frames(ch
                 msg = reader.get_message(0.5)
                 if msg is not None:
                     got.append(msg)
-            proc.stdin.write("bye\n")
-            proc.stdin.flush()
     finally:
         notifier.stop()
         bus.shutdown()
@@ -348,6 +349,23 @@ def test_a_killed_node_does_not_break_the_others_and_its_socket_is_cleaned_up(ch
         a.shutdown()
         b.shutdown()
     assert not (folder / channel).exists()  # the last node took the channel's folder with it
+
+
+def test_the_last_node_leaving_removes_a_killed_nodes_socket_and_the_folder(channel, folder):
+    code = ("import sys, can\n"
+            "bus = can.Bus(interface='malc-local', channel=sys.argv[1], runtime_dir=sys.argv[2])\n"
+            "print('ready', flush=True)\n"
+            "sys.stdin.readline()\n")
+    a = LocalBus(channel, runtime_dir=str(folder))
+    try:
+        with process(code, channel, str(folder)) as proc:
+            assert proc.stdout.readline().strip() == "ready"
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(30)
+        assert len(os.listdir(folder / channel)) == 3  # the lock, a's socket, the dead one's
+    finally:
+        a.shutdown()
+    assert not (folder / channel).exists()
 
 
 def test_a_node_that_does_not_read_loses_frames_and_counts_them_and_nobody_waits(channel):
