@@ -12,11 +12,13 @@ never the run configuration. This module is where the two meet:
 - the in-process CAN motor emulator's plant: the simulated arm of ``[driver.sim]`` with the
   motors' own torque ranges as its clamp (the command starts the emulator, not the driver);
   for ``cia402-can`` the emulated drives (``drivers.can.cia402.drive.serve_drives``) in front
-  of the same arm.
+  of the same arm; and the scheduling a process of emulated motors asks for
+  (``emulator_scheduling``).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -115,6 +117,38 @@ def sim_plant(config: RunConfig, start: Sequence[float] = ()) -> Callable[[Seque
     return make
 
 
+def emulator_scheduling(priority: int, loop_cpu: int = -1) -> str:
+    """Ask SCHED_FIFO ``priority`` for this thread and the emulator threads it starts next
+    (they inherit it), on the CPUs other than the loop's (``loop.cpu``, -1: the last), so
+    replies are not queued behind a busy host's other work nor behind the loop's own spin;
+    what was obtained, for the ready line. 0: neither (normal scheduling, any CPU). For a
+    process that emulates motors (``malc emulate``, the CAN bench's own-process motors).
+
+    The garbage collector stays on: the process serves for days, and only its threads'
+    waits (no spinning) run at that priority."""
+
+    said: list[str] = []
+    if priority <= 0:
+        return "normal scheduling"
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            loop = cpus[-1] if loop_cpu < 0 else loop_cpu
+            others = [c for c in cpus if c != loop]
+            if others and len(cpus) > 1:
+                os.sched_setaffinity(0, others)
+                said.append(f"CPU {','.join(map(str, others))}")
+        except (OSError, ValueError) as exc:
+            said.append(f"CPU affinity refused ({getattr(exc, 'strerror', None) or exc})")
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            said.insert(0, f"SCHED_FIFO {priority}")
+        except OSError as exc:
+            said.insert(0, f"SCHED_FIFO refused ({exc.strerror or exc}): normal scheduling")
+    return ", ".join(said) or "normal scheduling"
+
+
 def start_emulator(
     config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
 ) -> MitCanConfig:
@@ -149,6 +183,26 @@ def start_emulator(
         return dataclasses.replace(mc, interface="malc-emulator")
     buses = [dataclasses.replace(bus, interface="malc-emulator") for bus in mc.buses]
     return dataclasses.replace(mc, buses=buses)
+
+
+def check_lockstep_buses(config: RunConfig, driver: Driver) -> None:
+    """A lockstep loop needs motors that step with it. On a ``malc-local`` bus with motors on
+    it (another process's), one of them must be a lockstep node (``malc emulate`` in
+    lockstep): else they run on their own clock and a loop that does not wait would outrun
+    them. A ``ConfigError`` naming the bus, before the driver enables (exit 2)."""
+    if config.loop.clock != "lockstep":
+        return
+    from drivers.can.localbus import LocalBus
+
+    for bus in getattr(driver, "can_buses", ()):
+        inner = getattr(bus, "bus", bus)  # the frame log's RecordingBus wraps the bus
+        if isinstance(inner, LocalBus) and inner.nodes and not any(
+                lockstep for *_, lockstep in inner.nodes):
+            raise ConfigError(
+                f"loop.clock: 'lockstep' on malc-local:{inner.channel_name}, whose motors run "
+                "on their own clock (malc emulate --mode realtime): serve them with --mode "
+                "lockstep, or run with loop.clock = 'realtime'"
+            )
 
 
 def build_driver(
