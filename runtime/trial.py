@@ -135,6 +135,7 @@ class Record:
     progress: np.ndarray
     aborted: bool = False
     abort_reason: str | None = None
+    abort_tick: int | None = None
     missed_replies: int = 0
     interrupted: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
@@ -268,6 +269,11 @@ class TrialSummary:
         {"type": ["string", "null"]},
         "why it ended early (tick and limit), or null",
     )
+    abort_tick: int | None = _field(
+        {"type": ["integer", "null"]},
+        "the tick at which it ended early (the tick of abort_reason), or null",
+        required=False,
+    )
     interrupted: bool = _field(
         {"type": "boolean"},
         "stopped by a signal or an error before the end",
@@ -367,6 +373,7 @@ class TrialSummary:
             converged=bool(record.complete and np.all(max_error <= tolerance)),
             aborted=bool(record.aborted),
             abort_reason=record.abort_reason,
+            abort_tick=record.abort_tick,
             overruns=record.overruns(),
             lateness_p50_ns=late["lateness_p50_ns"],
             lateness_p99_ns=late["lateness_p99_ns"],
@@ -406,10 +413,49 @@ class TrialSummary:
 _decode_summary: Callable[[dict[str, Any]], TrialSummary] = json_decoder(TrialSummary)
 
 
-def trial_summary(
-    record: Record, *, run_id: str, arm: str, trial: int, law: str, tolerance: float
-) -> dict[str, Any]:
-    """``TrialSummary.of(...).to_dict()``: the ``malc.TrialSummary`` fields of a played trial."""
-    return TrialSummary.of(
-        record, run_id=run_id, arm=arm, trial=trial, law=law, tolerance=tolerance
-    ).to_dict()
+@dataclass
+class Brake:
+    """How one stop went (``runtime.control.stop``): what started it, and how the arm was
+    released.
+
+    Speeds are ``|qd|`` per joint (rad/s) and positions rad, as the driver measured them at
+    the first and last tick of the stop; None for a joint the driver lost (stale reading).
+    ``at_rest``: every joint the driver controls ended below ``safety.rest_velocity``;
+    otherwise the motors are released after ``safety.brake_timeout`` (``note`` says why).
+    """
+
+    why: str
+    ticks: int
+    duration_s: float
+    speed_before: list[float | None]
+    speed_released: list[float | None]
+    position_released: list[float | None]
+    at_rest: bool
+    damped: bool = False
+    lost_joints: list[str] = field(default_factory=list)
+    note: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "why": self.why,
+            "ticks": self.ticks,
+            "duration_s": self.duration_s,
+            "speed_before": self.speed_before,
+            "speed_released": self.speed_released,
+            "position_released": self.position_released,
+            "at_rest": self.at_rest,
+            "damped": self.damped,
+            "lost_joints": self.lost_joints,
+            "note": self.note,
+        }
+
+    def describe(self) -> str:
+        known = [v for v in self.speed_released if v is not None]
+        fastest = f"{max(known):.3g} rad/s" if known else "unknown"
+        how = "at rest" if self.at_rest else "NOT at rest"
+        kind = "damped stop" if self.damped else "brake"
+        text = f"{kind} ({self.why}): released {how} after {self.duration_s:.2f} s, " \
+               f"fastest joint {fastest}"
+        if self.lost_joints:
+            text += f"; lost: {', '.join(self.lost_joints)} (damped)"
+        return text + (f"; {self.note}" if self.note else "")

@@ -27,7 +27,7 @@ from runtime.control.loop import realtime_section
 from runtime.logs.channels import EVERY_TICK
 from runtime.logs.messages import TF_EVERY
 from runtime.logs.writer import RunLogger
-from runtime.trial import DesiredPath, Plan, Record
+from runtime.trial import DesiredPath, Plan, Record, TrialSummary
 
 
 def probe_trial(config: RunConfig, seconds: float) -> tuple[Plan, DesiredPath]:
@@ -80,7 +80,7 @@ def logging_overhead_probe(
                     with realtime_section(config.loop.realtime_priority, config.loop.cpu):
                         play(record)
                     if mode == "on":
-                        path = logger.end_trial(record, {"trial": trial})
+                        path = logger.end_trial(record, _summary(record, config, trial))
                         cpu += logger.writer_cpu_seconds() - cpu0
                         sizes.append(path.stat().st_size)
                         trial += 1
@@ -106,6 +106,12 @@ def logging_overhead_probe(
     }
 
 
+def _summary(record: Record, config: RunConfig, trial: int) -> TrialSummary:
+    """The bench trial's summary, as a run's trial file carries one."""
+    return TrialSummary.of(record, run_id="bench", arm=config.arm.name, trial=trial,
+                           law=config.learning.law, tolerance=config.learning.tolerance)
+
+
 def _throughput(logger: RunLogger, trial: int, config: RunConfig, seconds: float = 20.0
                 ) -> dict[str, float]:
     """Rows handed over all at once: how fast the writer turns ticks into a finished file."""
@@ -117,7 +123,7 @@ def _throughput(logger: RunLogger, trial: int, config: RunConfig, seconds: float
     record.actual_ns[:] = record.scheduled_ns[:] = np.arange(plan.ticks) * 1_000_000
     start = time.perf_counter()
     record.progress[0] = plan.ticks
-    logger.end_trial(record, {"trial": trial})
+    logger.end_trial(record, _summary(record, config, trial))
     elapsed = time.perf_counter() - start
     # Messages per tick: every per-tick channel, and /tf on every TF_EVERY-th tick.
     per_tick = len(EVERY_TICK) + (1 / TF_EVERY if logger.robot is not None else 0)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import re
 import signal
 import sys
 import time
@@ -37,6 +36,7 @@ from runtime.errors import (
 )
 from runtime.learning.guard import Decision
 from runtime.logs.folder import RunFolderLock
+from runtime.trial import ABSENT, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.base import Driver
@@ -170,38 +170,38 @@ class Progress:
             f"logs {str(log_dir) + '/' if log_dir else 'off'}; status {status}"
         )
 
-    def trial(self, summary: dict[str, Any]) -> None:
+    def trial(self, summary: TrialSummary) -> None:
         self.trials += 1
         if self.json:
-            self._write(sys.stdout, orjson.dumps(summary).decode() + "\n")
+            self._write(sys.stdout, orjson.dumps(summary.to_dict()).decode() + "\n")
             return
-        names = self.joint_names or [f"joint {j}" for j in range(len(summary["max_error"]))]
+        names = self.joint_names or [f"joint {j}" for j in range(len(summary.max_error))]
         errors = "  ".join(
-            f"{name} {math.degrees(e):.3f}"
-            for name, e in zip(names, summary["max_error"], strict=True)
+            f"{name} {math.degrees(e):.3f}" if e is not None else f"{name} -"
+            for name, e in zip(names, summary.max_error, strict=True)
         )
-        line = f"trial {summary['trial']:3d}  max |e| deg: {errors}"
+        line = f"trial {summary.trial:3d}  max |e| deg: {errors}"
         line += f"  (tolerance {self.tolerance_deg:g})"
-        if summary.get("tool_error_mm") is not None:
-            line += f"  tool path error {summary['tool_error_mm']:.3f} mm"
+        if summary.tool_error_mm not in (None, ABSENT):
+            line += f"  tool path error {summary.tool_error_mm:.3f} mm"
         if self.realtime:
             line += (
-                f"  late p99 {summary['lateness_p99_ns'] / 1e3:.1f} us"
-                f", max {summary['lateness_max_ns'] / 1e3:.0f} us"
-                f"  overruns {summary['overruns']}"
+                f"  late p99 {summary.lateness_p99_ns / 1e3:.1f} us"
+                f", max {summary.lateness_max_ns / 1e3:.0f} us"
+                f"  overruns {summary.overruns}"
             )
-        if summary["missed_replies"]:
-            line += f"  missed replies {summary['missed_replies']}"
-        if summary["converged"]:
+        if summary.missed_replies:
+            line += f"  missed replies {summary.missed_replies}"
+        if summary.converged:
             line += "  converged"
-        elif summary["aborted"] and self.stop:
-            tick = re.match(r"tick (\d+)", summary["abort_reason"] or "")
-            at = f" at tick {tick.group(1)}" if tick else ""
+        elif summary.aborted and self.stop:
+            tick = summary.abort_tick
+            at = f" at tick {tick}" if tick not in (None, ABSENT) else ""
             line += f"  {self.stop.reason}{at}: braked to rest, not learned from"
-        elif summary["aborted"]:
-            line += f"  aborted: {summary['abort_reason']}"
+        elif summary.aborted:
+            line += f"  aborted: {summary.abort_reason}"
         self._say(line)
-        if self.realtime and summary["overruns"] and not self._overruns_explained:
+        if self.realtime and summary.overruns and not self._overruns_explained:
             self._overruns_explained = True
             self._say(
                 f"malc: note: an overrun is a tick that began over one period "

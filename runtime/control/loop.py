@@ -340,12 +340,14 @@ class Loop:
             if ended is not None:
                 progress[0] = i + 1
                 record.abort_reason = f"tick {i}: {ended}"
+                record.abort_tick = i
                 if self.hold_gains is not None:
                     write(q_rec[i], np.zeros_like(q_rec[i]), *self.hold_gains, tau_ff[i])
         except DriverFault as exc:
             record.aborted = True
             if record.abort_reason is None:
                 record.abort_reason = f"tick {i}: {exc}"
+                record.abort_tick = i
             # else the fault came in the hold after the trial had already ended (a safety limit,
             # a stop): the first reason is the trial's, and the driver's own ``fault`` keeps the
             # second for whoever brakes next.

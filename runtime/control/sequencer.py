@@ -61,7 +61,7 @@ class RunResult:
     exit_code: int
     trials: int
     converged: bool
-    summaries: Sequence[dict] = field(default_factory=list)  # kept as a list of the last ones
+    summaries: Sequence[TrialSummary] = field(default_factory=list)  # the last ones, as a list
     reason: str | None = None
 
     def __post_init__(self) -> None:
@@ -87,7 +87,7 @@ class Sequencer:
         run_id: str,
         logger: RunLogger | None = None,
         status: StatusPublisher | None = None,
-        on_trial: Callable[[dict], None] | None = None,
+        on_trial: Callable[[TrialSummary], None] | None = None,
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
     ) -> None:
@@ -151,9 +151,11 @@ class Sequencer:
 
         return ToolPathError(self.config, self.desired)
 
-    def _publish(self, state: str, summary: dict | None = None) -> None:
+    def _publish(
+        self, state: str, summary: TrialSummary | None = None, **fields: object
+    ) -> None:
         if self.status is not None:
-            self.status.publish_state(state, summary)
+            self.status.publish_state(state, summary, **fields)
 
     # -- the phases that move the arm between trials ----------------------------------------
 
@@ -171,7 +173,7 @@ class Sequencer:
         if not brake.at_rest or brake.damped:
             self.on_notice(brake.describe())
         if self.logger is not None:
-            problem = self.logger.record_stop(self._trial, phase, brake.to_dict())
+            problem = self.logger.record_stop(self._trial, phase, brake)
             if problem:
                 self.on_notice(problem)
 
@@ -219,7 +221,7 @@ class Sequencer:
         }
 
 
-    def play_trial(self, plan: Plan, trial: int) -> tuple[Record, dict]:
+    def play_trial(self, plan: Plan, trial: int) -> tuple[Record, TrialSummary]:
         """Play one trial (the arm must be settled at the start state)."""
         self._trial = trial
         # Accepted by the guard unclamped; from here on the plan is the command as sent, which
@@ -256,13 +258,10 @@ class Sequencer:
         if self.config.task.kind == "cartesian":
             typed.tool_error_mm = self._tool_error(record.q[: record.ticks_done])
         self.guard.observe(trial, record)
-        typed = dataclasses.replace(typed, **self._learning_fields(record))
-        summary = typed.to_dict()
+        summary = dataclasses.replace(typed, **self._learning_fields(record))
         if self.logger is not None:
             try:
-                self.logger.end_trial(
-                    record, summary, brake=None if brake is None else brake.to_dict()
-                )
+                self.logger.end_trial(record, summary, brake=brake)
             except LogWriterError as exc:
                 # The trial's file is lost or incomplete: the run stops here, through the brake.
                 self.stop.set(str(exc), fault=True)
@@ -302,7 +301,7 @@ class Sequencer:
         forever: bool,
     ) -> RunResult:
         limit = max_trials if max_trials is not None else self.config.learning.max_trials
-        summaries: deque[dict] = deque(maxlen=KEPT_SUMMARIES)
+        summaries: deque[TrialSummary] = deque(maxlen=KEPT_SUMMARIES)
         converged = False
         trial = first_trial
         played = 0
@@ -322,7 +321,7 @@ class Sequencer:
             if failure is not None:
                 failure = f"trial {trial} reset: {failure}"
                 self._record_fault("reset", failure)
-                self._publish("aborted", {"aborted": True, "abort_reason": failure})
+                self._publish("aborted", aborted=True, abort_reason=failure)
                 return RunResult(EXIT_SAFETY, played, False, summaries, failure)
             record, summary = self.play_trial(plan, trial)
             summaries.append(summary)
@@ -334,7 +333,7 @@ class Sequencer:
                 return RunResult(EXIT_SAFETY, played, False, summaries, record.abort_reason)
             if record.interrupted or self.stop:
                 return self._stopped(summaries, converged, played)
-            converged = summary["converged"]
+            converged = summary.converged
             if converged and not forever:
                 self._publish("converged", summary)
                 return RunResult(EXIT_OK, played, True, summaries)
@@ -348,7 +347,7 @@ class Sequencer:
                 reason = decision.reason or "learning diverged"
                 self._trial = trial + 1
                 self._record_fault("learning", reason)
-                self._publish("aborted", {**summary, "aborted": True, "abort_reason": reason})
+                self._publish("aborted", summary, aborted=True, abort_reason=reason)
                 return RunResult(EXIT_SAFETY, played, converged, summaries, reason)
             plan = decision.plan
             self.plan_source, self.plan_from_trial = decision.source, decision.from_trial
@@ -357,7 +356,7 @@ class Sequencer:
         self._publish("stopped", summaries[-1] if summaries else None)
         return RunResult(code, played, converged, summaries, "trial limit reached")
 
-    def _learning_event(self, trial: int, decision: Decision, summary: dict) -> None:
+    def _learning_event(self, trial: int, decision: Decision, summary: TrialSummary) -> None:
         """A rollback, a fallback or a refusal: said, kept in run.json, published with the
         last trial's ``summary``."""
         event = {
@@ -372,11 +371,12 @@ class Sequencer:
         if self.logger is not None:
             self.logger.record_learning_event(event)
         if self.status is not None:
-            self.status.publish_state("learning", {**summary, "learning_event": event})
-            # Once: the status repeats its last summary in every later message.
-            self.status.publish_state("learning", summary)
+            # In this message only: the status repeats the summary, not the event, after it.
+            self.status.publish_state("learning", summary, learning_event=event)
 
-    def _stopped(self, summaries: deque[dict], converged: bool, played: int) -> RunResult:
+    def _stopped(
+        self, summaries: deque[TrialSummary], converged: bool, played: int
+    ) -> RunResult:
         stop = self.stop
         last = summaries[-1] if summaries else None
         if stop.fault:

@@ -22,8 +22,6 @@ driver; they cannot be seen at rest, so the hold then lasts the whole bound.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from runtime.config import RunConfig
@@ -31,57 +29,12 @@ from runtime.control.loop import NeverStop
 from runtime.control.player import Player
 from runtime.control.settle import Settle
 from runtime.paths import motion
-from runtime.trial import Record
+from runtime.trial import Brake, Record
 
 REST_WINDOW_S = 0.05
 """A stop's hold is played in chunks this long; at rest when a whole chunk is below the speed."""
 
-
-@dataclass
-class Brake:
-    """How one stop went (module docstring): what started it, and how the arm was released.
-
-    Speeds are ``|qd|`` per joint (rad/s) and positions rad, as the driver measured them at
-    the first and last tick of the stop; None for a joint the driver lost (stale reading).
-    ``at_rest``: every joint the driver controls ended below ``safety.rest_velocity``;
-    otherwise the motors are released after ``safety.brake_timeout`` (``note`` says why).
-    """
-
-    why: str
-    ticks: int
-    duration_s: float
-    speed_before: list[float | None]
-    speed_released: list[float | None]
-    position_released: list[float | None]
-    at_rest: bool
-    damped: bool = False
-    lost_joints: list[str] = field(default_factory=list)
-    note: str | None = None
-
-    def to_dict(self) -> dict:
-        return {
-            "why": self.why,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "speed_before": self.speed_before,
-            "speed_released": self.speed_released,
-            "position_released": self.position_released,
-            "at_rest": self.at_rest,
-            "damped": self.damped,
-            "lost_joints": self.lost_joints,
-            "note": self.note,
-        }
-
-    def describe(self) -> str:
-        known = [v for v in self.speed_released if v is not None]
-        fastest = f"{max(known):.3g} rad/s" if known else "unknown"
-        how = "at rest" if self.at_rest else "NOT at rest"
-        kind = "damped stop" if self.damped else "brake"
-        text = f"{kind} ({self.why}): released {how} after {self.duration_s:.2f} s, " \
-               f"fastest joint {fastest}"
-        if self.lost_joints:
-            text += f"; lost: {', '.join(self.lost_joints)} (damped)"
-        return text + (f"; {self.note}" if self.note else "")
+__all__ = ["REST_WINDOW_S", "Brake", "Stop"]
 
 
 class Stop:

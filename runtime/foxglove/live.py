@@ -55,7 +55,7 @@ if TYPE_CHECKING:
 
     from runtime.arm.robot import RobotModel
     from runtime.config import RunConfig
-    from runtime.trial import Record
+    from runtime.trial import Record, TrialSummary
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -242,11 +242,13 @@ class LiveView:
 
     # -- the status interface -----------------------------------------------------------------
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(
+        self, state: str, summary: TrialSummary | None = None, **fields: Any
+    ) -> None:
         """At a trial's end (``summary`` given): its ``/malc/trial`` summary."""
-        if summary is None or "trial" not in summary:
+        if summary is None:
             return
-        data = orjson.dumps(summary, option=orjson.OPT_SERIALIZE_NUMPY)
+        data = orjson.dumps(summary.to_dict(), option=orjson.OPT_SERIALIZE_NUMPY)
         self._last_summary = data
         self._log(ch.TRIAL, data, self._stamp())
 
@@ -342,9 +344,11 @@ class StatusFanout:
     def __init__(self, *publishers: Any) -> None:
         self.publishers = [p for p in publishers if p is not None]
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(
+        self, state: str, summary: TrialSummary | None = None, **fields: Any
+    ) -> None:
         for p in self.publishers:
-            p.publish_state(state, summary)
+            p.publish_state(state, summary, **fields)
 
     def start_telemetry(self, record: Record) -> None:
         for p in self.publishers:

@@ -21,7 +21,7 @@ from typing import Any
 
 from runtime.errors import EXIT_OK
 from runtime.status.replay import RunLike, gaps_s, replay_trial, trial_state
-from runtime.trial import Record, trial_summary
+from runtime.trial import Record, TrialSummary
 
 LEAD_IN_S = 5.0
 
@@ -41,7 +41,7 @@ def replay_run(run_log: RunLike, publisher: Any) -> int:
     config = run_log.config
     run_id = str(run_log.run_json.get("run_id", "?"))
     trials = list(run_log.trials)
-    last: dict | None = None
+    last: TrialSummary | None = None
     try:
         publisher.publish_state("idle")
         for trial, gap in zip(trials, gaps_s(trials), strict=True):
@@ -49,7 +49,7 @@ def replay_run(run_log: RunLike, publisher: Any) -> int:
             time.sleep(gap)
             publisher.publish_state("running")
             replay_trial(publisher, restamped(trial.record, time.time_ns()))
-            last = trial.summary.to_dict() if trial.summary is not None else trial_summary(
+            last = trial.summary if trial.summary is not None else TrialSummary.of(
                 trial.record, run_id=run_id, arm=config.arm.name, trial=trial.trial,
                 law=config.learning.law, tolerance=config.learning.tolerance)
             publisher.publish_state(trial_state(last, trial.summary is not None), last)

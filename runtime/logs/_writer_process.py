@@ -33,6 +33,7 @@ import signal
 import sys
 import time
 import traceback
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -89,28 +90,56 @@ def _attach(name: str, size: int) -> mmap.mmap:
         os.close(fd)
 
 
+@dataclass(frozen=True)
+class TrialFileSpec:
+    """What the writer process needs to stream one trial's file (``RunLogger.begin_trial``
+    builds it; it crosses the pipe pickled).
+
+    ``layout`` maps each of the Record's arrays to ``(offset, shape, dtype)`` in the shared
+    memory segment ``shm_name`` of ``shm_size`` bytes; ``plan`` and ``desired`` are the plan's
+    and desired path's arrays (rad, rad/s, N m, s); ``tau_limit`` the torque limit per joint
+    (N m); ``robot`` the arm's URDF source (``urdf``, ``joints``, ``plane``) or None; and the
+    two metadata records are the file's ``malc.trial`` and ``malc.layout`` (strings).
+    """
+
+    trial: int
+    part_path: str
+    final_path: str
+    shm_name: str
+    shm_size: int
+    layout: dict[str, tuple[int, tuple[int, ...], str]]
+    ticks: int
+    joint_names: list[str]
+    tau_limit: list[float]
+    robot: dict[str, Any] | None
+    plan: dict[str, np.ndarray]
+    desired: dict[str, np.ndarray]
+    metadata: dict[str, str]
+    layout_metadata: dict[str, str]
+
+
 class TrialFile:
     """One trial's MCAP file being streamed from a shared-memory Record."""
 
-    def __init__(self, spec: dict[str, Any]) -> None:
-        self.trial: int = spec["trial"]
-        self.part_path = Path(spec["part_path"])
-        self.final_path = Path(spec["final_path"])
-        self._mm = _attach(spec["shm_name"], spec["shm_size"])
+    def __init__(self, spec: TrialFileSpec) -> None:
+        self.trial = spec.trial
+        self.part_path = Path(spec.part_path)
+        self.final_path = Path(spec.final_path)
+        self._mm = _attach(spec.shm_name, spec.shm_size)
         self.rows = {
             name: np.ndarray(shape, dtype=np.dtype(dtype), buffer=self._mm, offset=offset)
-            for name, (offset, shape, dtype) in spec["layout"].items()
+            for name, (offset, shape, dtype) in spec.layout.items()
         }
-        self.ticks: int = spec["ticks"]
-        self.names: list[str] = list(spec["joint_names"])
+        self.ticks = spec.ticks
+        self.names = list(spec.joint_names)
         # Plan and desired path never change during a trial; converted to lists per batch of
         # rows (not once for the trial, which would cost ~50 bytes per float for long trials).
-        self.plan: dict[str, np.ndarray] = spec["plan"]
-        self.desired: dict[str, np.ndarray] = spec["desired"]
-        robot = _robot(spec.get("robot"))
+        self.plan = spec.plan
+        self.desired = spec.desired
+        robot = _robot(spec.robot)
         self.messages = TrialMessages(
             self.names, self.plan["kp"].tolist(), self.plan["kd"].tolist(),
-            spec.get("tau_limit", [float("inf")] * len(self.names)), self.ticks, robot)
+            spec.tau_limit, self.ticks, robot)
         self.written = 0
         self.last_time_ns = 0
         self.unflushed = False
@@ -134,8 +163,8 @@ class TrialFile:
             self.channel[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=ch.MESSAGE_ENCODING, schema_id=schema_id
             )
-        self._writer.add_metadata(ch.METADATA_TRIAL, spec["metadata"])
-        self._writer.add_metadata(ch.METADATA_LAYOUT, spec["layout_metadata"])
+        self._writer.add_metadata(ch.METADATA_TRIAL, spec.metadata)
+        self._writer.add_metadata(ch.METADATA_LAYOUT, spec.layout_metadata)
         if robot is not None:
             self._writer.add_metadata(ch.METADATA_ROBOT, {
                 "urdf": str(robot.source), "sha256": robot.sha256, "name": robot.name,

@@ -25,6 +25,7 @@ and its writer live (``runtime.logs.folder``).
 
 from __future__ import annotations
 
+import dataclasses
 import mmap
 import os
 import subprocess
@@ -43,6 +44,7 @@ import orjson
 from runtime import __version__
 from runtime.errors import EXIT_SAFETY, LogFileError, MalcError
 from runtime.logs import channels as ch
+from runtime.logs._writer_process import TrialFileSpec
 from runtime.logs.folder import (
     RunFolderLock,
     create_exclusive,
@@ -50,7 +52,7 @@ from runtime.logs.folder import (
     read_regular,
     write_atomically,
 )
-from runtime.trial import DesiredPath, Plan, Record
+from runtime.trial import ABSENT, Brake, DesiredPath, Plan, Record, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.can.framelog import FrameLog
@@ -293,11 +295,12 @@ class RunLogger:
         """
         return self._append_run_json("faults", {"trial": trial, "phase": phase, "reason": reason})
 
-    def record_stop(self, trial: int, phase: str, brake: dict[str, Any]) -> str | None:
+    def record_stop(self, trial: int, phase: str, brake: Brake) -> str | None:
         """Add a stop (how the arm was braked and released) to ``run.json``'s ``stops`` list.
 
         Like ``record_fault``, never raises; returns None or why it could not be written."""
-        return self._append_run_json("stops", {"trial": trial, "phase": phase, **brake})
+        return self._append_run_json("stops", {"trial": trial, "phase": phase,
+                                               **brake.to_dict()})
 
     def _append_run_json(self, key: str, entry: dict[str, Any]) -> str | None:
         path = self.run_dir / RUN_JSON
@@ -473,27 +476,27 @@ class RunLogger:
         arena = SharedArena(SharedArena.size_for(plan, desired))
         record = Record.allocate(plan, desired, allocator=arena)
         layout = {name: arena.offsets[id(getattr(record, name))] for name in _RECORD_ARRAYS}
-        spec = {
-            "trial": trial,
-            "part_path": str(self.run_dir / ch.trial_filename(trial, ch.PART_SUFFIX)),
-            "final_path": str(final),
-            "shm_name": arena.name,
-            "shm_size": arena.size,
-            "layout": layout,
-            "ticks": plan.ticks,
-            "joint_names": self.joint_names,
-            "tau_limit": self.tau_limit,
-            "robot": self.robot,
-            "plan": {k: np.ascontiguousarray(getattr(plan, k))
-                     for k in ("t", "q_ref", "qd_ref", "tau_ff", "kp", "kd")},
-            "desired": {k: np.ascontiguousarray(getattr(desired, k))
-                        for k in ("t", "q", "qd", "qdd")},
-            "metadata": {
+        spec = TrialFileSpec(
+            trial=trial,
+            part_path=str(self.run_dir / ch.trial_filename(trial, ch.PART_SUFFIX)),
+            final_path=str(final),
+            shm_name=arena.name,
+            shm_size=arena.size,
+            layout=layout,
+            ticks=plan.ticks,
+            joint_names=self.joint_names,
+            tau_limit=self.tau_limit,
+            robot=self.robot,
+            plan={k: np.ascontiguousarray(getattr(plan, k))
+                  for k in ("t", "q_ref", "qd_ref", "tau_ff", "kp", "kd")},
+            desired={k: np.ascontiguousarray(getattr(desired, k))
+                     for k in ("t", "q", "qd", "qdd")},
+            metadata={
                 str(k): v if isinstance(v, str) else orjson.dumps(
                     v, option=orjson.OPT_SERIALIZE_NUMPY).decode()
                 for k, v in metadata.items()
             },
-            "layout_metadata": {
+            layout_metadata={
                 "run_id": self.run_id,
                 "trial": str(trial),
                 "plan_trial": str(plan.trial),
@@ -501,7 +504,7 @@ class RunLogger:
                 "joint_names": orjson.dumps(self.joint_names).decode(),
                 "malc_version": __version__,
             },
-        }
+        )
         try:
             self._request(f"begin_trial({trial})", ("begin", spec), _REPLY_TIMEOUT_S)
         finally:
@@ -512,22 +515,24 @@ class RunLogger:
         return record
 
     def end_trial(
-        self, record: Record, summary: dict, *, brake: dict[str, Any] | None = None
+        self, record: Record, summary: TrialSummary, *, brake: Brake | None = None
     ) -> Path:
         """Finish the open trial: remaining rows, the ``/malc/trial`` summary, the summary index,
         rename from ``.part``. Blocks until the file is in place; returns its path.
 
-        ``brake`` (how the stop after an aborted or interrupted trial went, the sequencer's
-        ``Brake.to_dict()``) becomes the file's ``malc.brake`` metadata record, so the file
-        shows where the arm stopped after its last logged tick."""
+        ``brake`` (how the stop after an aborted or interrupted trial went) becomes the file's
+        ``malc.brake`` metadata record, so the file shows where the arm stopped after its last
+        logged tick. Both are serialised here, where they leave for the writer process."""
         if self._active is None or self._active[1] is not record:
             raise LogWriterError("end_trial() for a record that is not the open trial")
         trial = self._active[0]
-        summary = dict(summary)
-        summary.setdefault("interrupted", bool(record.interrupted))
+        if summary.interrupted is ABSENT:
+            summary = dataclasses.replace(summary, interrupted=bool(record.interrupted))
+        message = summary.to_dict()
+        stop = None if brake is None else brake.to_dict()
         self._active = None
         path = self._request(
-            f"end_trial({trial})", ("end", summary, record.ticks_done, brake), _REPLY_TIMEOUT_S
+            f"end_trial({trial})", ("end", message, record.ticks_done, stop), _REPLY_TIMEOUT_S
         )
         return Path(path)
 

@@ -45,7 +45,7 @@ from runtime.config import StatusConfig
 from runtime.errors import BadInput
 from runtime.status.session import daemon_config, open_session
 from runtime.status.telemetry import Telemetry
-from runtime.trial import Record
+from runtime.trial import Record, TrialSummary
 
 STATES = ("idle", "resetting", "running", "learning", "converged", "aborted", "stopped")
 
@@ -145,16 +145,19 @@ class StatusPublisher:
         status = typing.cast(zenoh.MatchingStatus, self._telemetry_pub.matching_status)
         return not self._closed and status.matching
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
-        """Publish ``state``; ``summary`` (a trial's ``trial_summary``) when a trial has ended.
+    def publish_state(
+        self, state: str, summary: TrialSummary | None = None, **fields: Any
+    ) -> None:
+        """Publish ``state``; ``summary`` when a trial has ended.
 
         Without ``summary`` the last trial's fields are repeated, so every status message says
-        where the run stands.
+        where the run stands. ``fields`` go into this message only, over the summary's (a
+        learning event, or why a run ended before its first trial).
         """
         if summary is not None:
-            self._summary = dict(summary)
+            self._summary = summary.to_dict()
         payload = orjson.dumps(
-            status_payload(self.arm, state, {**(self._summary or {}), **self._extra})
+            status_payload(self.arm, state, {**(self._summary or {}), **fields, **self._extra})
         )
         self._latest = payload
         if not self._closed:
@@ -272,7 +275,9 @@ class NullStatus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(
+        self, state: str, summary: TrialSummary | None = None, **fields: Any
+    ) -> None:
         if state not in STATES:
             raise ValueError(f"state {state!r} is not one of {', '.join(STATES)}")
 

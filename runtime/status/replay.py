@@ -30,7 +30,7 @@ import numpy as np
 from runtime.config import RunConfig
 from runtime.errors import EXIT_OK
 from runtime.status.publisher import StatusPublisher
-from runtime.trial import Record, trial_summary
+from runtime.trial import Record, TrialSummary
 
 MAX_GAP_S = 5.0
 LEAD_IN_S = 2.0  # at most this long for a first monitor to connect before the run starts
@@ -40,7 +40,7 @@ STEP_S = 0.005  # how often the replayed progress advances; well above the telem
 
 class TrialLike(Protocol):
     trial: int
-    summary: dict | None
+    summary: TrialSummary | None
     record: Record
 
 
@@ -52,13 +52,13 @@ class RunLike(Protocol):
     trials: list[Any]
 
 
-def trial_state(summary: dict, finished: bool) -> str:
+def trial_state(summary: TrialSummary, finished: bool) -> str:
     """The state a trial ended in, as the sequencer published it."""
     if not finished:
         return "stopped"
-    if summary.get("aborted"):
+    if summary.aborted:
         return "aborted"
-    return "converged" if summary.get("converged") else "learning"
+    return "converged" if summary.converged else "learning"
 
 
 def gaps_s(trials: list[TrialLike]) -> list[float]:
@@ -112,7 +112,7 @@ def publish_run(run_log: RunLike, args: argparse.Namespace | None = None) -> int
               f"{config.arm.name} on {endpoints}, {len(trials)} trial(s), about {total:.1f} s",
               file=sys.stderr)
         publisher.wait_for_peer(LEAD_IN_S)
-        last: dict | None = None
+        last: TrialSummary | None = None
         try:
             publisher.publish_state("idle")
             for trial, gap in zip(trials, gaps, strict=True):
@@ -120,7 +120,7 @@ def publish_run(run_log: RunLike, args: argparse.Namespace | None = None) -> int
                 time.sleep(gap)
                 publisher.publish_state("running")
                 replay_trial(publisher, trial.record)
-                last = trial.summary.to_dict() if trial.summary is not None else trial_summary(
+                last = trial.summary if trial.summary is not None else TrialSummary.of(
                     trial.record, run_id=run_id, arm=config.arm.name, trial=trial.trial,
                     law=config.learning.law, tolerance=config.learning.tolerance)
                 publisher.publish_state(trial_state(last, trial.summary is not None), last)

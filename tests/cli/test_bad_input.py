@@ -151,5 +151,5 @@ def test_a_daemon_keeps_a_bounded_number_of_summaries():
                                trials_requested=True)
     assert result.exit_code == 0 and result.trials == trials  # --trials stops --forever too
     assert len(result.summaries) == KEPT_SUMMARIES
-    assert [s["trial"] for s in result.summaries] == list(range(30, trials))
-    assert np.all(np.isfinite(result.summaries[-1]["max_error"]))
+    assert [s.trial for s in result.summaries] == list(range(30, trials))
+    assert np.all(np.isfinite(result.summaries[-1].max_error))

@@ -142,7 +142,7 @@ def test_envelope_violation_aborts_exit_three_and_leaves_the_arm_at_rest():
         state = driver.read(sequencer.state)
         assert result.exit_code == 3
         assert "tracking error" in result.reason
-        assert result.summaries[-1]["aborted"] is True
+        assert result.summaries[-1].aborted is True
         assert np.all(np.abs(state.qd) < 0.05)  # braked to rest and held
         limits = config.arm.limits
         assert np.all(state.q > limits.position_min) and np.all(state.q < limits.position_max)

@@ -17,6 +17,7 @@ from runtime.cli.run import Progress
 from runtime.config import load_config
 from runtime.control.loop import StopFlag
 from runtime.control.sequencer import RunResult
+from runtime.trial import TrialSummary
 
 
 def summary(trial=0, errors=(0.05, 0.02), **changes):
@@ -27,7 +28,7 @@ def summary(trial=0, errors=(0.05, 0.02), **changes):
         "lateness_p99_ns": 12_300, "lateness_max_ns": 250_000, "missed_replies": 0,
     }
     fields.update(changes)
-    return fields
+    return TrialSummary(**fields)
 
 
 def started(clock="lockstep", json_lines=False):
@@ -77,9 +78,11 @@ def test_real_time_lines_show_lateness_and_explain_overruns_once(capsys):
 def test_a_signal_stop_reads_as_a_stop_and_an_abort_as_an_abort(capsys):
     progress, stop = started("lockstep")
     capsys.readouterr()
-    progress.trial(summary(0, aborted=True, abort_reason="tick 17: torque limit on elbow"))
+    progress.trial(summary(0, aborted=True, abort_reason="tick 17: torque limit on elbow",
+                           abort_tick=17))
     stop.set("stopped by SIGINT", signal.SIGINT)
-    progress.trial(summary(1, aborted=True, abort_reason="tick 523: stopped by SIGINT"))
+    progress.trial(summary(1, aborted=True, abort_reason="tick 523: stopped by SIGINT",
+                           abort_tick=523))
     aborted, stopped = capsys.readouterr().err.splitlines()
     assert aborted.endswith("  aborted: tick 17: torque limit on elbow")
     assert stopped.endswith("  stopped by SIGINT at tick 523: braked to rest, not learned from")

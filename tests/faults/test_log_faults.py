@@ -24,6 +24,7 @@ from runtime.errors import EXIT_SAFETY, LogFileError
 from runtime.logs import LogWriterError, RunLogger
 from runtime.logs.folder import RunFolderLock
 from runtime.logs.reader import read_run, read_trial, resume_point
+from runtime.trial import Brake
 from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 FLUSH_BOUND_S = 0.25
@@ -240,12 +241,13 @@ def test_a_run_json_that_cannot_be_written_is_said_not_raised(tmp_path):
 
 
 def test_the_brake_goes_into_the_trial_file(tmp_path):
-    brake = {"why": "tick 3: stopped by SIGINT", "ticks": 120, "at_rest": True,
-             "speed_released": [0.001, None]}
+    brake = Brake(why="tick 3: stopped by SIGINT", ticks=120, duration_s=0.12,
+                  speed_before=[0.5, None], speed_released=[0.001, None],
+                  position_released=[0.2, None], at_rest=True, lost_joints=["elbow"])
     with RunLogger(tmp_path, "run", load_config(), JOINTS) as logger:
         plan, desired = make_path(100)
         record = logger.begin_trial(0, plan, desired, {})
         fill_rows(record, 0, 4)
         record.interrupted = True
         path = logger.end_trial(record, summary_of(record, 0), brake=brake)
-    assert read_trial(path).brake == brake
+    assert read_trial(path).brake == brake.to_dict()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.trial import DesiredPath, Plan, Record
+from runtime.trial import DesiredPath, Plan, Record, TrialSummary
 
 JOINTS = ["shoulder", "elbow"]
 
@@ -38,7 +38,6 @@ def fill_rows(record: Record, start: int, stop: int, seed: int = 1, t0_ns: int =
     record.progress[0] = stop
 
 
-def summary_of(record: Record, trial: int) -> dict:
-    from runtime.trial import trial_summary
-
-    return trial_summary(record, run_id="r", arm="arm1", trial=trial, law="mac", tolerance=0.01)
+def summary_of(record: Record, trial: int) -> TrialSummary:
+    return TrialSummary.of(record, run_id="r", arm="arm1", trial=trial, law="mac",
+                           tolerance=0.01)

@@ -33,7 +33,7 @@ from runtime.config import StatusConfig
 from runtime.status.publisher import StatusPublisher
 arm, endpoint, summary = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
 publisher = StatusPublisher(StatusConfig(listen=[endpoint], lease_ms=1000), arm)
-publisher.publish_state("learning", {**summary, "arm": arm})
+publisher.publish_state("learning", **summary)
 print("ready", flush=True)
 sys.stdin.read()
 publisher.close()

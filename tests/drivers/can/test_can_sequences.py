@@ -36,7 +36,7 @@ from runtime.config import RunConfig, load_config
 from runtime.control.hardware import arm_description, build_driver, emulator_plant
 from runtime.control.loop import LockstepClock, Loop
 from runtime.errors import BadInput, DriverFault
-from runtime.trial import Record, trial_summary
+from runtime.trial import Record, TrialSummary
 
 # The protocol's frames, written out rather than taken from the codec under test.
 ZERO = bytes.fromhex("7FFF7FF0000007FF")  # p = 0, v = 0, kp = 0, kd = 0, t = 0 (symmetric ranges)
@@ -392,10 +392,10 @@ def test_missed_replies_are_counted_per_trial_not_over_the_drivers_life():
         "each trial reports the replies missed during it, not the driver's running total"
     )
     summaries = [
-        trial_summary(r, run_id="r", arm="arm1", trial=k, law="mac", tolerance=0.01)
+        TrialSummary.of(r, run_id="r", arm="arm1", trial=k, law="mac", tolerance=0.01)
         for k, r in enumerate(records)
     ]
-    assert [s["missed_replies"] for s in summaries] == counted
+    assert [s.missed_replies for s in summaries] == counted
 
 
 # -- the driver's other edges (from mutmut's survivors) ---------------------------------------

@@ -25,7 +25,7 @@ from runtime.learning import make_learner
 from runtime.logs import RunLogger
 from runtime.logs.reader import read_trial
 from runtime.paths import desired_path
-from runtime.trial import Record
+from runtime.trial import Record, TrialSummary
 
 PERIOD_NS = 1_000_000
 
@@ -34,12 +34,15 @@ class StatusRecorder:
     """Stands where ``runtime.status.StatusPublisher`` does; keeps what the sequencer told it."""
 
     def __init__(self) -> None:
-        self.states: list[tuple[str, dict | None]] = []
+        self.states: list[tuple[str, TrialSummary | None]] = []
+        self.fields: list[dict[str, object]] = []  # per message, beside its summary
         self.telemetry: list[str] = []
         self.records: list[Record] = []
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(self, state: str, summary: TrialSummary | None = None,
+                      **fields: object) -> None:
         self.states.append((state, summary))
+        self.fields.append(fields)
 
     def start_telemetry(self, record: Record) -> None:
         self.telemetry.append("start")
@@ -83,8 +86,8 @@ def test_a_run_that_converges_exits_0_after_the_converged_trial():
     assert result.exit_code == EXIT_OK and result.converged and result.reason is None
     assert result.trials == len(result.summaries) == len(trials) >= 2
     assert result.summaries == trials  # every trial reported as it ended
-    assert [s["trial"] for s in trials] == list(range(len(trials)))
-    assert [s["converged"] for s in trials] == [False] * (len(trials) - 1) + [True]
+    assert [s.trial for s in trials] == list(range(len(trials)))
+    assert [s.converged for s in trials] == [False] * (len(trials) - 1) + [True]
     per_trial = ["resetting", "running", "learning"]
     assert status.names == (
         ["idle"] + per_trial * (len(trials) - 1) + ["resetting", "running", "converged"]
@@ -96,7 +99,7 @@ def test_a_run_that_converges_exits_0_after_the_converged_trial():
     # Telemetry reads the trial's own record as the loop fills it.
     assert all(isinstance(r, Record) and r.complete for r in status.records)
     assert [r.plan.trial for r in status.records] == list(range(len(trials)))
-    assert {(s["run_id"], s["arm"], s["law"]) for s in trials} == {("test", "arm1", "mac")}
+    assert {(s.run_id, s.arm, s.law) for s in trials} == {("test", "arm1", "mac")}
 
 
 def test_the_trial_budget_ends_a_run_that_has_not_converged_with_exit_1():
@@ -124,7 +127,7 @@ def test_requested_trials_that_all_ran_exit_0_converged_or_not():
 def test_forever_keeps_learning_after_convergence_until_the_requested_trials():
     cfg = config(**{"learning.tolerance_deg": 90.0})  # converged from the first trial on
     result, status, trials = run(cfg, max_trials=3, trials_requested=True, forever=True)
-    assert [s["converged"] for s in trials] == [True, True, True]
+    assert [s.converged for s in trials] == [True, True, True]
     assert result.exit_code == EXIT_OK and result.trials == 3 and result.converged
     assert "converged" not in status.names  # it never stopped there
     # Learning is published for the plans that were played next: after the last requested
@@ -151,7 +154,7 @@ def test_forever_is_not_stopped_by_the_configured_budget():
 def test_first_trial_numbers_the_trials_of_a_resumed_run():
     cfg = config(**{"learning.tolerance_deg": 1e-6})
     result, _, trials = run(cfg, first_trial=7, max_trials=2)
-    assert [s["trial"] for s in trials] == [7, 8] and result.trials == 2
+    assert [s.trial for s in trials] == [7, 8] and result.trials == 2
 
 
 def test_a_stop_before_the_run_plays_nothing_and_exits_130():
@@ -183,7 +186,7 @@ def test_a_stop_between_trials_ends_the_run_after_the_trial_that_finished():
         result = seq.run(seq.learner.first_plan())
     assert result.exit_code == EXIT_INTERRUPTED and result.trials == 1
     assert result.converged is False
-    assert result.summaries == trials and not trials[0]["aborted"]
+    assert result.summaries == trials and not trials[0].aborted
     assert result.reason == "stopped by SIGINT"
     assert status.names[-1] == "stopped" and status.states[-1][1] == trials[0]
 
@@ -202,7 +205,7 @@ def test_a_trial_that_leaves_its_envelope_ends_the_run_with_exit_3_and_is_logged
     assert result.trials == 1  # no learning, no next trial after an abort
     assert "learning" not in status.names
     summary = result.summaries[0]
-    assert summary["aborted"] and summary["abort_reason"] == result.reason
+    assert summary.aborted and summary.abort_reason == result.reason
     assert "tracking error" in result.reason and "envelope +-0.5 deg" in result.reason
     assert result.reason.split(": ")[1] in cfg.arm.joints  # names the joint
     assert status.names[-1] == "aborted" and status.states[-1][1] == summary
@@ -238,7 +241,8 @@ def test_a_failed_reset_exits_3_before_any_trial_and_is_listed_in_run_json(tmp_p
         (4, "reset", result.reason)
     ]
     assert status.names == ["idle", "resetting", "aborted"]
-    assert status.states[-1][1] == {"aborted": True, "abort_reason": result.reason}
+    assert status.states[-1][1] is None
+    assert status.fields[-1] == {"aborted": True, "abort_reason": result.reason}
     assert not list(tmp_path.glob("run/trial-*"))  # no trial file for a trial never played
 
 
@@ -350,7 +354,7 @@ def test_a_stop_during_a_trial_ends_it_there_and_the_run_exits_130():
     assert result.exit_code == EXIT_INTERRUPTED and result.converged is False
     assert result.reason == "stopped by SIGTERM"
     (summary,) = result.summaries
-    assert summary["aborted"] is True and summary["ticks"] == 301
+    assert summary.aborted is True and summary.ticks == 301
     assert status.names[-2:] == ["running", "stopped"] and status.states[-1][1] == summary
 
 

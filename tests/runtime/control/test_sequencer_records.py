@@ -31,6 +31,7 @@ from runtime.errors import EXIT_SAFETY
 from runtime.learning import make_learner
 from runtime.logs import RunLogger
 from runtime.paths import desired_path, motion
+from runtime.trial import TrialSummary
 
 PERIOD_NS = 1_000_000
 
@@ -39,10 +40,13 @@ class StatusRecorder:
     """Stands where ``runtime.status.StatusPublisher`` does; keeps the states published."""
 
     def __init__(self) -> None:
-        self.states: list[tuple[str, dict | None]] = []
+        self.states: list[tuple[str, TrialSummary | None]] = []
+        self.fields: list[dict[str, object]] = []  # per message, beside its summary
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(self, state: str, summary: TrialSummary | None = None,
+                      **fields: object) -> None:
         self.states.append((state, summary))
+        self.fields.append(fields)
 
     def start_telemetry(self, record: object) -> None:
         pass
@@ -135,15 +139,15 @@ def test_a_refused_plan_that_stops_the_run_is_recorded_published_and_not_said_tw
     assert not any(text.startswith("trial 1: stop") for text in notices)
     assert {"trial": 1, "phase": "learning", "reason": result.reason}.items() <= {
         **document["faults"][-1]}.items()
-    # Published once with the event, then the summary alone (the status repeats its last one).
+    # Published once, with the event beside the summary: the next message has the summary only.
     names = [state for state, _ in status.states]
     k = names.index("learning")
-    (_, with_event), (_, without) = status.states[k + 1], status.states[k + 2]
-    assert names[k + 1:k + 3] == ["learning", "learning"]
+    assert names[k + 1] == "learning" and status.states[k + 1][1].trial == 0
+    with_event, after = status.fields[k + 1], status.fields[k + 2]
     assert with_event["learning_event"] == {key: event[key] for key in event if key != "time"}
-    assert "learning_event" not in without and without["trial"] == 0
-    assert status.states[-1] == ("aborted", {**result.summaries[-1], "aborted": True,
-                                             "abort_reason": result.reason})
+    assert "learning_event" not in after
+    assert status.states[-1] == ("aborted", result.summaries[-1])
+    assert status.fields[-1] == {"aborted": True, "abort_reason": result.reason}
     assert result.converged is False and len(result.summaries) == 1
 
 
@@ -158,8 +162,9 @@ def test_a_fallback_to_the_best_plan_is_said_recorded_and_published(tmp_path):
     fallbacks = [text for text in notices if ": fallback: " in text]
     assert fallbacks == [f"trial {e['trial']}: fallback: {e['reason']}" for e in events]
     assert events[0]["reason"].endswith("; trial 1 plays trial 0's plan instead")
-    published = [s["learning_event"] for state, s in status.states
-                 if state == "learning" and s and "learning_event" in s]
+    published = [fields["learning_event"] for (state, _), fields in
+                 zip(status.states, status.fields, strict=True)
+                 if state == "learning" and "learning_event" in fields]
     assert [p["trial"] for p in published] == [1, 2]
 
 
@@ -195,7 +200,7 @@ def test_a_trial_played_on_its_own_says_its_plan_is_the_learners_first():
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
         assert seq.reset() is None
         _, summary = seq.play_trial(seq.learner.first_plan(), 0)
-    assert (summary["plan_source"], summary["plan_from_trial"]) == ("first", None)
+    assert (summary.plan_source, summary.plan_from_trial) == ("first", None)
 
 
 def test_a_stop_before_the_first_trial_records_its_end_of_run_stop_for_trial_0(tmp_path):
@@ -548,7 +553,8 @@ def test_a_failed_reset_is_braked_and_its_stop_recorded_as_the_resets(tmp_path):
     assert reset_stop["why"].startswith("did not settle at the start state within 0.02 s")
     assert end_stop["phase"] == "end"
     assert [f["phase"] for f in document["faults"]] == ["reset"]
-    assert status.states[-1] == ("aborted", {"aborted": True, "abort_reason": result.reason})
+    assert status.states[-1] == ("aborted", None)
+    assert status.fields[-1] == {"aborted": True, "abort_reason": result.reason}
 
 
 def test_each_trials_can_frames_go_to_its_own_file_from_its_reset_on(tmp_path):
@@ -610,12 +616,12 @@ def test_a_fault_in_the_converged_trials_log_ends_the_run_as_a_fault_not_converg
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
 
         def on_trial(summary: dict) -> None:
-            if summary["converged"]:
+            if summary.converged:
                 seq.stop.set("log writer died", fault=True)
 
         seq.on_trial = on_trial
         result = seq.run(seq.learner.first_plan())
-    assert result.summaries[-1]["converged"] is True
+    assert result.summaries[-1].converged is True
     assert result.exit_code == EXIT_SAFETY and result.converged is False
     assert result.reason == "log writer died"
 
@@ -651,15 +657,15 @@ def test_a_trials_summary_carries_its_plans_peaks_and_drift_and_the_error_trend(
 
         driver.send = send_then_stop
         seq.run(seq.learner.first_plan())
-    assert len(summaries) == 2 and summaries[1]["aborted"]
+    assert len(summaries) == 2 and summaries[1].aborted
     for summary, record in zip(summaries, status.records, strict=True):
         plan = record.plan
-        assert summary["peak_feedforward"] == np.abs(plan.tau_ff).max(axis=0).tolist()
+        assert summary.peak_feedforward == np.abs(plan.tau_ff).max(axis=0).tolist()
         drift = np.abs(plan.q_ref - seq.desired.q).max(axis=0).tolist()
-        assert summary["reference_drift"] == drift and len(drift) == 2
-    assert summaries[0]["error_ratio"] == 1.0  # the first trial is the best so far
-    assert summaries[1]["error_ratio"] is None
-    assert max(summaries[1]["reference_drift"]) > 0  # trial 1 plays a learned plan
+        assert summary.reference_drift == drift and len(drift) == 2
+    assert summaries[0].error_ratio == 1.0  # the first trial is the best so far
+    assert summaries[1].error_ratio is None
+    assert max(summaries[1].reference_drift) > 0  # trial 1 plays a learned plan
 
 
 def test_an_end_of_run_brake_that_fails_is_said_and_the_runs_result_kept():
@@ -742,7 +748,7 @@ def test_a_cartesian_trials_summary_carries_the_tools_path_error_in_millimetres(
     finally:
         tool_error.close()
     assert record.complete and 0.0 < expected < 100.0
-    assert summary["tool_error_mm"] == pytest.approx(expected, rel=1e-12)
+    assert summary.tool_error_mm == pytest.approx(expected, rel=1e-12)
 
 
 def test_a_joint_space_trials_summary_has_no_tool_error():
@@ -751,7 +757,7 @@ def test_a_joint_space_trials_summary_has_no_tool_error():
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
         result = seq.run(seq.learner.first_plan(), max_trials=1, trials_requested=True)
-    assert "tool_error_mm" not in result.summaries[0]  # a field with no value is left out
+    assert "tool_error_mm" not in result.summaries[0].to_dict()  # no value: left out
 
 
 class WriterKiller(StatusRecorder):

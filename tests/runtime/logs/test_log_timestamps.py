@@ -20,7 +20,7 @@ from runtime.control.hardware import build_driver
 from runtime.control.loop import LockstepClock, Loop
 from runtime.logs import RunLogger
 from runtime.logs import channels as ch
-from runtime.trial import trial_summary
+from runtime.trial import TrialSummary
 
 PERIOD_NS = 1_000_000
 
@@ -49,8 +49,8 @@ def trial_file(tmp_path_factory):
         with build_driver(config) as driver:
             driver.enable()
             Loop(driver, JitteryClock(), PERIOD_NS).play(record)
-        summary = trial_summary(record, run_id="run", arm="arm1", trial=0, law="mac",
-                                tolerance=0.01)
+        summary = TrialSummary.of(record, run_id="run", arm="arm1", trial=0, law="mac",
+                                  tolerance=0.01)
         path = logger.end_trial(record, summary)
         actual, scheduled = record.actual_ns.copy(), record.scheduled_ns.copy()
         ticks = record.ticks_done

@@ -87,7 +87,7 @@ def test_read_trial_rebuilds_the_record_bit_for_bit(logger):
     rebuilt = back.record
     assert not back.recovered and back.trial == 0
     assert back.summary is not None
-    assert back.summary.to_dict() == {**summary, "interrupted": False}
+    assert back.summary.to_dict() == {**summary.to_dict(), "interrupted": False}
     # Plan.first_difference compares the bits (NaN payloads included), so this is exact.
     assert rebuilt.plan.first_difference(plan) is None
     for name in ("t", "q", "qd", "qdd"):

@@ -141,7 +141,7 @@ def test_watch_follows_states_and_telemetry_of_a_running_trial():
             wait_for(lambda: "arm1" in picture.arms and picture.arms["arm1"].alive)
             record = make_record(1001, trial=5)
             record.q[:] = record.desired.q - 0.01
-            publisher.publish_state("running", {"trial": 4, "max_error": [0.1, 0.2]})
+            publisher.publish_state("running", trial=4, max_error=[0.1, 0.2])
             publisher.start_telemetry(record)
             record.progress[0] = 500
             wait_for(lambda: '"tick": 499' in out.getvalue())  # printed at the next redraw

@@ -20,7 +20,7 @@ from runtime.control.loop import realtime_section
 from runtime.errors import BadInput
 from runtime.status.publisher import STATES, NullStatus, StatusPublisher, open_status
 from runtime.status.session import LOCAL_ENDPOINTS, daemon_config, monitor_config, open_session
-from runtime.trial import Record, trial_summary
+from runtime.trial import Record, TrialSummary
 from tests.helpers.malc import run_malc
 from tests.helpers.status_records import listening_plain_session, make_record
 from tests.helpers.zenoh_sessions import (
@@ -98,7 +98,7 @@ def test_status_reaches_a_plain_zenoh_subscriber_with_the_documented_fields(publ
     record = make_record(101)
     record.q[:] = record.desired.q - 0.01
     record.progress[0] = 101
-    summary = trial_summary(record, run_id="r1", arm="arm1", trial=0, law="mac", tolerance=0.1)
+    summary = TrialSummary.of(record, run_id="r1", arm="arm1", trial=0, law="mac", tolerance=0.1)
     publisher.publish_state("running")
     publisher.publish_state("learning", summary)
     publisher.publish_state("resetting")
@@ -124,7 +124,10 @@ def test_the_queryable_answers_the_latest_status(publisher, watcher):
                                                                         timeout=2.0)]
 
     assert [m["state"] for m in ask()] == ["idle"]  # before anything was published
-    publisher.publish_state("converged", {"trial": 7, "max_error": [0.001, 0.002]})
+    record = make_record(11, trial=7)
+    record.progress[0] = 11
+    publisher.publish_state("converged", TrialSummary.of(
+        record, run_id="r1", arm="arm1", trial=7, law="mac", tolerance=0.1))
     publisher.publish_state("stopped")
     (latest,) = ask()
     assert latest["arm"] == "arm1" and latest["state"] == "stopped" and latest["trial"] == 7
@@ -261,7 +264,8 @@ def test_null_status_does_nothing_but_checks_states():
     assert isinstance(status, NullStatus)
     record = make_record(11)
     for state in STATES:
-        status.publish_state(state, {"trial": 0})
+        status.publish_state(state, TrialSummary.of(
+            record, run_id="r1", arm="arm1", trial=0, law="mac", tolerance=0.1), note="a field")
     status.start_telemetry(record)
     status.stop_telemetry()
     status.close()
