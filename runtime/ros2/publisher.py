@@ -37,7 +37,7 @@ from runtime.ros2 import messages as ros
 from runtime.ros2 import rmw
 from runtime.status.publisher import status_payload
 from runtime.status.session import daemon_config, open_session
-from runtime.trial import Record
+from runtime.trial import Record, TrialSummary
 
 DIAGNOSTICS_PERIOD_S = 1.0
 JOINT_STATES = "joint_states"  # relative: in the node's namespace, as robot_state_publisher reads
@@ -135,14 +135,17 @@ class Ros2Status:
 
     # -- the status publisher's interface (called from the sequencer, between trials) ----------
 
-    def publish_state(self, state: str, summary: dict | None = None) -> None:
+    def publish_state(
+        self, state: str, summary: TrialSummary | None = None, **fields: Any
+    ) -> None:
         """The state (and a trial's summary) to /diagnostics, as the status key carries it:
-        the last trial's fields stay until the next trial ends."""
+        the last trial's fields stay until the next trial ends; ``fields`` are this
+        message's only."""
         if self.inner is not None:
-            self.inner.publish_state(state, summary)
+            self.inner.publish_state(state, summary, **fields)
         if summary is not None:
-            self._summary = dict(summary)
-        message = status_payload(self.arm, state, self._summary)
+            self._summary = summary.to_dict()
+        message = status_payload(self.arm, state, {**(self._summary or {}), **fields})
         with self._lock:
             self._status, self._status_new = message, True
         self._wake.set()

@@ -29,7 +29,7 @@ arm, connect, summary, extra = sys.argv[1], json.loads(sys.argv[2]), json.loads(
     sys.argv[4]
 config = StatusConfig(listen=[], connect=connect, lease_ms=1000, zenoh_config=extra)
 publisher = StatusPublisher(config, arm)
-publisher.publish_state("learning", {**summary, "arm": arm})
+publisher.publish_state("learning", **summary)
 print("ready", flush=True)
 sys.stdin.read()
 publisher.close()

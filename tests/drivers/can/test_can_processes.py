@@ -31,7 +31,7 @@ from drivers.can.mit import ENTER_MOTOR_MODE, pack_command
 from runtime.config import load_config
 from runtime.control.hardware import build_driver
 from runtime.paths import desired_path
-from tests.helpers.can import malc_run
+from tests.helpers.can_runs import malc_run
 
 
 def tag() -> str:
