@@ -111,8 +111,7 @@ def test_joint_states_and_diagnostics_are_rmw_zenohs_bytes_exactly():
                 record.progress[0] = k
                 time.sleep(0.06)
             ros.stop_telemetry()
-            summary = {"trial": 2, "max_error": [0.01, 0.02], "converged": False}
-            ros.publish_state("learning", summary)
+            ros.publish_state("learning", trial=2, max_error=[0.01, 0.02], converged=False)
             joint_key = ("0/joint_states/sensor_msgs::msg::dds_::JointState_/" + JOINT_STATE_HASH)
             diag_key = "0/diagnostics/diagnostic_msgs::msg::dds_::DiagnosticArray_/" + (
                 DIAGNOSTICS_HASH)
