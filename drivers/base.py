@@ -174,6 +174,15 @@ class Driver(ABC):
     settings_type: ClassVar[type[Any] | None] = None
     #: The driver's table in a run file, ``[driver.<table>]``; "" means the name with "-" as "_".
     table: ClassVar[str] = ""
+    #: Whether the driver can record every raw frame it sends and receives: set ``frame_log``
+    #: (a ``drivers.can.framelog.FrameLog``) before ``open``. The CAN drivers can.
+    records_frames: ClassVar[bool] = False
+    frame_log: Any = None
+
+    @property
+    def bus_name(self) -> str:
+        """The bus the driver talks on, as the run's header names it ("" for none)."""
+        return ""
 
     def __init__(self, joint_names: tuple[str, ...], limits: JointLimits, period_s: float):
         if limits.joints != len(joint_names):

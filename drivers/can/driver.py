@@ -236,6 +236,7 @@ class MitCanDriver(Driver):
 
     name = "mit-can"
     settings_type = MitCanConfig
+    records_frames = True
 
     def __init__(
         self,

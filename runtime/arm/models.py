@@ -220,6 +220,10 @@ def make_model(config: RunConfig) -> ArmModel:
 
         return UrdfArm(config, inertia_only=model.kind == "urdf-inertia")
     raise ConfigError(f"model.kind: unknown model {model.kind!r}")
+FULL_MODELS = ("two-link", "urdf")
+"""The ``model.kind`` values whose model keeps every term: ``make_model`` is ``full_model``."""
+
+
 def full_model(config: RunConfig) -> ArmModel:
     """The best model at hand: the configured one with every term (gravity, Coriolis) kept.
 
@@ -235,14 +239,14 @@ def full_model(config: RunConfig) -> ArmModel:
     return TwoLinkArm(m.m1, m.m2, m.l, gravity=gravity, inertia_only=False)
 
 
-def holding_torque(config: RunConfig, q: np.ndarray) -> np.ndarray:
-    """The modelled torque that holds the arm at rest at ``q`` (the settle's first guess), N m."""
+def holding_torque(model: ArmModel, q: np.ndarray) -> np.ndarray:
+    """The torque that holds ``model`` at rest at ``q`` (the settle's first guess), N m."""
     q = np.asarray(q, float)[None, :]
     zeros = np.zeros_like(q)
-    torque: np.ndarray = full_model(config).inverse_dynamics(q, zeros, zeros)[0]
+    torque: np.ndarray = model.inverse_dynamics(q, zeros, zeros)[0]
     return torque
 
 
-def joint_inertia(config: RunConfig, q: np.ndarray) -> np.ndarray:
-    """The diagonal of the modelled mass matrix at ``q``, kg m^2: the inertia each joint feels."""
-    return np.diag(mass_matrix(full_model(config), q))
+def joint_inertia(model: ArmModel, q: np.ndarray) -> np.ndarray:
+    """The diagonal of ``model``'s mass matrix at ``q``, kg m^2: the inertia each joint feels."""
+    return np.diag(mass_matrix(model, q))

@@ -26,7 +26,7 @@ from runtime.config import RunConfig, load_config
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
 from runtime.control.preflight import TaskRefused, preflight
-from runtime.control.sequencer import RunResult, Sequencer
+from runtime.control.sequencer import RunResult, Sequencer, trial_metadata
 from runtime.errors import (
     EXIT_INTERRUPTED,
     EXIT_SAFETY,
@@ -320,14 +320,13 @@ def lock_and_resume(
     return run_log, next_trial, last
 
 
-def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) -> None:
+def check_resume(run_log: RunLog, config: RunConfig, run_id: str, desired: DesiredPath) -> None:
     """``run.json`` must describe the trials already logged: same learning parameters, joints
     and ticks, so a resumed run learns on as the run did (not under defaults or an edited
     configuration)."""
-    config = sequencer.config
     source = f"{run_log.run_dir}/run.json"
     for log in [*run_log.trials, *run_log.interrupted]:
-        expected = sequencer._metadata(log.trial)
+        expected = trial_metadata(config, run_id, log.trial)
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
             if key in ("trial", "run_id", "plan_source", "plan_from_trial") or (
@@ -380,9 +379,9 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     desired, learner, guard, driver = (checked.desired, checked.learner, checked.guard,
                                        checked.driver)
     if config.logs.can_frames != "off":
-        if not hasattr(driver, "frame_log"):
+        if not driver.records_frames:
             raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
-                           "to record (the mit-can driver has)")
+                           "to record (the CAN drivers have)")
         if not config.logs.enabled:
             raise BadInput("logs.can_frames: needs logs.enabled (the frame logs go beside the "
                            "trial files)")
@@ -413,19 +412,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         stop=stop,
         hold_gains=hold_gains,
     )
-    sequencer = Sequencer(
-        config,
-        driver,
-        learner,
-        desired,
-        loop=loop,
-        run_id=run_id,
-        on_trial=progress.trial,
-        on_notice=progress.notice,
-        guard=guard,
-    )
     if resume is not None:
-        check_resume(resume[0], sequencer, desired)
+        check_resume(resume[0], config, run_id, desired)
         # The next plan is decided as the run would have decided it (the guard's watch replayed
         # over the logged trials). It keeps the learner's own trial number (the first plan is
         # trial 0, which the mac law's first update depends on); the file index goes on from
@@ -472,12 +460,15 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
 
                 frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
                                   on_fault=lambda why: stop.set(why, fault=True))
-                driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
+                driver.frame_log = frames  # records_frames: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
-        sequencer.logger = logger
-        sequencer.status = status
+        sequencer = Sequencer(
+            config, driver, learner, desired, loop=loop, run_id=run_id, logger=logger,
+            status=status, on_trial=progress.trial, on_notice=progress.notice, guard=guard,
+            model=checked.model,
+        )
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
-                       bus=getattr(driver, "bus_name", ""))
+                       bus=driver.bus_name)
         result = drive(driver, sequencer, decision, first_trial, args, progress)
     finally:
         for part in (logger, status):

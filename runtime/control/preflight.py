@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.arm.models import full_model
+from runtime.arm.models import FULL_MODELS, ArmModel, full_model, make_model
 from runtime.config import RunConfig
 from runtime.errors import BadInput
 from runtime.paths import desired_path
@@ -32,19 +32,24 @@ class TaskRefused(BadInput):
     """The task's path leaves the arm's limits; nothing has moved."""
 
 
-def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
-    """The torques the path needs by the full model with the modelled parameters, N m."""
-    return full_model(config).inverse_dynamics(desired.q, desired.qd, desired.qdd)
+def torque_estimate(
+    config: RunConfig, desired: DesiredPath, model: ArmModel | None = None
+) -> np.ndarray:
+    """The torques the path needs by the full model with the modelled parameters (``model``,
+    or ``full_model(config)``), N m."""
+    model = model if model is not None else full_model(config)
+    return model.inverse_dynamics(desired.q, desired.qd, desired.qdd)
 
 
-def check_task(config: RunConfig, desired: DesiredPath) -> dict:
-    """Refuse a task whose path leaves the limits; return the peak demands per joint."""
+def check_task(config: RunConfig, desired: DesiredPath, model: ArmModel | None = None) -> dict:
+    """Refuse a task whose path leaves the limits; return the peak demands per joint.
+    ``model``: the arm with every term (``full_model(config)`` if not given)."""
     limits = config.arm.limits
     names = config.arm.joints
     t = desired.t
     q_lo, q_hi = np.asarray(limits.position_min), np.asarray(limits.position_max)
     qd_max, tau_max = np.asarray(limits.velocity), np.asarray(limits.torque)
-    tau = torque_estimate(config, desired)
+    tau = torque_estimate(config, desired, model)
     checks = (
         ("position", desired.q, q_lo, q_hi, "rad"),
         ("velocity", desired.qd, -qd_max, qd_max, "rad/s"),
@@ -67,13 +72,18 @@ def check_task(config: RunConfig, desired: DesiredPath) -> dict:
 
 @dataclass
 class Preflight:
-    """What ``preflight`` checked and built: nothing has moved, the driver is not open."""
+    """What ``preflight`` checked and built: nothing has moved, the driver is not open.
+
+    ``model`` is the arm with every term (``full_model``), built once for the run's checks,
+    its settle and its stops, and the learner's own when the configured model is the full one.
+    """
 
     desired: DesiredPath
     demands: dict
     learner: Learner
     guard: LearningGuard
     driver: Driver
+    model: ArmModel
 
 
 def check_status_endpoints(config: RunConfig) -> None:
@@ -95,9 +105,13 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     from runtime.learning.guard import make_guard
 
     desired = desired_path(config)
-    demands = check_task(config, desired)
-    learner = make_learner(config, desired)
+    # Each model built once: the learner's, and the full one (the same unless the config asks
+    # for an inertia-only model) for the checks, the settle and the stops.
+    learned = make_model(config)
+    model = learned if config.model.kind in FULL_MODELS else full_model(config)
+    demands = check_task(config, desired, model)
+    learner = make_learner(config, desired, model=learned)
     guard = make_guard(config, learner, desired, config.arm.joints)
     driver = build_driver(config, gui=gui, start=desired.start.tolist())
     check_status_endpoints(config)
-    return Preflight(desired, demands, learner, guard, driver)
+    return Preflight(desired, demands, learner, guard, driver, model)

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.base import Driver, JointState
+from runtime.arm.models import ArmModel, full_model
 from runtime.config import RunConfig
 from runtime.control.loop import Loop, StopFlag
 from runtime.control.player import Player
@@ -68,6 +69,34 @@ class RunResult:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
 
 
+def trial_metadata(
+    config: RunConfig, run_id: str, trial: int, plan_source: str = "first",
+    plan_from_trial: int | None = None,
+) -> dict[str, str]:
+    """A trial file's ``malc.trial`` metadata: the learning parameters the trial was played
+    under, and where its plan came from (``--resume`` checks a logged run against them)."""
+    lc = config.learning
+    return {
+        "trial": str(trial),
+        "law": lc.law,
+        "s": repr(lc.s),
+        "kp": repr(lc.kp),
+        "kd": repr(lc.kd),
+        "gamma_p": repr(lc.gamma_p),
+        "gamma_d": repr(lc.gamma_d),
+        "filter_hz": repr(lc.filter_hz),
+        "tolerance_rad": repr(lc.tolerance),
+        "model": config.model.kind,
+        "model_parameters": repr(
+            {"m1": config.model.m1, "m2": config.model.m2, "l": config.model.l}
+        ),
+        "rate_hz": repr(config.loop.rate_hz),
+        "run_id": run_id,
+        "plan_source": plan_source,
+        "plan_from_trial": repr(plan_from_trial),
+    }
+
+
 class Sequencer:
     """Runs trials of one task on one driver with one learner.
 
@@ -90,6 +119,7 @@ class Sequencer:
         on_trial: Callable[[TrialSummary], None] | None = None,
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
+        model: ArmModel | None = None,
     ) -> None:
         self.config = config
         self.driver = driver
@@ -115,7 +145,9 @@ class Sequencer:
             joint_names=driver.joint_names,
         )
         self.player = Player(config, driver, loop, self._notice)
-        self.settle = Settle(config, self.player, desired.start, self.reset_safety)
+        # The arm with every term, built once (a URDF model is a PyBullet client of its own).
+        self.model = model if model is not None else full_model(config)
+        self.settle = Settle(config, self.player, desired.start, self.reset_safety, self.model)
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
         # The learner behind its guards; a resumed run passes the one that decided its plan.
@@ -179,28 +211,6 @@ class Sequencer:
 
     # -- trials ----------------------------------------------------------------------------
 
-    def _metadata(self, trial: int) -> dict[str, str]:
-        lc = self.config.learning
-        return {
-            "trial": str(trial),
-            "law": lc.law,
-            "s": repr(lc.s),
-            "kp": repr(lc.kp),
-            "kd": repr(lc.kd),
-            "gamma_p": repr(lc.gamma_p),
-            "gamma_d": repr(lc.gamma_d),
-            "filter_hz": repr(lc.filter_hz),
-            "tolerance_rad": repr(lc.tolerance),
-            "model": self.config.model.kind,
-            "model_parameters": repr(
-                {"m1": self.config.model.m1, "m2": self.config.model.m2, "l": self.config.model.l}
-            ),
-            "rate_hz": repr(self.config.loop.rate_hz),
-            "run_id": self.run_id,
-            "plan_source": self.plan_source,
-            "plan_from_trial": repr(self.plan_from_trial),
-        }
-
     def _learning_fields(self, record: Record) -> dict:
         """The trial summary's account of the plan and of the learning trend
         (runtime.learning.guard)."""
@@ -228,7 +238,9 @@ class Sequencer:
         # the log's /malc/command shows (a plan within the limit is unchanged).
         plan.clamp_feedforward(self.driver.limits.torque)
         if self.logger is not None:
-            record = self.logger.begin_trial(trial, plan, self.desired, self._metadata(trial))
+            metadata = trial_metadata(self.config, self.run_id, trial, self.plan_source,
+                                      self.plan_from_trial)
+            record = self.logger.begin_trial(trial, plan, self.desired, metadata)
         else:
             record = Record.allocate(plan, self.desired)
         self._publish("running")

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from runtime.arm.models import holding_torque, joint_inertia
+from runtime.arm.models import ArmModel, holding_torque, joint_inertia
 from runtime.config import RunConfig
 from runtime.control.player import Player
 from runtime.control.safety import SafetyMonitor
@@ -36,21 +36,24 @@ SETTLE_MARGIN = 8.0
 class Settle:
     """The reset move and the settle hold at the start state ``start`` (rad).
 
+    ``model`` is the arm with every term (``runtime.arm.models.full_model``), built once per run.
     ``hold_bias`` (N m) is the hold's feedforward: the model's holding torque at the start,
     plus what the integrator has found the model misses; it is kept from one reset to the next,
     so later settles start where the last one ended. ``model_hold`` is the model's part.
     """
 
     def __init__(
-        self, config: RunConfig, player: Player, start: np.ndarray, safety: SafetyMonitor
+        self, config: RunConfig, player: Player, start: np.ndarray, safety: SafetyMonitor,
+        model: ArmModel,
     ) -> None:
         self.config = config
         self.player = player
         self.start = start
         self.safety = safety
-        self.model_hold = holding_torque(config, start)
+        self.model = model
+        self.model_hold = holding_torque(model, start)
         self.hold_bias = self.model_hold.copy()
-        inertia = joint_inertia(config, start)
+        inertia = joint_inertia(model, start)
         kd = np.asarray(config.reset.kd, float)
         self.gain = np.minimum(1.0, kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
 
@@ -111,5 +114,5 @@ class Settle:
     def bias_at(self, q: np.ndarray) -> np.ndarray:
         """The torque that holds the arm at rest at ``q``: the model's (gravity) there, plus what
         the integrator found the model misses at the start state (N m)."""
-        model: np.ndarray = holding_torque(self.config, q)
+        model: np.ndarray = holding_torque(self.model, q)
         return model + (self.hold_bias - self.model_hold)

@@ -267,6 +267,7 @@ class Cia402Driver(Driver):
 
     name = "cia402-can"
     settings_type = Cia402Config
+    records_frames = True
 
     def __init__(self, arm: ArmDescription, settings: Cia402Config) -> None:
         super().__init__(arm.joint_names, arm.limits, arm.period_s)

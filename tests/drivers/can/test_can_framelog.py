@@ -134,7 +134,7 @@ def test_a_frame_log_needs_a_can_driver_and_logs(tmp_path):
     code, _, stderr = malc_run(tmp_path, str(sim), "--fast", "--trials", "1")
     assert code == 2 and stderr.strip().splitlines() == [
         "malc: error: logs.can_frames: driver 'sim' has no CAN bus to record "
-        "(the mit-can driver has)"]
+        "(the CAN drivers have)"]
     config = can_config(tmp_path, '[logs]\ncan_frames = "log"\nenabled = false\n')
     code, _, stderr = malc_run(tmp_path, str(config), "--fast", "--trials", "1")
     assert code == 2 and "logs.can_frames: needs logs.enabled" in stderr

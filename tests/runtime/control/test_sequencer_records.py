@@ -20,7 +20,7 @@ import numpy as np
 import orjson
 import pytest
 
-from runtime.arm.models import holding_torque, joint_inertia
+from runtime.arm.models import full_model, holding_torque, joint_inertia
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import build_driver
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock
@@ -277,7 +277,7 @@ def test_the_settle_gain_is_an_eighth_of_the_hold_stability_bound_per_chunk():
     cfg = load_config("default")
     with build_driver(cfg) as driver:
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
-        inertia = joint_inertia(cfg, seq.desired.start)
+        inertia = joint_inertia(seq.model, seq.desired.start)
     kd = np.asarray(cfg.reset.kd, float)
     expected = kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia)
     assert np.all(expected < 1.0)  # the default arm is well under the cap
@@ -289,7 +289,7 @@ def test_the_settle_gain_is_capped_at_one_for_a_light_arm():
     cfg = load_config("default").replace(**{"model.m1": 1e-4, "model.m2": 1e-4})
     with build_driver(cfg) as driver:
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
-        inertia = joint_inertia(cfg, seq.desired.start)
+        inertia = joint_inertia(seq.model, seq.desired.start)
     kd = np.asarray(cfg.reset.kd, float)
     assert np.all(kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia) > 1.0)
     assert seq.settle.gain.tolist() == [1.0, 1.0]
@@ -343,7 +343,8 @@ def recorded_brake(cfg: RunConfig, q0, qd0, bias_offset=(0.0, 0.0), refuse_at: i
     with build_driver(cfg) as driver:
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
-        seq.settle.hold_bias = holding_torque(cfg, seq.desired.start) + np.asarray(bias_offset)
+        seq.settle.hold_bias = (holding_torque(seq.model, seq.desired.start)
+                                + np.asarray(bias_offset))
         driver.reset_state(np.asarray(q0, float), np.asarray(qd0, float))
         sent: list[tuple[np.ndarray, ...]] = []
         hook = driver._write
@@ -501,7 +502,7 @@ def test_the_stop_feeds_forward_the_models_hold_there_plus_what_the_settle_found
     q0, qd0 = np.array([0.4, 0.3]), np.array([0.2, 0.1])
     found = np.array([0.7, -0.3])  # what the settle's integrator added at the start state
     sent, _ = recorded_brake(cfg, q0, qd0, found)
-    expected = holding_torque(cfg, q0) + found
+    expected = holding_torque(full_model(cfg), q0) + found
     assert np.all(np.abs(expected) < np.asarray(cfg.arm.limits.torque))
     for command in sent:
         np.testing.assert_allclose(command[4], expected, rtol=0, atol=1e-12)
