@@ -8,8 +8,10 @@ loop lateness. Unfinished ``.part`` files (a killed run) are read up to their la
 and marked as recovered.
 
 - ``--verify`` recomputes every learning update from the logs: trial 0's plan must be the
-  learner's first plan, and trial k's plan the update of the last complete trial before it, bit
-  for bit on every tick played. Exit 1 naming the first trial, field and tick that differ.
+  learner's first plan, and trial k's plan the update of the last complete trial before it, on
+  every tick played: bit for bit, or within ``VERIFY_TOLERANCE`` of each field's scale (another
+  machine's BLAS kernel rounds differently), and it says which. Exit 1 naming the first trial,
+  field and tick outside the tolerance.
 - ``--drive DRIVER`` plays each logged plan through the driver in lockstep from the logged start
   state and reports how far the new trajectory is from the logged one (degrees).
 - ``--plots DIR`` writes PNG figures; ``--publish`` republishes the run's status over Zenoh.
@@ -59,15 +61,42 @@ class Mismatch:
                 f"in {self.field} at {where}")
 
 
+VERIFY_TOLERANCE = 1e-9
+"""How far a recomputed plan may be from the logged one, per element, as a fraction of the
+field's largest magnitude in the plan (``q_ref``, ``qd_ref``, ``tau_ff``; gains bit for bit).
+The same machine recomputes every plan bit for bit; another BLAS kernel (another machine, or
+``OPENBLAS_CORETYPE``) rounds the law's dense products differently, and the plans of a run then
+differ by about 1e-11 of their scale (measured on paper-example-2, whose pure feedforward is
+the most sensitive packaged case). A law that differs in earnest is far outside it."""
+
+
+@dataclass
+class Difference:
+    """Where a recomputed plan is farthest from the logged one, as a fraction of the field's
+    scale (``relative``)."""
+
+    trial: int
+    field: str
+    tick: int
+    relative: float
+
+
 @dataclass
 class Verification:
     checked: list[int] = field(default_factory=list)
     skipped: dict[int, str] = field(default_factory=dict)
     mismatch: Mismatch | None = None
+    bit_for_bit: list[int] = field(default_factory=list)
+    largest: Difference | None = None  # the largest difference within the tolerance
 
     @property
     def ok(self) -> bool:
         return self.mismatch is None
+
+    @property
+    def within_tolerance(self) -> list[int]:
+        """The trials checked whose plan matched within the tolerance, not bit for bit."""
+        return [k for k in self.checked if k not in self.bit_for_bit]
 
 
 def newest_run(folder: Path) -> Path | None:
@@ -180,9 +209,38 @@ def _played(plan: Plan, ticks: int) -> Plan:
                 plan.tau_ff[:ticks], plan.kp, plan.kd)
 
 
+def plan_difference(logged: Plan, expected: Plan) -> tuple[str, int, float] | None:
+    """None when ``logged`` is ``expected`` bit for bit; else ``(field, tick, relative)``: the
+    first element outside ``VERIFY_TOLERANCE`` (``relative`` inf for a shape or a gain that
+    differs, nan for a NaN), or, when every one is within it, the largest difference."""
+    if logged.first_difference(expected) is None:
+        return None
+    largest: tuple[str, int, float] = ("q_ref", 0, 0.0)
+    for name in ("q_ref", "qd_ref", "tau_ff"):
+        a, b = getattr(logged, name), getattr(expected, name)
+        if a.shape != b.shape:
+            return name, 0, math.inf
+        scale = float(np.abs(b).max(initial=0.0)) or 1.0
+        with np.errstate(invalid="ignore"):
+            relative = np.abs(a - b).max(axis=1) / scale
+        outside = np.flatnonzero(~(relative <= VERIFY_TOLERANCE))  # a NaN is outside
+        if outside.size:
+            tick = int(outside[0])
+            return name, tick, float(relative[tick])
+        tick = int(relative.argmax())
+        if relative[tick] > largest[2]:
+            largest = (name, tick, float(relative[tick]))
+    for name in ("kp", "kd"):
+        a, b = getattr(logged, name), getattr(expected, name)
+        if a.shape != b.shape or np.any(a.view(np.uint64) != b.view(np.uint64)):
+            return name, -1, math.inf
+    return largest
+
+
 def verify(trials: list[TrialLog], config: RunConfig,
            interrupted: list[TrialLog] | None = None) -> Verification:
-    """Recompute every trial's plan from the logs and compare it bit for bit (played ticks).
+    """Recompute every trial's plan from the logs and compare it (played ticks): bit for bit,
+    or within ``VERIFY_TOLERANCE``.
 
     Each plan is decided as the run decided it (``runtime.learning.guard.LearningGuard``, replayed
     over the logged trials in order): the learner's first plan, the update of the last complete
@@ -221,14 +279,22 @@ def verify(trials: list[TrialLog], config: RunConfig,
                     and logged_source != decision.source:
                 result.mismatch = Mismatch(k, "plan_source", -1, source, log.path.name)
                 return result
+            exact = True
             for played in [log] + [t for t in interrupted or [] if t.trial == k]:
                 ticks = played.record.ticks_done
-                difference = _played(played.record.plan, ticks).first_difference(
-                    _played(expected, ticks))
-                if difference is not None:
-                    result.mismatch = Mismatch(k, difference[0], difference[1], source,
-                                               played.path.name)
+                difference = plan_difference(_played(played.record.plan, ticks),
+                                             _played(expected, ticks))
+                if difference is None:
+                    continue
+                name, tick, relative = difference
+                if not relative <= VERIFY_TOLERANCE:
+                    result.mismatch = Mismatch(k, name, tick, source, played.path.name)
                     return result
+                exact = False
+                if result.largest is None or relative > result.largest.relative:
+                    result.largest = Difference(k, name, tick, relative)
+            if exact:
+                result.bit_for_bit.append(k)
         if decision is not None and log.record.complete:
             guard.observe(k, log.record)
             try:
@@ -251,6 +317,19 @@ def _same_law(document: dict | None, flag: str, path: Path) -> None:
             f"{flag}: {path} was logged by malc {logged}, whose learning law differs from this "
             f"malc's ({LAW_VERSION}); it cannot be recomputed bit for bit"
         )
+
+
+def _verified(verification: Verification) -> str:
+    """How the plans matched, for the human line: bit for bit, or within the tolerance."""
+    checked, exact = len(verification.checked), len(verification.bit_for_bit)
+    if exact == checked:
+        return f"{checked} plan(s) recomputed bit for bit"
+    largest = verification.largest
+    assert largest is not None
+    return (f"{checked} plan(s) recomputed, {exact} bit for bit, {checked - exact} within the "
+            f"tolerance ({VERIFY_TOLERANCE:g} of each field's scale; largest difference "
+            f"{largest.relative:.2g}, in {largest.field} of trial {largest.trial} at tick "
+            f"{largest.tick}: another machine's rounding)")
 
 
 def _described(decision: Decision) -> str:
@@ -533,6 +612,13 @@ def main(args: argparse.Namespace) -> int:
         if verification is not None:
             final["verified"] = verification.ok
             final["verified_trials"] = verification.checked
+            final["bit_for_bit"] = verification.bit_for_bit
+            final["within_tolerance"] = verification.within_tolerance
+            final["tolerance"] = VERIFY_TOLERANCE
+            largest = verification.largest
+            final["largest_difference"] = None if largest is None else {
+                "trial": largest.trial, "field": largest.field, "tick": largest.tick,
+                "relative": largest.relative}
             final["mismatch"] = None if verification.mismatch is None else {
                 "trial": verification.mismatch.trial, "field": verification.mismatch.field,
                 "tick": verification.mismatch.tick, "file": verification.mismatch.file,
@@ -552,11 +638,12 @@ def main(args: argparse.Namespace) -> int:
         print(format_table(rows, joint_names, realtime=realtime))
         if verification is not None:
             if verification.ok:
-                print(f"verify: ok, {len(verification.checked)} plan(s) recomputed bit for bit"
+                print(f"verify: ok, {_verified(verification)}"
                       + (f"; skipped {sorted(verification.skipped)}" if verification.skipped
                          else ""))
             else:
-                print(f"verify: FAILED: {verification.mismatch}")
+                print(f"verify: FAILED: {verification.mismatch} (beyond the tolerance, "
+                      f"{VERIFY_TOLERANCE:g} of the field's scale)")
         for figure in figures:
             print(f"plot: {figure}")
 

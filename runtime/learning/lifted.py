@@ -97,23 +97,45 @@ def command_torque_operator(
     return (stiffness + damping @ d + blocks(g_qdd) @ (d @ d)).tocsr()
 
 
+INVERSE_ITERATIONS = 5
+"""Steps of ``near_null_space``'s iteration. Each shrinks what the block holds of a visible
+direction by ``(sigma_in^2 + tau^2) / (sigma_out^2 + tau^2)``, below 1e-3 on the packaged configs
+(the first singular value past the block is 50 to 100 times the threshold ``tau``): five steps
+take a random block to rounding error."""
+
+
 def near_null_space(
     operator: sp.spmatrix, count: int, threshold: float, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """The right singular vectors of ``operator`` it nearly annihilates, and their values.
 
-    Block inverse iteration on ``operator^T operator`` through one sparse LU (the operator is
-    banded, so this costs milliseconds), ``count`` vectors at once, then a Rayleigh-Ritz step.
+    Block inverse iteration on ``operator^T operator + threshold^2 I``, ``count`` vectors at
+    once, then a Rayleigh-Ritz step on ``operator``. The solve goes through one sparse LU of
+    the augmented matrix ``[[tau I, A], [A^T, -tau I]]`` (``tau = threshold``): its lower
+    half solves ``(A^T A + tau^2 I) x = -tau b`` without forming ``A^T A``, and its condition
+    is ``||A|| / tau`` where that of ``A`` itself can be 1e17 (pure feedforward, whose reference
+    offsets and slopes ``A`` annihilates exactly). So the subspace found is off the exact one
+    by about ``eps ||A|| / gap`` (8e-11 from LAPACK's dense SVD on paper-example-2), the same
+    on any BLAS kernel. Inverse iteration through an LU of ``A`` itself left parts of 1e-7 of
+    its stiffest directions in the basis, which changed with the kernel and, projected out,
+    commanded tenths of N m at the Nyquist rate: paper-example-2 took 25 updates instead of 17.
+
     Returns ``(basis, singular_values)``: orthonormal columns whose singular value is at most
-    ``threshold``, and all ``count`` singular values found, ascending.
+    ``threshold``, and all ``count`` singular values found, ascending (those above the
+    threshold are upper bounds only).
     """
     size = operator.shape[0]
-    lu = splu(operator.tocsc())
-    lu_t = splu(operator.T.tocsc())
+    tau = float(threshold)
+    identity = sp.identity(size, format="csc")
+    augmented = sp.bmat(
+        [[tau * identity, operator], [operator.T, -tau * identity]], format="csc"
+    )
+    lu = splu(augmented)
     rng = np.random.default_rng(seed)
-    block = rng.standard_normal((size, count))
-    for _ in range(8):
-        block, _ = np.linalg.qr(lu.solve(lu_t.solve(block)))
+    block, _ = np.linalg.qr(rng.standard_normal((size, count)))
+    zeros = np.zeros((size, count))
+    for _ in range(INVERSE_ITERATIONS):
+        block, _ = np.linalg.qr(lu.solve(np.vstack([zeros, block]))[size:])
     _, values, vt = np.linalg.svd(operator @ block, full_matrices=False)
     vectors = block @ vt.T
     order = np.argsort(values)
@@ -146,20 +168,34 @@ def invisible_corrections(
     same torque as ``x``.
     """
     ticks, n = q.shape
-    operator = command_torque_operator(model, q, kp, kd, period)
+    feedforward = command_torque_operator(model, q, np.zeros(n), np.zeros(n), period)
+    gains = gain_torque_operator(kp, kd, ticks, period)
     inertia = np.diag(mass_matrix(model, q[0]))
     span = (ticks - 1) * period
     threshold = INVISIBLE_FRACTION * float(np.min(kp + inertia * (np.pi / span) ** 2))
-    basis, _ = near_null_space(operator, 4 * n, threshold)
+    basis, _ = near_null_space((feedforward + gains).tocsr(), 4 * n, threshold)
     if basis.shape[1] == 0:
         return basis, np.zeros((0, ticks * n))
-    feedforward = command_torque_operator(model, q, np.zeros(n), np.zeros(n), period)
     # The start value and the start slope (the law's own derivative, times the trial's span so
     # both are in rad) of a correction, as 2n rows over its ticks n entries.
     derivative = sp.kron(gradient_operator(ticks, period)[:1], sp.identity(n), format="csr")
     start = sp.vstack([sp.eye(n, ticks * n, format="csr"), span * derivative], format="csr")
-    seen, started = feedforward @ basis, start @ basis
+    # An invisible correction's feedforward is minus its gains' torque, exactly: the two cancel.
+    # Computed as ``feedforward @ basis`` it would carry rounding of eps ||feedforward|| (the
+    # stiffest directions, about 1e6 N m/rad), which in pure feedforward, where there are no
+    # gains and that rounding is all there is, would decide among the equivalent plans at
+    # random, differently on every BLAS kernel.
+    seen, started = -(gains @ basis), start @ basis
     weight = (START_WEIGHT * threshold) ** 2
     gram = seen.T @ seen + weight * (started.T @ started)
     rows = np.asarray((feedforward.T @ seen).T) + weight * np.asarray((start.T @ started).T)
     return basis, np.linalg.solve(gram, rows)
+
+
+def gain_torque_operator(
+    kp: np.ndarray, kd: np.ndarray, ticks: int, period: float
+) -> sp.csr_matrix:
+    """The torque of the plan's gains per change ``dq`` of the reference, ``Kp dq + Kd D dq``,
+    lifted (time-major, (ticks n, ticks n)) with the law's ``d/dt``."""
+    derivative = gradient_operator(ticks, period)
+    return (sp.kron(sp.identity(ticks), sp.diags(kp)) + sp.kron(derivative, sp.diags(kd))).tocsr()

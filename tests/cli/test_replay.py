@@ -91,6 +91,8 @@ def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
     final = json_lines(result.stdout)[-1]
     n = len(list(run_dir.glob("trial-*.mcap")))
     assert final["verified"] is True and final["verified_trials"] == list(range(n))
+    assert final["bit_for_bit"] == list(range(n)) and final["within_tolerance"] == []
+    assert "recomputed bit for bit" in run_malc("replay", str(run_dir), "--verify").stdout
 
 
 def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path):
@@ -105,6 +107,29 @@ def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_
     assert "tau_ff at tick 17" in result.stdout
     final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
     assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17
+
+
+def test_verify_says_a_plan_within_its_tolerance_is_not_bit_for_bit(run_dir, tmp_path):
+    """Another machine's rounding (1e-12 of a torque) verifies, and is called what it is."""
+    altered = tmp_path / run_dir.name
+    altered.mkdir()
+    for path in run_dir.iterdir():
+        (altered / path.name).write_bytes(path.read_bytes())
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17,
+                  relative=1e-12)
+    result = run_malc("replay", str(altered), "--verify")
+    assert result.returncode == 0, result.stdout + result.stderr
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith("verify:")]
+    assert "1 within the tolerance (1e-09 of each field's scale" in line
+    assert "in tau_ff of trial 1 at tick 17" in line
+    final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
+    n = len(list(run_dir.glob("trial-*.mcap")))
+    assert final["verified"] is True and final["tolerance"] == 1e-9
+    assert final["within_tolerance"] == [1]
+    assert final["bit_for_bit"] == [k for k in range(n) if k != 1]
+    largest = final["largest_difference"]
+    assert (largest["trial"], largest["field"], largest["tick"]) == (1, "tau_ff", 17)
+    assert 0 < largest["relative"] < 1e-11
 
 
 def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):

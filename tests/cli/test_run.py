@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -185,6 +186,43 @@ def test_paper_example_two_through_the_runtime_matches_malc_paper(malc, tmp_path
     assert final["converged"]
     updates = final["trials"] - 1  # trial 0 is u_0; k iterations are k learning updates
     assert abs(updates - expected) <= 1
+
+
+def _malc_on_kernel(kernel: str | None, *args: str) -> subprocess.CompletedProcess:
+    """``malc ARGS`` with OpenBLAS told to use ``kernel``'s code (None: the one it detects)."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    if kernel is not None:
+        env["OPENBLAS_CORETYPE"] = kernel
+    return subprocess.run([sys.executable, "-m", "runtime", *args], capture_output=True,
+                          text=True, timeout=600, env=env)
+
+
+def test_the_learning_result_is_the_same_on_every_blas_kernel(tmp_path):
+    """The same run on three OpenBLAS kernels (Haswell's FMA code, Sandybridge's without FMA,
+    and the one detected here) learns the same plans: the same updates to 1 degree, and each
+    run's log verifies on another kernel. paper-example-2 is the case to try: its pure
+    feedforward has a null space that is exact (condition of the commanded torque about 1e17),
+    and a basis computed through it once changed the count with the kernel (25 and 26)."""
+    updates, folders = {}, {}
+    for kernel in (None, "Sandybridge", "Haswell"):
+        logs = tmp_path / (kernel or "detected")
+        result = _malc_on_kernel(kernel, "run", "paper-example-2", "--no-status", "--json",
+                                 "--logs", str(logs))
+        assert result.returncode == 0, result.stderr
+        final = json_lines(result.stdout)[-1]
+        assert final["converged"]
+        updates[kernel] = final["trials"] - 1
+        (folders[kernel],) = logs.iterdir()
+    assert len(set(updates.values())) == 1, updates
+    for logged, verifier in ((None, "Sandybridge"), ("Sandybridge", "Haswell"),
+                             ("Haswell", None)):
+        result = _malc_on_kernel(verifier, "replay", str(folders[logged]), "--verify", "--json")
+        assert result.returncode == 0, result.stdout + result.stderr
+        final = json_lines(result.stdout)[-1]
+        assert final["verified"] is True
+        assert final["verified_trials"] == list(range(updates[None] + 1))
+        largest = final["largest_difference"]
+        assert largest is None or largest["relative"] < 0.1 * final["tolerance"]  # a margin
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])

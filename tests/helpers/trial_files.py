@@ -10,9 +10,11 @@ from mcap.writer import CompressionType, Writer
 
 
 def alter_command(src: Path, dst: Path, tick: int | None, field: str = "tau_ff",
-                  remove: bool = False, topic: str = "/malc/command") -> None:
-    """Copy a trial file, changing one joint's ``field`` at ``tick`` by one ulp-ish step (or
-    removing the field from that tick's message; ``tick=None``: from every ``topic`` message)."""
+                  remove: bool = False, topic: str = "/malc/command",
+                  relative: float = 1e-6) -> None:
+    """Copy a trial file, changing one joint's ``field`` at ``tick`` by ``relative`` of itself
+    (or removing the field from that tick's message; ``tick=None``: from every ``topic``
+    message)."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -36,7 +38,7 @@ def alter_command(src: Path, dst: Path, tick: int | None, field: str = "tau_ff",
                     if remove:
                         del body[field]
                     else:
-                        body[field][1] = body[field][1] * (1 + 1e-12)
+                        body[field][1] = body[field][1] * (1 + relative)
                     data = orjson.dumps(body)
             writer.add_message(channel_ids[channel.id], message.log_time, data,
                                message.publish_time, message.sequence)
