@@ -346,6 +346,11 @@ class LearningConfig:
     start_response: bool = spec(
         True, help="mac: learn the error less the start-state error's free response"
     )
+    xl0: Literal["desired", "measured"] = spec(
+        "desired", help="mac, pure feedforward: xL_0 of eq. (10), where trial 0's update starts: "
+        "desired: the path u_0 = g(xD) came from; measured: the motion u_0 made (the paper as "
+        "published, whose first update then moves the plan by only 1 - S of the error)",
+    )
     project_null_space: bool = spec(
         True, help="mac: remove the corrections the commanded torque cannot see"
     )

@@ -111,6 +111,7 @@ PAPERS_LAW = {
     "learning.lead_ticks": 0,
     "learning.start_response": False,
     "learning.project_null_space": False,
+    "learning.xl0": "measured",
 }
 """The paper's law as published, in malc's keys: what the paper's claims are about."""
 FILTER_ORDER = 2  # Butterworth order; applied forwards and backwards, so order 4 in effect
@@ -279,6 +280,7 @@ class Learner:
     null_space: tuple[np.ndarray, np.ndarray] | None = None
     learn_velocity: bool = False
     start_response: np.ndarray | None = None
+    xl0: str = "desired"
 
     @property
     def joints(self) -> int:
@@ -313,16 +315,18 @@ class Learner:
         """The paper's law on the learned trajectory ``qL`` (``xL = (qL, d/dt qL)``).
 
         ``qL_{k+1} = qD + pin(Q(base - qD + S lead(e_k)))``. The base of eq. (6) is the plan's
-        own reference ``q_ref``. Only when the played trial was trial 0 *and* the gains are zero
-        is it the paper's ``xL_0 = x_0`` (the measured trajectory): then the arm moved under the
-        input alone and its measured motion is what ``g`` produced on the true plant, exactly
-        the paper. With impedance gains the arm tracks the set-point, so the measured motion
-        lies close to it whatever the feedforward; restarting from the measurement would throw
-        away the reference already learned (``xL_1 = x_0 + S e_0`` is hardly past ``x_0 ~ xD``)
-        and stall learning.
+        own reference ``q_ref``: the learned state the played input was computed from. Only
+        with ``xl0 = "measured"``, after trial 0 of pure feedforward, is it the paper's
+        ``xL_0 = x_0`` (the measured trajectory). Either way the first update of the paper's
+        Example 2 starts from the trial ``u_0 = g(xD)`` made; from ``x_0`` it learns
+        ``xL_1 = x_0 + S (xD - x_0)``, which is ``xD`` but for ``(1 - S) e_0``, so ``u_1`` is
+        nearly ``u_0`` again and one trial is lost (18 updates to 1 degree instead of 17). With
+        impedance gains the measured motion lies close to the set-point whatever the
+        feedforward, and restarting from it would throw away the reference already learned.
         """
         plan, desired = record.plan, record.desired
-        base = record.q if plan.trial == 0 and self.pure_feedforward else plan.q_ref
+        measured = plan.trial == 0 and self.pure_feedforward and self.xl0 == "measured"
+        base = record.q if measured else plan.q_ref
         error = state_error(desired.q, record.q)
         if self.start_response is not None:
             error = error - self._start_response(error[0], state_error(desired.qd, record.qd)[0])
@@ -337,7 +341,7 @@ class Learner:
         if self.learn_velocity:
             # The paper as published: the velocity half of xL learned on its own, from the
             # measured velocity error, with the same S (module docstring, point 3).
-            base_rate = record.qd if plan.trial == 0 and self.pure_feedforward else plan.qd_ref
+            base_rate = record.qd if measured else plan.qd_ref
             error_rate = lead(state_error(desired.qd, record.qd), self.lead_ticks)
             learned_rate = desired.qd + self._q_filter(
                 (base_rate - desired.qd) + self.s * error_rate
@@ -491,4 +495,5 @@ def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None
         null_space=basis,
         learn_velocity=learning.learn_velocity,
         start_response=response,
+        xl0=learning.xl0,
     )

@@ -186,6 +186,7 @@ def test_paper_example_two_through_the_runtime_matches_malc_paper(malc, tmp_path
     assert final["converged"]
     updates = final["trials"] - 1  # trial 0 is u_0; k iterations are k learning updates
     assert abs(updates - expected) <= 1
+    assert updates <= 17  # the paper's own count (its Fig. 4)
 
 
 def _malc_on_kernel(kernel: str | None, *args: str) -> subprocess.CompletedProcess:

@@ -34,6 +34,7 @@ PAPERS_LAW = {
     "learning.lead_ticks": 0,
     "learning.start_response": False,
     "learning.project_null_space": False,
+    "learning.xl0": "measured",
 }
 
 
@@ -74,7 +75,9 @@ def test_first_plan_is_the_papers_tau_0():
 
 
 def test_perfect_model_with_s_identity_converges_in_one_update_on_the_arm():
-    learner = make_learner(paper_config(**{"learning.s": [1.0, 1.0]}), DESIRED, model=TRUE_FLAT)
+    # With an exact model the measured motion is the model's own for u_0: the paper's xL_0.
+    config = paper_config(**{"learning.s": [1.0, 1.0], "learning.xl0": "measured"})
+    learner = make_learner(config, DESIRED, model=TRUE_FLAT)
     plan = learner.first_plan()
     plan.tau_ff = 0.5 * plan.tau_ff  # a poor first input, so that trial 0 misses the path
     first = play(plan)
@@ -112,6 +115,26 @@ def test_mac_base_is_the_measured_trajectory_only_for_open_loop_trial_0():
     plan0 = stiff.first_plan()
     record = play(plan0, TRUE_VERTICAL)
     np.testing.assert_allclose(stiff.update(record).q_ref, plan0.q_ref + s * (DESIRED.q - record.q))
+
+
+def test_the_first_update_starts_from_the_path_the_first_input_came_from():
+    """``xl0 = "desired"``: trial 0's plan is ``g(xD)``, so the first update learns
+    ``xD + S e_0``; from the measured motion (the paper) it learns ``xD - (1 - S) e_0``, a plan
+    that differs from trial 0's by only ``1 - S`` of the error."""
+    s = np.array([0.95, 0.95])
+    desired = make_learner(paper_config(**{**PAPERS_LAW, "learning.xl0": "desired"}), DESIRED)
+    papers = make_learner(paper_config(**PAPERS_LAW), DESIRED)
+    record0 = play(desired.first_plan())
+    error = DESIRED.q - record0.q
+    assert np.abs(error).max() > np.radians(20)  # Table I's model: trial 0 is far off
+    np.testing.assert_allclose(desired.update(record0).q_ref, DESIRED.q + s * error, atol=1e-12)
+    np.testing.assert_allclose(papers.update(record0).q_ref, DESIRED.q - (1 - s) * error,
+                               atol=1e-12)
+    # From trial 1 on both learn from the plan's own reference.
+    plan1 = desired.update(record0)
+    record1 = play(plan1)
+    np.testing.assert_allclose(desired.update(record1).q_ref,
+                               plan1.q_ref + s * (DESIRED.q - record1.q), atol=1e-12)
 
 
 @pytest.mark.parametrize("filter_hz, lead_ticks", [(0.0, 0), (30.0, 1)])

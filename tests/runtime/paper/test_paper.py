@@ -148,8 +148,12 @@ def test_both_holds_side_by_side_and_the_long_run_of_example_2(capsys):
     (papers,) = document["examples"]
     held = {e["settings"]: e for e in document["zero_order_hold"]}
     assert papers["hold"] == "first-order" and set(held) == {"paper", "malc"}
+    # The paper's law as published needs 18 under either hold (the paper: 17); malc's, which
+    # learns from trial 0's desired path rather than its measured motion (learning.xl0), one
+    # fewer: its first update is not a near-repeat of trial 0.
+    assert papers["iterations_to_tolerance"] == held["paper"]["iterations_to_tolerance"] == 18
+    assert held["malc"]["iterations_to_tolerance"] == 17
     for entry in (papers, held["paper"], held["malc"]):
-        assert 16 <= entry["iterations_to_tolerance"] <= 20
         assert len(entry["max_abs_error"]) == 61  # on past the tolerance
         assert max(entry["max_abs_error"][-1]) < np.radians(0.1)  # and still within it
 
