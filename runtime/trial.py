@@ -243,7 +243,7 @@ class TrialSummary:
     )
     law: str = _field(
         {"type": "string"},
-        "learning law: mac, arimoto-d or arimoto-pd",
+        "learning law: mac, norm-optimal, arimoto-d or arimoto-pd",
     )
     ticks: int = _field(
         {"type": "integer", "minimum": 0},

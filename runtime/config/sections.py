@@ -312,8 +312,10 @@ class ModelConfig:
 class LearningConfig:
     """The learning law, its gains, and when a run has converged."""
 
-    law: Literal["mac", "arimoto-d", "arimoto-pd"] = spec(
-        "mac", help="mac: the paper's law (eqs. 5-7); arimoto-d (eq. 19), arimoto-pd: baselines"
+    law: Literal["mac", "norm-optimal", "arimoto-d", "arimoto-pd"] = spec(
+        "mac", help="mac: the paper's law (eqs. 5-7); norm-optimal: the feedforward that "
+        "minimises the model's predicted error (runtime/LEARNING.md); arimoto-d (eq. 19), "
+        "arimoto-pd: baselines"
     )
     s: list[float] = spec(
         [0.95, 0.95], min=0.0, exclusive_min=True, max=1.0,
@@ -324,6 +326,15 @@ class LearningConfig:
     )
     gamma_d: list[float] = spec(
         [0.5, 0.5], min=0.0, unit="N m s/rad", help="arimoto-d, -pd: torque step per unit of de/dt"
+    )
+    error_weight: list[float] = spec(
+        [1.0, 1.0], min=0.0, exclusive_min=True, unit="1/rad^2",
+        help="norm-optimal: Q, the weight of each joint's squared error per tick",
+    )
+    torque_weight: list[float] = spec(
+        [1e-8, 1e-8], min=0.0, exclusive_min=True, unit="1/(N m)^2",
+        help="norm-optimal: R, the weight of each joint's squared torque change per tick; "
+        "sqrt(R/Q) is the error, rad, that 1 N m of change is worth",
     )
     kp: list[float] = spec(
         [400.0, 150.0], min=0.0, unit="N m/rad",
@@ -632,7 +643,7 @@ ROS_NAMESPACE = re.compile(r"(?!.*__)(/[A-Za-z_][A-Za-z0-9_]*)*")
 PER_JOINT = {
     "arm.limits": ("position_min", "position_max", "velocity", "torque"),
     "task.waypoints": ("velocity", "acceleration", "jerk"),
-    "learning": ("s", "gamma_p", "gamma_d", "kp", "kd"),
+    "learning": ("s", "gamma_p", "gamma_d", "error_weight", "torque_weight", "kp", "kd"),
     "reset": ("velocity", "acceleration", "jerk", "kp", "kd"),
     "safety": ("brake_acceleration", "brake_jerk", "damping_kd"),
 }

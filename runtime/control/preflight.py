@@ -110,7 +110,7 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     learned = make_model(config)
     model = learned if config.model.kind in FULL_MODELS else full_model(config)
     demands = check_task(config, desired, model)
-    learner = make_learner(config, desired, model=learned)
+    learner = make_learner(config, desired, model=learned, plant=model)
     guard = make_guard(config, learner, desired, config.arm.joints)
     driver = build_driver(config, gui=gui, start=desired.start.tolist())
     check_status_endpoints(config)

@@ -97,14 +97,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.arm.models import ArmModel, StateSpaceInverse, make_model, mass_matrix
+from runtime.arm.models import ArmModel, StateSpaceInverse, full_model, make_model, mass_matrix
 from runtime.errors import BadInput, ConfigError
+from runtime.learning.norm_optimal import NormOptimal, held_torque_response
 from runtime.trial import DesiredPath, Plan, Record
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
 
-LAWS = ("mac", "arimoto-d", "arimoto-pd")
+LAWS = ("mac", "norm-optimal", "arimoto-d", "arimoto-pd")
 PAPERS_LAW = {
     "learning.learn_velocity": True,
     "learning.filter_hz": 0.0,
@@ -281,6 +282,7 @@ class Learner:
     learn_velocity: bool = False
     start_response: np.ndarray | None = None
     xl0: str = "desired"
+    norm_optimal: NormOptimal | None = None
 
     @property
     def joints(self) -> int:
@@ -309,6 +311,8 @@ class Learner:
         self._check(record)
         if self.law == "mac":
             return self._mac_update(record)
+        if self.law == "norm-optimal":
+            return self._norm_optimal_update(record)
         return self._arimoto_update(record)
 
     def _mac_update(self, record: Record) -> Plan:
@@ -352,6 +356,22 @@ class Learner:
             learned, learned_rate, time_derivative(learned_rate, period)
         )
         return self._plan(plan.trial + 1, learned, learned_rate, tau_ff)
+
+    def _norm_optimal_update(self, record: Record) -> Plan:
+        """The norm-optimal step (``runtime.norm_optimal``) on the feedforward; the reference
+        stays ``xD``.
+
+        ``tau_{k+1} = tau_0 + Q(tau_k - tau_0 + du)``, ``du = (G^T Q G + R)^-1 G^T Q e_k``, with
+        ``e_k`` less the start-state error's free response when ``start_response`` is set.
+        """
+        assert self.norm_optimal is not None
+        plan, desired = record.plan, record.desired
+        error = state_error(desired.q, record.q)
+        if self.start_response is not None:
+            error = error - self._start_response(error[0], state_error(desired.qd, record.qd)[0])
+        first = self._first_feedforward()
+        tau_ff = first + self._q_filter(plan.tau_ff - first + self.norm_optimal.step(error))
+        return self._plan(plan.trial + 1, desired.q.copy(), desired.qd.copy(), tau_ff)
 
     def _arimoto_update(self, record: Record) -> Plan:
         """Eq. (19) (and its PD form) on the feedforward; the reference stays ``xD``.
@@ -432,10 +452,17 @@ class Learner:
                 raise RecordNotLearnable(f"record.{name}: non-finite measurements")
 
 
-def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None = None) -> Learner:
+def make_learner(
+    config: RunConfig,
+    desired: DesiredPath,
+    model: ArmModel | None = None,
+    plant: ArmModel | None = None,
+) -> Learner:
     """The learner ``config.learning.law`` asks for, on ``desired`` with ``make_model(config)``.
 
-    ``model`` overrides the configured one (tests, or a model already built).
+    ``model`` overrides the configured one (tests, or a model already built). ``plant``: the
+    arm with every term, which the norm-optimal law's response is computed on (``model`` if
+    that is given, else ``full_model(config)``; the run passes the one it built).
     """
     learning = config.learning
     if learning.law not in LAWS:
@@ -458,10 +485,12 @@ def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None
             f"learning.lead_ticks: {learning.lead_ticks} is not shorter than the trial "
             f"({desired.ticks} ticks)"
         )
+    if plant is None and model is not None:
+        plant = model  # a model given is the best knowledge of the arm there is
     model = model if model is not None else make_model(config)
     kp, kd = per_joint("kp"), per_joint("kd")
-    basis = response = None
-    if learning.start_response and learning.law == "mac":
+    basis = response = norm_optimal = None
+    if learning.start_response and learning.law in ("mac", "norm-optimal"):
         mass = mass_matrix(model, desired.start)
         if not np.all(np.linalg.eigvalsh((mass + mass.T) / 2) > 0):
             raise ConfigError(
@@ -481,6 +510,19 @@ def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None
         basis = invisible_corrections(model, desired.q, kp, kd, desired.period)
         for array in basis:
             array.setflags(write=False)
+    if learning.law == "norm-optimal":
+        if learning.lead_ticks:
+            raise ConfigError(
+                "learning.lead_ticks: the norm-optimal law models the drivers' hold itself; "
+                f"it takes no lead (got {learning.lead_ticks})"
+            )
+        # The response G: the model with every term it has (gravity, Coriolis), which the
+        # law's own inverse model may leave out.
+        if plant is None:
+            plant = full_model(config)
+        a, b = held_torque_response(plant, desired, kp, kd, desired.period)
+        norm_optimal = NormOptimal.build(a, b, per_joint("error_weight"),
+                                         per_joint("torque_weight"))
     return Learner(
         law=learning.law,
         desired=desired,
@@ -496,4 +538,5 @@ def make_learner(config: RunConfig, desired: DesiredPath, model: ArmModel | None
         learn_velocity=learning.learn_velocity,
         start_response=response,
         xl0=learning.xl0,
+        norm_optimal=norm_optimal,
     )
