@@ -311,6 +311,12 @@ class TrialSummary:
         "the trial the plan was learned from or taken from; null for the first plan",
         required=False,
     )
+    learning_gain: list[float] | None = _field(
+        {"type": ["array", "null"], "items": {"type": "number"}},
+        "per joint, the fraction of the configured learning gain the plan was learned with "
+        "(the guard lowers it); null for a plan not learned",
+        required=False,
+    )
     saturated: bool = _field(
         {"type": "boolean"},
         "some joint's applied torque sat at its limit on some tick",

@@ -212,6 +212,13 @@ class Progress:
         line += f"  (tolerance {self.tolerance_deg:g})"
         if summary.tool_error_mm not in (None, ABSENT):
             line += f"  tool path error {summary.tool_error_mm:.3f} mm"
+        if summary.plan_source in ("fallback", "rollback"):
+            line += f"  plan: trial {summary.plan_from_trial}'s ({summary.plan_source})"
+        gain = summary.learning_gain
+        if gain not in (None, ABSENT) and min(gain) < 1.0:
+            lowered = ", ".join(f"{name} {g:g}" for name, g in zip(names, gain, strict=True)
+                                if g < 1.0)
+            line += f"  learning gain {lowered}"
         if self.realtime:
             line += (
                 f"  late p99 {summary.lateness_p99_ns / 1e3:.1f} us"
@@ -257,6 +264,8 @@ class Progress:
                 "run": run_id,
                 "trials": result.trials,
                 "converged": result.converged,
+                "converged_at": result.convergence.get("converged_at"),
+                "trials_outside_since": result.convergence.get("trials_outside_since"),
                 "log_dir": log_dir,
                 "exit_code": exit_code,
                 "reason": reason if exit_code else None,

@@ -380,6 +380,11 @@ class LearningConfig:
         "fallback",
         help="a refused plan: fallback plays the best plan so far instead; stop ends the run",
     )
+    fallback_limit: int = spec(
+        3, min=0, max=1000,
+        help="refused plans in a row the fallback replays the best plan for; one more lowers "
+        "the refused joint's learning gain by half, and below 1/16 of it the run stops (exit 3)",
+    )
     rollback_after: int = spec(
         5, min=0, max=100_000,
         help="trials in a row outside the tolerance and over twice the best trial's error "

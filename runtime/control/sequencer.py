@@ -64,6 +64,7 @@ class RunResult:
     converged: bool
     summaries: Sequence[TrialSummary] = field(default_factory=list)  # the last ones, as a list
     reason: str | None = None
+    convergence: dict = field(default_factory=dict)  # converged_at, trials_outside_since
 
     def __post_init__(self) -> None:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
@@ -155,6 +156,7 @@ class Sequencer:
         # Where the plan being played came from (its trial summary says so).
         self.plan_source: PlanSource = "first"
         self.plan_from_trial: int | None = None
+        self.plan_gain: list[float] | None = None  # the learning gain the plan was learned with
 
     @property
     def loop(self) -> Loop:
@@ -221,6 +223,7 @@ class Sequencer:
         return {
             "plan_source": self.plan_source,
             "plan_from_trial": self.plan_from_trial,
+            "learning_gain": self.plan_gain,
             "saturated": any(saturated),
             "saturated_ticks": saturated,
             "peak_feedforward": np.abs(plan.tau_ff).max(axis=0).tolist(),
@@ -300,7 +303,12 @@ class Sequencer:
         """
         self.plan_source, self.plan_from_trial = plan_source, plan_from_trial
         try:
-            return self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
+            result = self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
+            result.convergence = self.guard.watch.convergence()
+            if self.logger is not None:
+                self.logger.record_convergence({"converged": result.converged,
+                                                **result.convergence})
+            return result
         finally:
             self._end_of_run()
 
@@ -363,6 +371,7 @@ class Sequencer:
                 return RunResult(EXIT_SAFETY, played, converged, summaries, reason)
             plan = decision.plan
             self.plan_source, self.plan_from_trial = decision.source, decision.from_trial
+            self.plan_gain = decision.gain
             trial += 1
         code = EXIT_OK if trials_requested else EXIT_NOT_CONVERGED
         self._publish("stopped", summaries[-1] if summaries else None)

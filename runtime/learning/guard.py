@@ -41,6 +41,12 @@ WORSE_FACTOR = 2.0
 the tolerance): a margin over the trial-to-trial spread of a converged run, which the start state
 sets (within ``reset.settle_deg``)."""
 
+LOWER_FACTOR = 0.5
+"""What a joint's learning gain is multiplied by when the guard lowers it (refused plans)."""
+LOWEST_GAIN = 1.0 / 16.0
+"""The smallest fraction of a joint's configured learning gain the guard lowers it to: a plan
+still refused below it stops the run (exit 3) rather than falling back for ever."""
+
 PlanSource = Literal["first", "learned", "kept", "rollback", "fallback"]
 """Where a trial's plan came from: the learner's first plan, the update of a played trial, the
 same plan kept (deadband), the best plan after a run of worse trials (rollback), or the best plan
@@ -160,9 +166,12 @@ class Decision:
     """The next trial's plan, where it came from, and what happened on the way.
 
     ``plan`` is None when the run must stop: the learned plan was refused
-    (``violation``) and ``on_divergence = "stop"``, or there is no best plan to fall back to.
-    ``event`` names what the run log and the status must record: ``"rollback"``, ``"fallback"``
-    or ``"stop"`` (None for an ordinary update).
+    (``violation``) and ``on_divergence = "stop"``, there is no best plan to fall back to, or
+    the fallback has run out (``learning.fallback_limit`` refused plans in a row at the
+    lowest gain). ``event`` names what the run log and the status must record:
+    ``"rollback"``, ``"fallback"``, ``"gain"`` (a joint's learning gain lowered) or ``"stop"``
+    (None for an ordinary update). ``gain``: the fraction of the configured learning gain,
+    per joint, the guard learns with from now on.
     """
 
     plan: Plan | None
@@ -171,6 +180,7 @@ class Decision:
     violation: PlanViolation | None = None
     event: str | None = None
     reason: str | None = None
+    gain: list[float] | None = None
 
 
 class LearningWatch:
@@ -189,10 +199,17 @@ class LearningWatch:
         self.best_plan: Plan | None = None
         self.worse = 0
         self.last_error = math.inf
+        self.converged_at: int | None = None
+        self.outside_since = 0
 
     def observe(self, trial: int, plan: Plan, worst_error: float) -> None:
         """Take complete trial ``trial``, played with ``plan``, into the watch."""
         self.last_error = worst_error
+        if worst_error <= self.tolerance:
+            if self.converged_at is None:
+                self.converged_at = trial
+        elif self.converged_at is not None:
+            self.outside_since += 1
         if worst_error < self.best_error:
             self.best_trial, self.best_error, self.best_plan = trial, worst_error, plan
             self.worse = 0
@@ -220,6 +237,11 @@ class LearningWatch:
             return None
         return self.last_error / self.best_error
 
+    def convergence(self) -> dict[str, int | None]:
+        """When the run first converged, and how many complete trials since fell outside the
+        tolerance (``malc run``'s last line and ``run.json``)."""
+        return {"converged_at": self.converged_at, "trials_outside_since": self.outside_since}
+
 
 class LearningGuard:
     """The learner behind its guards: what the next trial plays, decided the same way every time.
@@ -235,11 +257,15 @@ class LearningGuard:
         bounds: PlanBounds,
         watch: LearningWatch,
         on_divergence: Literal["fallback", "stop"] = "fallback",
+        fallback_limit: int = 3,
     ) -> None:
         self.learner = learner
         self.bounds = bounds
         self.watch = watch
         self.on_divergence = on_divergence
+        self.fallback_limit = int(fallback_limit)
+        self.gain = np.ones(learner.joints)  # fraction of the configured gain, per joint
+        self.refused = 0  # learned plans refused in a row
 
     def first(self) -> Decision:
         """Trial 0's plan: the learner's first, checked like every other."""
@@ -268,33 +294,69 @@ class LearningGuard:
             return decision
         if watch.in_deadband:
             return Decision(record.plan, "kept", trial)
-        plan = self.learner.update(record)
+        plan = self.learner.update(record, self.gain)
         violation = self.bounds.check(plan, trial + 1)
         if violation is None:
-            return Decision(plan, "learned", trial)
-        if self.on_divergence == "fallback" and watch.best_plan is not None:
+            self.refused = 0
+            return Decision(plan, "learned", trial, gain=self.gain.tolist())
+        if self.on_divergence == "stop" or watch.best_plan is None:
+            return Decision(None, "learned", trial, violation, "stop", str(violation))
+        return self._fall_back(trial, record, violation)
+
+    def _fall_back(self, trial: int, record: Record, violation: PlanViolation) -> Decision:
+        """The best plan in place of the refused one, ``fallback_limit`` times in a row (a
+        refusal may be one bad trial's); then the refused joint's learning gain is halved and
+        the update of the same trial tried again, down to ``LOWEST_GAIN`` on every joint a
+        plan is refused for, and if none passes, a stop."""
+        watch = self.watch
+        self.refused += 1
+        if self.refused <= self.fallback_limit:
             return Decision(
                 watch.best_plan, "fallback", watch.best_trial, violation, "fallback",
-                f"{violation}; trial {trial + 1} plays trial {watch.best_trial}'s plan instead",
+                f"{violation}; trial {trial + 1} plays trial {watch.best_trial}'s plan instead "
+                f"(refused {self.refused} of {self.fallback_limit})",
             )
-        return Decision(None, "learned", trial, violation, "stop", str(violation))
+        first = violation
+        while True:
+            joint = self.bounds.joint_names.index(violation.joint)
+            if self.gain[joint] * LOWER_FACTOR < LOWEST_GAIN:
+                return Decision(
+                    None, "fallback", watch.best_trial, violation, "stop",
+                    f"{violation}; refused {self.refused} times in a row, and still with "
+                    f"{violation.joint}'s learning gain at {self.gain[joint]:g} of its "
+                    f"configured value: the law makes no plan the arm may play, stopping",
+                )
+            self.gain[joint] *= LOWER_FACTOR
+            plan = self.learner.update(record, self.gain)
+            violation = self.bounds.check(plan, trial + 1)  # type: ignore[assignment]
+            if violation is None:
+                break
+        self.refused = 0
+        lowered = ", ".join(f"{name} {g:g}" for name, g in
+                            zip(self.bounds.joint_names, self.gain, strict=True) if g < 1.0)
+        return Decision(
+            plan, "learned", trial, first, "gain",
+            f"{first}; refused {self.fallback_limit + 1} times in a row: learning again with "
+            f"the learning gain lowered to {lowered} of its configured value",
+            gain=self.gain.tolist(),
+        )
 
     def restore(self, trials: Sequence[tuple[int, Record]]) -> Decision:
         """The next plan of a run whose trials so far are ``trials`` (index, record), in order.
 
-        Replays the watch over them as the run saw them (a rollback decided after a trial reset
-        its count of worse trials then, so it does here); the last complete trial decides. Used
-        by ``malc run --resume``.
+        Replays the guard over them as the run saw them, every decision included (a rollback
+        resets the count of worse trials, a refused plan counts towards lowering a gain), so
+        the state it decides the next plan in is the run's; it costs one update per trial. The
+        last complete trial decides. Used by ``malc run --resume``.
         """
         complete = [(trial, record) for trial, record in trials if record.complete]
         if not complete:
             return self.first()
-        for trial, record in complete[:-1]:
+        decision = self.first()
+        for trial, record in complete:
             self.observe(trial, record)
-            if self.watch.rollback_due:
-                self.watch.worse = 0
-        self.observe(*complete[-1])
-        return self.decide(*complete[-1])
+            decision = self.decide(trial, record)
+        return decision
 
 
 def make_guard(
@@ -307,4 +369,4 @@ def make_guard(
         math.radians(learning.max_drift_deg), joint_names,
     )
     watch = LearningWatch(learning.tolerance, learning.rollback_after, learning.deadband)
-    return LearningGuard(learner, bounds, watch, learning.on_divergence)
+    return LearningGuard(learner, bounds, watch, learning.on_divergence, learning.fallback_limit)

@@ -99,11 +99,11 @@ import numpy as np
 
 from runtime.arm.models import ArmModel, StateSpaceInverse, full_model, make_model, mass_matrix
 from runtime.errors import BadInput, ConfigError
-from runtime.learning.norm_optimal import NormOptimal, held_torque_response
 from runtime.trial import DesiredPath, Plan, Record
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
+    from runtime.learning.laws.norm_optimal import NormOptimal
 
 LAWS = ("mac", "norm-optimal", "arimoto-d", "arimoto-pd")
 PAPERS_LAW = {
@@ -302,20 +302,25 @@ class Learner:
         d = self.desired
         return self.model.inverse_dynamics(d.q, d.qd, d.qdd)
 
-    def update(self, record: Record) -> Plan:
+    def update(self, record: Record, gain: np.ndarray | None = None) -> Plan:
         """The plan of trial ``record.plan.trial + 1`` from the played trial ``record``.
+
+        ``gain``: per joint, the fraction of the configured learning gain to learn with (``S``
+        of mac, ``gamma`` of Arimoto's laws, the step of the norm-optimal law); the guard
+        (``runtime.learning.guard``) lowers it. None: the configured gain.
 
         Raises ``RecordNotLearnable`` (a ``ValueError``) for an aborted, interrupted or
         incomplete record, or one whose shape is not this run's.
         """
         self._check(record)
+        scale = np.ones(self.joints) if gain is None else np.asarray(gain, dtype=float)
         if self.law == "mac":
-            return self._mac_update(record)
+            return self._mac_update(record, scale)
         if self.law == "norm-optimal":
-            return self._norm_optimal_update(record)
-        return self._arimoto_update(record)
+            return self._norm_optimal_update(record, scale)
+        return self._arimoto_update(record, scale)
 
-    def _mac_update(self, record: Record) -> Plan:
+    def _mac_update(self, record: Record, gain: np.ndarray) -> Plan:
         """The paper's law on the learned trajectory ``qL`` (``xL = (qL, d/dt qL)``).
 
         ``qL_{k+1} = qD + pin(Q(base - qD + S lead(e_k)))``. The base of eq. (6) is the plan's
@@ -335,7 +340,8 @@ class Learner:
         if self.start_response is not None:
             error = error - self._start_response(error[0], state_error(desired.qd, record.qd)[0])
         error = lead(error, self.lead_ticks)
-        correction = self._q_filter((base - desired.q) + self.s * error)
+        s = self.s * gain
+        correction = self._q_filter((base - desired.q) + s * error)
         if self.null_space is not None:
             correction = self._without_invisible(correction)
         # The period comes from the configured path: a record rebuilt from a log carries times
@@ -348,7 +354,7 @@ class Learner:
             base_rate = record.qd if measured else plan.qd_ref
             error_rate = lead(state_error(desired.qd, record.qd), self.lead_ticks)
             learned_rate = desired.qd + self._q_filter(
-                (base_rate - desired.qd) + self.s * error_rate
+                (base_rate - desired.qd) + s * error_rate
             )
         else:
             learned_rate = time_derivative(learned, period)
@@ -357,7 +363,7 @@ class Learner:
         )
         return self._plan(plan.trial + 1, learned, learned_rate, tau_ff)
 
-    def _norm_optimal_update(self, record: Record) -> Plan:
+    def _norm_optimal_update(self, record: Record, gain: np.ndarray) -> Plan:
         """The norm-optimal step (``runtime.norm_optimal``) on the feedforward; the reference
         stays ``xD``.
 
@@ -370,18 +376,20 @@ class Learner:
         if self.start_response is not None:
             error = error - self._start_response(error[0], state_error(desired.qd, record.qd)[0])
         first = self._first_feedforward()
-        tau_ff = first + self._q_filter(plan.tau_ff - first + self.norm_optimal.step(error))
+        step = gain * self.norm_optimal.step(error)
+        tau_ff = first + self._q_filter(plan.tau_ff - first + step)
         return self._plan(plan.trial + 1, desired.q.copy(), desired.qd.copy(), tau_ff)
 
-    def _arimoto_update(self, record: Record) -> Plan:
+    def _arimoto_update(self, record: Record, gain: np.ndarray) -> Plan:
         """Eq. (19) (and its PD form) on the feedforward; the reference stays ``xD``.
 
         ``tau_{k+1} = tau_0 + Q(tau_k - tau_0 + gamma_d lead(e'_k) (+ gamma_p lead(e_k)))``.
         """
         plan, desired = record.plan, record.desired
-        step = self.gamma_d * lead(state_error(desired.qd, record.qd), self.lead_ticks)
+        step = gain * self.gamma_d * lead(state_error(desired.qd, record.qd), self.lead_ticks)
         if self.law == "arimoto-pd":
-            step = step + self.gamma_p * lead(state_error(desired.q, record.q), self.lead_ticks)
+            step = step + gain * self.gamma_p * lead(state_error(desired.q, record.q),
+                                                     self.lead_ticks)
         first = self._first_feedforward()
         tau_ff = first + self._q_filter(plan.tau_ff - first + step)
         return self._plan(plan.trial + 1, desired.q.copy(), desired.qd.copy(), tau_ff)
@@ -516,6 +524,8 @@ def make_learner(
                 "learning.lead_ticks: the norm-optimal law models the drivers' hold itself; "
                 f"it takes no lead (got {learning.lead_ticks})"
             )
+        from runtime.learning.laws.norm_optimal import NormOptimal, held_torque_response
+
         # The response G: the model with every term it has (gravity, Coriolis), which the
         # law's own inverse model may leave out.
         if plant is None:

@@ -314,6 +314,21 @@ class RunLogger:
             return f"{path}: cannot record the {key[:-1]} ({why}): {entry.get('reason') or ''}"
         return None
 
+    def record_convergence(self, convergence: dict[str, Any]) -> str | None:
+        """Set ``run.json``'s ``convergence``: whether the run ended converged, the trial it
+        first converged at and how many trials since fell outside the tolerance.
+
+        Like ``record_fault``, never raises; returns None or why it could not be written."""
+        path = self.run_dir / RUN_JSON
+        try:
+            document = orjson.loads(read_regular(path, RUN_JSON_LIMIT))
+            document["convergence"] = convergence
+            self._replace_run_json(document)
+        except (OSError, orjson.JSONDecodeError, TypeError, LogFileError) as exc:
+            why = getattr(exc, "strerror", None) or exc
+            return f"{path}: cannot record the convergence ({why})"
+        return None
+
     def record_learning_event(self, event: dict[str, Any]) -> None:
         """Add a learning event (a rollback to the best plan, a refused plan and what replaced
         it) to ``run.json``'s ``learning_events`` list, with the time."""

@@ -212,10 +212,50 @@ def test_a_refused_plan_is_replaced_by_the_best_or_stops_the_run():
         if on_divergence == "fallback":
             assert decision.plan is first.plan and decision.event == "fallback"
             assert decision.from_trial == 0
-            assert decision.reason.endswith("; trial 1 plays trial 0's plan instead")
+            assert decision.reason.endswith("; trial 1 plays trial 0's plan instead "
+                                            "(refused 1 of 3)")
         else:
             assert decision.plan is None and decision.event == "stop"
             assert decision.reason.startswith("learning diverged: the plan for trial 1 has ")
+
+
+def test_the_fallback_is_bounded_then_lowers_the_gain_then_stops():
+    """A refused plan is replaced by the best plan ``fallback_limit`` times in a row; the next
+    refusal halves the refused joint's learning gain and learns again from the same trial (a
+    plan that passes is learned with it from then on); at 1/16 of the gain the run stops."""
+    # The default arm holds gravity with set-point offsets of 3.47 and 2.55 degrees after one
+    # update at the full gain: a 3-degree bound refuses the shoulder's, half its gain passes.
+    guard, config = guard_for(**{"learning.max_drift_deg": 3.0, "learning.fallback_limit": 2})
+    first = guard.first()
+    record = play(first.plan, config)
+    decisions = []
+    for k in range(3):
+        guard.observe(k, record)
+        decisions.append(guard.decide(k, record))
+    assert [d.event for d in decisions] == ["fallback", "fallback", "gain"]
+    assert [d.source for d in decisions] == ["fallback", "fallback", "learned"]
+    lowered = decisions[-1]
+    assert lowered.gain == [0.5, 1.0] and guard.gain.tolist() == [0.5, 1.0]
+    assert lowered.violation.joint == "shoulder"
+    assert "learning gain lowered to shoulder 0.5 of its configured value" in lowered.reason
+    assert guard.bounds.check(lowered.plan, 3) is None
+    np.testing.assert_array_equal(lowered.plan.q_ref,
+                                  guard.learner.update(record, np.array([0.5, 1.0])).q_ref)
+    # The next update learns at the lowered gain, without a refusal.
+    guard.observe(3, record)
+    assert guard.decide(3, record).gain == [0.5, 1.0]
+    # A bound no gain meets: two fallbacks, then the gain halved down to 1/16, then a stop.
+    guard, config = guard_for(**{"learning.max_drift_deg": 0.05, "learning.fallback_limit": 2})
+    record = play(guard.first().plan, config)
+    events = []
+    for k in range(3):
+        guard.observe(k, record)
+        events.append(guard.decide(k, record))
+    assert [(d.event, d.plan is None) for d in events] == [
+        ("fallback", False), ("fallback", False), ("stop", True)]
+    assert guard.gain.min() == 1 / 16
+    assert "still with shoulder's learning gain at 0.0625 of its configured value" in \
+        events[-1].reason
 
 
 def test_a_first_plan_out_of_bounds_is_refused():

@@ -34,6 +34,10 @@ def test_forever_stops_at_the_requested_trials(malc, tmp_path):
     assert [line["trial"] for line in lines[:-1]] == [0, 1, 2, 3]
     assert lines[-1]["trials"] == 4 and lines[-1]["exit_code"] == 0
     assert lines[-1]["converged"] is True  # it converged at trial 1 and went on learning
+    assert (lines[-1]["converged_at"], lines[-1]["trials_outside_since"]) == (1, 0)
+    document = orjson.loads((only_run(tmp_path) / "run.json").read_bytes())
+    assert document["convergence"] == {"converged": True, "converged_at": 1,
+                                       "trials_outside_since": 0}
 
 
 def test_a_diverging_plan_is_never_played_and_stops_the_run(malc, tmp_path):
@@ -79,6 +83,36 @@ def test_a_refused_plan_falls_back_to_the_best_and_verify_agrees(malc, tmp_path)
     run = read_run(run_dir)
     assert run.trials[1].record.plan.equals(run.trials[0].record.plan)
     assert run.trials[1].metadata["plan_source"] == "fallback"
+    verify = malc("replay", str(run_dir), "--verify", "--json")
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_a_plan_refused_every_time_is_replayed_three_times_then_the_run_stops(malc, tmp_path):
+    """A lead of one tick on the paper's pure feedforward: the lead leaves the error's last
+    tick at zero, and the learned reference bends there into a torque over the elbow's 18 N m
+    at the trial's end, at any gain down to 1/16. The fallback replays the best plan three times
+    (``fallback_limit``), then halves the gains, then stops (exit 3), and says so per trial."""
+    text = malc("config", "paper-example-2").stdout.replace("lead_ticks = 0", "lead_ticks = 1")
+    config = tmp_path / "lead.toml"
+    config.write_text(text)
+    logs = tmp_path / "logs"
+    result = malc("run", str(config), "--fast", "--no-status", "--logs", str(logs))
+    assert result.returncode == 3, result.stderr
+    lines = result.stdout.splitlines() + result.stderr.splitlines()
+    trials = [line for line in lines if line.startswith("trial ")]
+    assert len(trials) == 4
+    for k, line in enumerate(trials[1:], start=1):
+        assert line.endswith(f"plan: trial {k - 1}'s (fallback)")
+    fallbacks = [line for line in lines if ": fallback: learning diverged:" in line]
+    assert [line.split("(refused ")[-1] for line in fallbacks] == ["1 of 3)", "2 of 3)",
+                                                                   "3 of 3)"]
+    assert any("still with elbow's learning gain at 0.0625 of its configured value" in line
+               and line.startswith("malc: aborted: learning diverged") for line in lines)
+    run_dir = only_run(logs)
+    events = orjson.loads((run_dir / "run.json").read_bytes())["learning_events"]
+    assert [(e["event"], e["trial"]) for e in events] == [
+        ("fallback", 1), ("fallback", 2), ("fallback", 3), ("stop", 4)]
+    assert events[-1]["violation"]["what"] == "feedforward torque"
     verify = malc("replay", str(run_dir), "--verify", "--json")
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
