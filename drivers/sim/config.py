@@ -39,6 +39,14 @@ class SimConfig:
     start: list[float] = spec(
         [], unit="rad", help="joint positions the simulated arm starts at; empty: the task's start"
     )
+    disturbance: list[float] = spec(
+        [0.0, 0.0], min=0.0, unit="N m", per_joint=True,
+        help="amplitude of a slow torque on each joint the model does not know: "
+        "A sin(2 pi t / disturbance_period_s), t the simulated time (a drifting load)",
+    )
+    disturbance_period_s: float = spec(
+        600.0, min=0.0, exclusive_min=True, unit="s", help="period of that torque"
+    )
     noise_rad: float = spec(
         0.0, min=0.0, max=0.1, unit="rad", help="standard deviation of position-sensor noise"
     )

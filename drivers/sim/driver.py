@@ -35,7 +35,7 @@ class SimDriver(Driver):
         super().__init__(arm.joint_names, arm.limits, arm.period_s)
         self.description = arm
         self.settings = SimConfig() if settings is None else settings
-        for key in ("friction", "coulomb"):
+        for key in ("friction", "coulomb", "disturbance"):
             if len(getattr(self.settings, key)) != arm.joints:
                 raise ConfigError(
                     f"driver.sim.{key}: needs one entry per joint ({arm.joints}), "

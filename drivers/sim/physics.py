@@ -7,7 +7,8 @@ values), turns the plane of motion into a base orientation, and plays the MIT mo
 
 at every physics step (``substeps`` steps per control period), as real motors close that loop at
 their own inner rate. Optional plant differences: viscous and Coulomb joint friction, a point
-payload at the tip, Gaussian position-sensor noise.
+payload at the tip, a slow external torque on each joint (a sinusoid of the simulated time),
+Gaussian position-sensor noise.
 
 Frames (the packaged URDF's convention): joint axes along the base z axis, links along x, angles
 from the base x axis. In the vertical plane the base is turned so its y axis points up (gravity
@@ -22,6 +23,7 @@ The PyBullet helpers it shares with the runtime's URDF model are in ``drivers.ur
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import weakref
@@ -67,8 +69,9 @@ class PyBulletArm:
     arm:
         The arm: joints, plane, torque limits (the motor law's clamp) and the control period.
     settings:
-        The ``[driver.sim]`` settings (urdf, substeps, friction, coulomb, payload_kg, noise_rad,
-        noise_seed); default: the packaged two-link arm, no plant differences.
+        The ``[driver.sim]`` settings (urdf, substeps, friction, coulomb, payload_kg,
+        disturbance, noise_rad, noise_seed); default: the packaged two-link arm, no plant
+        differences.
     torque_limit:
         The motor law's clamp per joint instead of ``arm.limits.torque`` (the CAN emulator's
         motors clamp to their own torque ranges, not to the controller's limits).
@@ -89,7 +92,7 @@ class PyBulletArm:
         gui: bool = False,
     ) -> None:
         sim = SimConfig() if settings is None else settings
-        for key in ("friction", "coulomb"):
+        for key in ("friction", "coulomb", "disturbance"):
             if len(getattr(sim, key)) != arm.joints:
                 raise ConfigError(
                     f"driver.sim.{key}: needs one entry per joint ({arm.joints}), "
@@ -137,6 +140,11 @@ class PyBulletArm:
         self._tau_hi = [float(x) for x in limit]
         self._tau_lo = [-x for x in self._tau_hi]
         self._viscous_list = [float(x) for x in sim.friction]
+        self._disturbance = [float(x) for x in sim.disturbance]
+        self._disturbed = any(self._disturbance)
+        self._disturbance_rate = 2.0 * math.pi / float(sim.disturbance_period_s)
+        self._time = 0.0  # simulated seconds since the arm was opened
+        self._push = [0.0] * n  # the disturbance's torque over this control period, N m
         self._noise_std = float(sim.noise_rad)
         self._noise = np.zeros(n)
         self._rng = np.random.default_rng(sim.noise_seed)
@@ -216,7 +224,8 @@ class PyBulletArm:
 
         At every physics step ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` from the
         current state, clamped to the torque limit, minus viscous friction; Coulomb friction
-        and the payload act through the physics.
+        and the payload act through the physics; the disturbance, evaluated at the start of the
+        call, is added to the joint's torque as an outside load the motor does not report.
         """
         # For a handful of joints, plain floats beat numpy ufuncs (about 0.3 us per call) several
         # times over, so the law runs on the floats PyBullet hands back and on the command as
@@ -226,13 +235,19 @@ class PyBulletArm:
             q_ref.tolist(), qd_ref.tolist(), kp.tolist(), kd.tolist(), tau_ff.tolist()
         )
         hi, lo, viscous = self._tau_hi, self._tau_lo, self._viscous_list
-        motor, forces = self._motor, self._forces
+        motor, forces, push = self._motor, self._forces, self._push
+        substeps = self.substeps if steps is None else steps
+        if self._disturbed:  # slow beside a period: held over it
+            phase = math.sin(self._disturbance_rate * self._time)
+            for j in range(n):
+                push[j] = self._disturbance[j] * phase
+        self._time += substeps * self.physics_dt
         states = self._states
         get_states, set_control, step = (
             pybullet.getJointStates, pybullet.setJointMotorControlArray, pybullet.stepSimulation
         )
         torque_control = pybullet.TORQUE_CONTROL
-        for _ in range(self.substeps if steps is None else steps):
+        for _ in range(substeps):
             for j in range(n):
                 q, qd = states[j][0], states[j][1]
                 tau = kp_[j] * (q_ref_[j] - q) + kd_[j] * (qd_ref_[j] - qd) + tau_ff_[j]
@@ -245,7 +260,7 @@ class PyBulletArm:
                     # refusing a corrupt frame (the loop ends the trial with this reason).
                     raise DriverFault(f"non-finite torque command on joint {j}")
                 motor[j] = tau
-                forces[j] = tau - viscous[j] * qd
+                forces[j] = tau - viscous[j] * qd + push[j]
             # TORQUE_CONTROL holds for one physics step only: set it before each step.
             set_control(body, index, torque_control, forces=forces, physicsClientId=c)
             step(physicsClientId=c)

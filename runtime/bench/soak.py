@@ -2,9 +2,9 @@
 that differ from the model.
 
 A daemon learns for days; a law that converges in ten trials and comes apart after fifty is
-broken (``runtime.learning``, "Bounded for ever"). The soak runs each case as ``malc run CONFIG
---fast --forever --trials N --json`` in a process of its own (lockstep, so the numbers are the
-law's and not the host's; logs and status off), two at a time on a 2-core machine, and reads
+broken (``runtime/learning/LEARNING.md``, "Bounded for ever"). The soak runs each case as ``malc run
+CONFIG --fast --forever --trials N --json`` in a process of its own (lockstep, so the numbers are
+the law's and not the host's; logs and status off), two at a time on a 2-core machine, and reads
 the trial summaries back:
 
 - trials to 1 degree and to 0.1 degree (the first trial under each, on every joint);
@@ -13,11 +13,16 @@ the trial summaries back:
 - the reference's largest distance from the desired path;
 - rollbacks and fallbacks (``runtime.learning.guard``), and how the run ended (aborts).
 
-The cases: the packaged run configs as they are, and the default arm against plants its model
-does not describe: the arm's masses 30 % above and below Table I's true values, joint friction,
-a 0.5 kg payload at the tip, and position-sensor noise of 2e-4 rad. The packaged 7-joint arms
-are cases too, run only when named (``malc bench --soak --soak-case iiwa --soak-trials 200``):
-at a thousand trials each would take about an hour.
+Every case runs with position-sensor noise (``SOAK_NOISE_RAD``) and a slow load on every joint
+the model does not know (``SOAK_DISTURBANCE`` of its torque limit, a sinusoid of
+``SOAK_DISTURBANCE_PERIOD_S`` of simulated time: about 170 trials of the default arm per
+period): a lockstep run without them ends on an exact fixed point, which proves little about
+how the law holds a real arm for days. The cases: the packaged run configs, and the default arm
+against plants its model does not describe: the arm's masses 30 % above and below Table I's
+true values, joint friction, a 0.5 kg payload at the tip, and five times the noise. The
+packaged 7-joint arms are cases too, and with a 1 kg payload their models do not know, run
+only when named (``malc bench --soak --soak-case panda+1kg --soak-trials 300``): at a thousand
+trials each would take hours.
 """
 
 from __future__ import annotations
@@ -41,6 +46,13 @@ SETTLED_AFTER = 12
 """The worst error is taken over the trials after this one."""
 
 DEFAULT_TRIALS = 1000
+
+SOAK_NOISE_RAD = 2e-4
+"""Standard deviation of every case's position-sensor noise, rad (an encoder of 15 bits or so)."""
+SOAK_DISTURBANCE = 0.01
+"""Amplitude of every case's slow load on each joint, as a fraction of its torque limit."""
+SOAK_DISTURBANCE_PERIOD_S = 600.0
+"""Period of that load, simulated seconds."""
 
 
 @dataclass(frozen=True)
@@ -94,8 +106,12 @@ def soak_cases() -> list[SoakCase]:
                  changes={"driver.sim.friction": [0.5, 0.5], "driver.sim.coulomb": [0.3, 0.3]}),
         SoakCase("payload", "a 0.5 kg point payload at the tip",
                  changes={"driver.sim.payload_kg": 0.5}),
-        SoakCase("noise", "position-sensor noise, 2e-4 rad standard deviation",
-                 changes={"driver.sim.noise_rad": 2e-4}),
+        SoakCase("noise", "position-sensor noise of 1e-3 rad, five times every case's",
+                 changes={"driver.sim.noise_rad": 1e-3}),
+        SoakCase("panda+1kg", "packaged 'panda' (7 joints) with 1 kg its model does not know",
+                 config="panda", changes={"driver.sim.payload_kg": 1.0}, default=False),
+        SoakCase("iiwa+1kg", "packaged 'iiwa' (7 joints) with 1 kg its model does not know",
+                 config="iiwa", changes={"driver.sim.payload_kg": 1.0}, default=False),
     ]
     return cases
 
@@ -108,9 +124,13 @@ def _is_run_config(name: str) -> bool:
 
 def case_config(case: SoakCase, folder: Path) -> RunConfig:
     """The case's run configuration: lockstep, no logs, no status, the changes applied."""
+    base = load_config(case.config)
     changes: dict[str, Any] = {
         "loop.clock": "lockstep", "logs.enabled": False, "status.enabled": False,
         "learning.deadband": 0.0,  # the law learns on every trial: the bound must be its own
+        "driver.sim.noise_rad": SOAK_NOISE_RAD,
+        "driver.sim.disturbance": [SOAK_DISTURBANCE * x for x in base.arm.limits.torque],
+        "driver.sim.disturbance_period_s": SOAK_DISTURBANCE_PERIOD_S,
     }
     changes.update(case.changes)
     if case.plant_masses is not None:
@@ -119,7 +139,7 @@ def case_config(case: SoakCase, folder: Path) -> RunConfig:
         urdf = folder / f"{case.name}.urdf"
         urdf.write_text(two_link_urdf_text(*case.plant_masses, 0.5), encoding="utf-8")
         changes["driver.sim.urdf"] = str(urdf)
-    return load_config(case.config).replace(**changes)
+    return base.replace(**changes)
 
 
 def run_case(case: SoakCase, trials: int, folder: Path) -> dict[str, Any]:

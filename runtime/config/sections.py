@@ -314,7 +314,7 @@ class LearningConfig:
 
     law: Literal["mac", "norm-optimal", "arimoto-d", "arimoto-pd"] = spec(
         "mac", help="mac: the paper's law (eqs. 5-7); norm-optimal: the feedforward that "
-        "minimises the model's predicted error (runtime/LEARNING.md); arimoto-d (eq. 19), "
+        "minimises the model's predicted error (runtime/learning/LEARNING.md); arimoto-d (eq. 19), "
         "arimoto-pd: baselines"
     )
     s: list[float] = spec(
@@ -379,6 +379,13 @@ class LearningConfig:
     on_divergence: Literal["fallback", "stop"] = spec(
         "fallback",
         help="a refused plan: fallback plays the best plan so far instead; stop ends the run",
+    )
+    settled_gain: float = spec(
+        0.1, min=0.0, exclusive_min=True, max=1.0,
+        help="once a joint's error stops falling, its learning gain falls as 1/(1 + m) over "
+        "the m trials since, down to this fraction of it (the plan then averages the noise of "
+        "about 1/settled_gain trials); back to 1 when the joint leaves the tolerance or twice "
+        "its best error; 1: off",
     )
     fallback_limit: int = spec(
         3, min=0, max=1000,
@@ -463,6 +470,10 @@ class ResetConfig:
     settle_deg: float = spec(
         0.05, min=0.0, exclusive_min=True, unit="deg",
         help="a trial starts once every joint is this close to the start position",
+    )
+    trim: bool = spec(
+        True, help="once within settle_deg and at rest, put the hold's whole static error into "
+        "its bias and settle again: the trial starts well inside the threshold, not at it",
     )
     settle_velocity: float = spec(
         0.01, min=0.0, exclusive_min=True, unit="rad/s",

@@ -12,6 +12,17 @@ with the modelled inertia, which Table I's model underestimates by half): per ch
 seconds, ``bias += g kp e`` with ``g = kd T / (8 I)``, capped at 1. Chunks are short (20 ms)
 so that the sampled integrator adds little phase lag. A lightly damped hold (MIT motors allow
 only kd <= 5) thus integrates slowly instead of winding up on its own oscillation.
+
+The integrator stops where the error first crosses ``settle_deg``, so left alone every trial
+would start at about the threshold, on the side it came from, and the threshold would be the
+floor of the learned error (0.035 degrees on the default arm at ``settle_deg = 0.05``), and
+the threshold is often met mid-swing, the hold still ringing. So once inside the threshold the
+settle trims (``reset.trim``): it leaves the bias alone until the hold has come to rest (four of
+its time constants ``2 I / kd``, twice over for the model's inertia), then the error left is
+static, the bias the hold misses over its stiffness, and it goes in whole, ``bias += kp e``,
+judged on the chunk's mean; the hold comes to rest again and must be inside the threshold once
+more. A joint whose hold takes longer than ``TRIM_WAIT_S`` to come to rest (the Panda's wrist,
+kd = 1 on 0.7 kg m^2) is left to the integrator.
 """
 
 from __future__ import annotations
@@ -31,6 +42,8 @@ SETTLE_CHUNK_S = 0.02
 """The settle holds in chunks this long (s); the integrator steps once per chunk."""
 SETTLE_MARGIN = 8.0
 """The integrator's gain is this fraction of the hold's stability bound (Routh)."""
+TRIM_WAIT_S = 1.0
+"""The longest a joint's hold may take to come to rest for the settle to trim it, s."""
 
 
 class Settle:
@@ -56,6 +69,14 @@ class Settle:
         inertia = joint_inertia(model, start)
         kd = np.asarray(config.reset.kd, float)
         self.gain = np.minimum(1.0, kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
+        # How long each joint's hold takes to come to rest after its bias is trimmed: four
+        # time constants 2 I / kd, doubled for the model's inertia (Table I's is half the
+        # arm's). Joints slower than TRIM_WAIT_S are not trimmed (a lightly damped wrist rings
+        # for seconds); the wait is the slowest trimmed joint's, in chunks.
+        settling = 2.0 * 4.0 * 2.0 * inertia / np.maximum(kd, 1e-12)
+        self.trimmed_joints = (kd > 0) & (settling <= TRIM_WAIT_S)
+        slowest = float(settling[self.trimmed_joints].max(initial=0.0))
+        self.trim_chunks = math.ceil(slowest / SETTLE_CHUNK_S)
 
     def reset(self) -> str | None:
         """Move to the start state and settle there. None on success, else why it failed."""
@@ -89,6 +110,9 @@ class Settle:
         tail = slice(-max(1, ticks // 4), None)
         chunks = math.ceil(cfg.settle_timeout / SETTLE_CHUNK_S)
         loop = self.player.loop
+        # The trim (module docstring): 0 integrating, 1 coming to rest, 2 trimmed.
+        stage = 0 if cfg.trim and self.trim_chunks else 2
+        wait = 0
         # One real-time section for the whole hold: chunks follow each other without a gap.
         with self.player.section():
             for _ in range(chunks):
@@ -97,11 +121,26 @@ class Settle:
                 loop.play(record, self.safety)
                 if not record.complete:
                     return f"settle: {record.abort_reason}"
+                if wait > 0:  # the hold coming to rest, its bias left alone
+                    wait -= 1
+                    if wait == 0 and stage == 1:
+                        # At rest the error left is static: the bias the hold misses, over its
+                        # stiffness. It goes in whole (nothing winds up at rest), judged on the
+                        # chunk's mean, and the hold comes to rest once more.
+                        static = start - record.q.mean(axis=0)
+                        self.hold_bias = self.hold_bias + self.trimmed_joints * kp * static
+                        stage, wait = 2, self.trim_chunks
+                    continue
                 # Judge the end of the chunk by its mean, so sensor noise cannot defeat it.
                 error = start - record.q[tail].mean(axis=0)
                 speed = np.abs(record.qd[tail].mean(axis=0))
                 if np.all(np.abs(error) <= tolerance) and np.all(speed <= cfg.settle_velocity):
-                    return None
+                    if stage == 2:
+                        return None
+                    # Inside the threshold, but perhaps mid-swing: let the hold come to rest
+                    # before the trim.
+                    stage, wait = 1, self.trim_chunks
+                    continue
                 # Integral action on the static error, at a gain the hold takes without
                 # winding up (module docstring).
                 self.hold_bias = self.hold_bias + self.gain * kp * error

@@ -1,8 +1,8 @@
 """Guards on what learning makes: every plan checked before it is played, and a watch on the trend.
 
-The learning law is bounded by construction (``runtime.learning.laws``, "Bounded for ever"), but a
-plant far from its model, a saturating motor or a task at the edge of the limits can still make a
-plan that should not be played. Two guards sit between the law and the loop:
+The learning law is bounded by construction (``runtime/learning/LEARNING.md``, "Bounded for ever"),
+but a plant far from its model, a saturating motor or a task at the edge of the limits can still
+make a plan that should not be played. Two guards sit between the law and the loop:
 
 - ``PlanBounds``: before a plan is played (the first one included) its feedforward is checked
   against the torque limit, its reference against the position window and the speed limit, and
@@ -16,9 +16,16 @@ plan that should not be played. Two guards sit between the law and the loop:
   ``learning.rollback_after`` worse trials the next plan is the best plan again. While every
   joint's error is within ``learning.deadband`` of the tolerance (a fraction; 0 = off) the plan
   is kept as it is.
+- ``JointWatch``: each joint's own trend. A joint whose error keeps growing while the law learns
+  gets its learning gain halved and the best plan is played; a joint whose error has stopped
+  falling learns with a falling gain (``learning.settled_gain``), so that its plan averages the
+  sensor noise of the last trials rather than learning each one's.
+- A refused plan falls back to the best plan ``learning.fallback_limit`` times in a row, then
+  the refused joint's gain is lowered, and if no gain down to 1/16 makes a plan that passes,
+  the run stops.
 
-Both are pure: the same trials give the same decisions, so ``malc replay --verify`` and
-``malc run --resume`` reach the same plans as the run did.
+The guard is pure: the same trials give the same decisions and the same gains, so
+``malc replay --verify`` and ``malc run --resume`` reach the same plans as the run did.
 """
 
 from __future__ import annotations
@@ -46,6 +53,19 @@ LOWER_FACTOR = 0.5
 LOWEST_GAIN = 1.0 / 16.0
 """The smallest fraction of a joint's configured learning gain the guard lowers it to: a plan
 still refused below it stops the run (exit 3) rather than falling back for ever."""
+
+STALL_RATIO = 0.75
+"""A joint's error has stopped falling when a trial's is more than this fraction of the one
+before (a converging law shrinks it to 0.3-0.5 per trial on the packaged arms)."""
+GROWING_TRIALS = 3
+"""A joint diverges when its error grew in this many trials in a row to over ``WORSE_FACTOR``
+times its best and over ``DIVERGING_FRACTION`` of the tolerance: the trend of a learning map
+that amplifies, which the noise of a converged joint does not make (its gain has fallen and its
+plan no longer chases the noise)."""
+DIVERGING_FRACTION = 0.2
+"""Below this fraction of the tolerance a joint's growing error is not divergence to answer:
+errors of 1e-4 degrees (a converged 7-joint arm's wrist) double and halve from trial to trial
+at the rounding of the start state."""
 
 PlanSource = Literal["first", "learned", "kept", "rollback", "fallback"]
 """Where a trial's plan came from: the learner's first plan, the update of a played trial, the
@@ -177,10 +197,66 @@ class Decision:
     plan: Plan | None
     source: PlanSource
     from_trial: int | None
-    violation: PlanViolation | None = None
+    violation: PlanViolation | JointDivergence | None = None
     event: str | None = None
     reason: str | None = None
     gain: list[float] | None = None
+
+
+@dataclass(frozen=True)
+class JointDivergence:
+    """One joint's error growing trial after trial while the law learns: the guard's answer is
+    on that joint (its learning gain halved) and the plan goes back to the best."""
+
+    trial: int
+    joint: str
+    error: float  # rad, the trial's max |e| on the joint
+    best: float  # rad, the joint's smallest so far
+    best_trial: int
+    growing: int  # trials in a row it grew
+    gain: float  # the joint's learning gain from now on, a fraction of the configured one
+
+    def __str__(self) -> str:
+        return (f"{self.joint}'s error grew in {self.growing} trials in a row, to "
+                f"{math.degrees(self.error):.4g} deg after trial {self.trial}, over "
+                f"{WORSE_FACTOR:g} times its best ({math.degrees(self.best):.4g} deg)")
+
+    def to_dict(self) -> dict[str, object]:
+        return {"trial": self.trial, "joint": self.joint, "what": "joint error growing",
+                "error_deg": math.degrees(self.error), "best_deg": math.degrees(self.best),
+                "growing_trials": self.growing, "gain": self.gain}
+
+
+class JointWatch:
+    """Each joint's own trend: its best error, how many trials in a row it grew, and how many
+    trials it has not fallen in since it last was outside the tolerance or over twice its best
+    (``settled``), which the falling learning gain counts."""
+
+    def __init__(self, joints: int, tolerance: float) -> None:
+        self.tolerance = float(tolerance)
+        self.best = np.full(joints, np.inf)
+        self.last = np.full(joints, np.inf)
+        self.growing = np.zeros(joints, dtype=int)
+        self.settled = np.zeros(joints, dtype=int)
+
+    def observe(self, errors: np.ndarray) -> None:
+        """Take a complete trial's max |e| per joint (rad)."""
+        errors = np.asarray(errors, dtype=float)
+        grew = errors > self.last
+        self.growing = np.where(grew, self.growing + 1, 0)
+        stalled = errors > STALL_RATIO * self.last
+        # Outside the tolerance, or over twice its best (a disturbance it must learn again), a
+        # joint learns at its whole gain again.
+        away = (errors > self.tolerance) | (errors > WORSE_FACTOR * self.best)
+        self.settled = np.where(away, 0, self.settled + stalled)
+        self.best = np.minimum(self.best, errors)
+        self.last = errors
+
+    def diverging(self) -> np.ndarray:
+        """The joints whose error grew ``GROWING_TRIALS`` in a row to over twice their best
+        (and over ``DIVERGING_FRACTION`` of the tolerance)."""
+        return ((self.growing >= GROWING_TRIALS) & (self.last > WORSE_FACTOR * self.best)
+                & (self.last > DIVERGING_FRACTION * self.tolerance))
 
 
 class LearningWatch:
@@ -258,14 +334,28 @@ class LearningGuard:
         watch: LearningWatch,
         on_divergence: Literal["fallback", "stop"] = "fallback",
         fallback_limit: int = 3,
+        settled_gain: float = 1.0,
     ) -> None:
         self.learner = learner
         self.bounds = bounds
         self.watch = watch
         self.on_divergence = on_divergence
         self.fallback_limit = int(fallback_limit)
-        self.gain = np.ones(learner.joints)  # fraction of the configured gain, per joint
+        self.settled_gain = float(settled_gain)
+        self.lowered = np.ones(learner.joints)  # by refused plans and diverging joints
         self.refused = 0  # learned plans refused in a row
+        self.joints = JointWatch(learner.joints, watch.tolerance)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """Per joint, the fraction of the configured learning gain the next update uses: what
+        refusals and divergence lowered it to, times the falling gain of a settled joint,
+        ``1 / (1 + m)`` after ``m`` trials in which its error did not fall, down to
+        ``settled_gain``: the plan then averages the last trials' errors, sensor noise
+        included, rather than learning each one whole."""
+        falling = np.maximum(self.settled_gain, 1.0 / (1.0 + self.joints.settled))
+        gain: np.ndarray = self.lowered * falling
+        return gain
 
     def first(self) -> Decision:
         """Trial 0's plan: the learner's first, checked like every other."""
@@ -278,11 +368,16 @@ class LearningGuard:
     def observe(self, trial: int, record: Record) -> None:
         """Take a played trial into the watch (only complete ones count)."""
         if record.complete:
-            self.watch.observe(trial, record.plan, float(np.max(record.max_error())))
+            errors = record.max_error()
+            self.watch.observe(trial, record.plan, float(np.max(errors)))
+            self.joints.observe(errors)
 
     def decide(self, trial: int, record: Record) -> Decision:
         """The plan for trial ``trial + 1``, after the complete trial ``trial`` (``record``)."""
         watch = self.watch
+        diverging = np.flatnonzero(self.joints.diverging())
+        if diverging.size and watch.best_plan is not None:
+            return self._answer_divergence(trial, diverging)
         if watch.rollback_due:
             assert watch.best_plan is not None
             decision = Decision(
@@ -303,6 +398,31 @@ class LearningGuard:
             return Decision(None, "learned", trial, violation, "stop", str(violation))
         return self._fall_back(trial, record, violation)
 
+    def _answer_divergence(self, trial: int, joints: np.ndarray) -> Decision:
+        """Halve the learning gain of each diverging joint (what it learns with now, the
+        falling gain included, which starts again from there) and play the best plan."""
+        watch, names = self.watch, self.bounds.joint_names
+        gain = self.gain
+        first: JointDivergence | None = None
+        for j in joints:
+            self.lowered[j] = max(LOWEST_GAIN, LOWER_FACTOR * gain[j])
+            self.joints.settled[j] = 0
+            self.joints.growing[j] = 0
+            divergence = JointDivergence(
+                trial, names[j], float(self.joints.last[j]), float(self.joints.best[j]),
+                int(watch.best_trial or 0), GROWING_TRIALS, float(self.lowered[j]),
+            )
+            first = first or divergence
+        assert first is not None
+        lowered = ", ".join(f"{names[j]} {self.lowered[j]:g}" for j in joints)
+        watch.worse = 0
+        return Decision(
+            watch.best_plan, "rollback", watch.best_trial, first, "gain",
+            f"{first}: learning gain lowered to {lowered} of its configured value; trial "
+            f"{trial + 1} plays trial {watch.best_trial}'s plan",
+            gain=self.gain.tolist(),
+        )
+
     def _fall_back(self, trial: int, record: Record, violation: PlanViolation) -> Decision:
         """The best plan in place of the refused one, ``fallback_limit`` times in a row (a
         refusal may be one bad trial's); then the refused joint's learning gain is halved and
@@ -319,21 +439,21 @@ class LearningGuard:
         first = violation
         while True:
             joint = self.bounds.joint_names.index(violation.joint)
-            if self.gain[joint] * LOWER_FACTOR < LOWEST_GAIN:
+            if self.lowered[joint] * LOWER_FACTOR < LOWEST_GAIN:
                 return Decision(
                     None, "fallback", watch.best_trial, violation, "stop",
                     f"{violation}; refused {self.refused} times in a row, and still with "
-                    f"{violation.joint}'s learning gain at {self.gain[joint]:g} of its "
+                    f"{violation.joint}'s learning gain at {self.lowered[joint]:g} of its "
                     f"configured value: the law makes no plan the arm may play, stopping",
                 )
-            self.gain[joint] *= LOWER_FACTOR
+            self.lowered[joint] *= LOWER_FACTOR
             plan = self.learner.update(record, self.gain)
             violation = self.bounds.check(plan, trial + 1)  # type: ignore[assignment]
             if violation is None:
                 break
         self.refused = 0
         lowered = ", ".join(f"{name} {g:g}" for name, g in
-                            zip(self.bounds.joint_names, self.gain, strict=True) if g < 1.0)
+                            zip(self.bounds.joint_names, self.lowered, strict=True) if g < 1.0)
         return Decision(
             plan, "learned", trial, first, "gain",
             f"{first}; refused {self.fallback_limit + 1} times in a row: learning again with "
@@ -369,4 +489,5 @@ def make_guard(
         math.radians(learning.max_drift_deg), joint_names,
     )
     watch = LearningWatch(learning.tolerance, learning.rollback_after, learning.deadband)
-    return LearningGuard(learner, bounds, watch, learning.on_divergence, learning.fallback_limit)
+    return LearningGuard(learner, bounds, watch, learning.on_divergence, learning.fallback_limit,
+                         learning.settled_gain)

@@ -1,92 +1,19 @@
 """Learning laws: from one played trial (a Record) to the next trial's Plan, as a pure function.
 
-Generic core (the paper's eqs. 5 to 7 on any state-space plant, shared by Example 1's linear
-plant and the arm):
+The generic core is the paper's eqs. (5) to (7) on any state-space plant (Example 1's linear
+plant and the arm alike): ``state_error`` ``e_k = xD - x_k``, ``learned_state``
+``xL_{k+1} = base + S e_k``, ``mac_input`` ``u_{k+1} = g(xL_{k+1}, d/dt xL_{k+1})``, with
+``time_derivative`` for ``d/dt``.
 
-    e_k      = xD - x_k                                   (5)   state_error
-    xL_{k+1} = base + S e_k                               (6)   learned_state
-    u_{k+1}  = g(xL_{k+1}, d/dt xL_{k+1}; lambdaM)        (7)   mac_input
-
-``d/dt`` is ``time_derivative``: second-order central differences inside the trial and
-second-order one-sided differences at its two ends (``np.gradient(..., edge_order=2)``). Why:
-the paper's path starts and stops with a non-zero acceleration (eq. 23: ``thetaddot(0) = 5``,
-``thetaddot(T) = -5`` rad/s^2, where the feedforward jumps), and the learned reference's
-derivatives feed the model directly, so the ends need the same order of accuracy as the inside.
-The rule uses only the record (no closed form of ``xD`` inside the law, so any task works).
-
-Laws (``config.learning.law``):
-
-- ``mac``: the paper's law on the arm. The learned state is a trajectory,
-  ``xL = (qL, d/dt qL)``: ``qL_{k+1} = base + S e_k`` on the joint angles, and the plan is
-  ``q_ref = qL``, ``qd_ref = d/dt qL``, ``tau_ff = g(qL, d/dt qL, d^2/dt^2 qL)`` with the
-  configured ``kp, kd``. Trial 0: ``xL = xD`` and ``tau_ff = g(qD, qdD, qddD)`` with the
-  closed-form ``qddD`` (the paper's ``tau_0 = DM(thetaD) thetaddotD``, eq. 26).
-- ``arimoto-d`` (eq. 19): ``tau_ff_{k+1} = tau_ff_k + gamma_d d/dt e_k``, with ``d/dt e = qdD - qd``
-  measured; ``arimoto-pd`` adds ``gamma_p e_k``. Reference ``(qD, qdD)``, same first plan as mac.
-
-Bounded for ever
-----------------
-
-The paper proves convergence for a plant driven by a continuous input from an exact start state.
-An arm driven by malc's drivers differs in three ways, and each one, left alone, makes the law
-converge and then, after tens or hundreds of trials, come apart (measured on the default arm:
-0.013 degrees at trial 7, 5.7 degrees at trial 363, a velocity abort at 368). The law answers each
-with a term from the ILC literature; the defaults hold on every packaged config, and ``malc
-check`` computes the result (the spectral radius of the lifted learning map, with the drivers'
-zero-order hold) before anything moves.
-
-1. *The hold.* Every driver holds a command for one tick, so the arm sees the plan half a period
-   late on average and a sampled ripple at the Nyquist rate not at all. At high frequencies the
-   plant's phase then leaves the band in which ``1 - S P`` has a magnitude below one, and the
-   error there grows by a fraction of a percent per trial from numerical noise until it shows
-   (Longman, "Iterative learning control and repetitive control for engineering practice",
-   Int. J. Control 73(10), 2000, describes exactly this "good transient, then divergence").
-   Answer: a zero-phase low-pass Q-filter on the *learned signal itself*, ``xL_{k+1} = xD +
-   Q(xL_k - xD + S e_k)`` (``filter_hz``), which is the robustness filter of the survey by
-   Bristow, Tharayil and Alleyne ("A survey of iterative learning control", IEEE Control Systems
-   Magazine 26(3), 2006): learning is cut off where the model and the hold cannot be trusted,
-   and the learned correction, not only its increment, is what the filter bounds (filtering
-   the increment alone still lets it accumulate). A lead (``lead_ticks``) shifts the error
-   ahead of the command it corrects, as Longman's linear phase lead does; for this law the lead
-   that gives the smallest spectral radius is 0: the half-period delay of the hold and the
-   central differences of the feedforward already balance (``malc check`` on the default arm:
-   0.52 without a lead, 1.00006 with one or two ticks, a slow divergence), so 0 is the default
-   and ``malc check`` shows what another gives.
-   The filter's ends are extended so that a smooth correction keeps its value, slope and
-   curvature to the first and last tick (``zero_phase_lowpass``): the feedforward is the
-   curvature of the reference, and the usual reflection would bend it there.
-2. *The start state.* The settle stops as soon as the start error is inside ``settle_deg``, so
-   each trial starts a little off ``xi0``, mostly on the same side. No input can act before
-   ``t = 0``: what the start error makes of the trial is the arm's free response from it, and
-   the paper's law learns it as if it were the plan's fault, moving the reference at ``t = 0``
-   by ``S e(0)`` every trial, for ever. Answer: the error the law learns from is the measured
-   error less the modelled free response of the start-state error (``hold_modes``; a
-   linearised, coupled hold from the model's mass matrix at the start), as the initial-state
-   analyses of Heinzinger, Fenwick, Paden and Miyazaki ("Stability of learning control with
-   disturbances and uncertain initial conditions", IEEE Trans. Automatic Control 37(1), 1992)
-   ask: the part of the error an initial condition causes is not the input's to remove.
-3. *What the arm cannot see.* With impedance gains a plan is a set-point and a feedforward, two
-   numbers per joint and tick for the one torque the motor applies. Corrections along which
-   ``kp dq + kd dq' + g'(dq)`` vanishes command no torque at all, so no error ever pushes them
-   back, and every trial's noise drifts them a little further until the feedforward torque is
-   enormous and cancels an enormous set-point offset (the plan asked 6,598 N m of a 60 N m
-   motor at trial 366). Two answers: the learned state is one trajectory (``qdL = d/dt qL``,
-   rather than an independent velocity learned from the measured velocity error, which gave
-   every tick a second, invisible degree of freedom), and what remains invisible (a few
-   directions near the start, where the hold's free motions live; a reference's offsets and
-   slopes in pure feedforward) is removed from every correction (``project_null_space``,
-   ``runtime.learning.lifted.invisible_corrections``), choosing among equivalent plans the one with
-   the least feedforward, so gravity stays held by the set-point offset a motor can carry.
-
-With exact measurements and an exact start these changes leave the paper's law as it was: the
-measured velocity error is the derivative of the position error, the start response is zero,
-and the removed directions are never excited. The paper's examples reproduce with the paper's
-own settings (``filter_hz = 0``, ``lead_ticks = 0``, ``start_response = false``,
-``project_null_space = false``; ``malc paper``) and, within its 17 +- 2, with the defaults.
-
-What the law still cannot bound (a plant that saturates, a model far off) the sequencer catches:
-every plan is checked against the limits before it is played, and a run whose error keeps
-growing rolls back to its best plan (``runtime.control.sequencer``).
+``Learner`` binds a law (``config.learning.law``) to a run's configuration and desired path:
+``mac``, the paper's law on the arm (the learned reference as the motors' set-point, the model's
+feedforward of it); ``norm-optimal``, the feedforward that minimises the model's predicted error
+(``runtime.learning.norm_optimal``); ``arimoto-d`` and ``arimoto-pd`` (eq. 19), baselines. Around
+``mac`` the terms that keep it bounded for ever on an arm the drivers drive: the Q-filter
+(``zero_phase_lowpass``), the lead (``lead``), the start state's free response (``hold_modes``)
+and the corrections the commanded torque cannot see
+(``runtime.learning.lifted.invisible_corrections``). ``runtime/learning/LEARNING.md`` gives the
+reasons, the literature and the measurements.
 """
 
 from __future__ import annotations
@@ -103,7 +30,7 @@ from runtime.trial import DesiredPath, Plan, Record
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
-    from runtime.learning.laws.norm_optimal import NormOptimal
+    from runtime.learning.norm_optimal import NormOptimal
 
 LAWS = ("mac", "norm-optimal", "arimoto-d", "arimoto-pd")
 PAPERS_LAW = {
@@ -260,12 +187,14 @@ class Learner:
     ``update`` is a pure function of the record and this (frozen) configuration: the same record
     gives the same plan bit for bit, which is what replay verification and resume rely on.
 
-    The robustness terms (module docstring, "Bounded for ever"): ``filter_hz`` is the Q-filter's
-    cut-off on the learned correction (0 = none), ``lead_ticks`` the lead of the error over the
-    command it corrects, ``null_space`` the corrections the commanded torque cannot see and how
-    to take them out (``runtime.learning.lifted.invisible_corrections``; None: kept), and
-    ``start_response`` the hold's free modes (``hold_modes``) through which the start-state
-    error's free response is taken out of the error (None: learned, as the paper does).
+    The robustness terms (``runtime/learning/LEARNING.md``, "Bounded for ever"): ``filter_hz`` is
+    the Q-filter's cut-off on the learned correction (0 = none), ``lead_ticks`` the lead of the
+    error over the command it corrects, ``null_space`` the corrections the commanded torque
+    cannot see and how to take them out (``runtime.learning.lifted.invisible_corrections``; None:
+    kept), and ``start_response`` the hold's free modes (``hold_modes``) through which the
+    start-state error's free response is taken out of the error (None: learned, as the paper does).
+    ``xl0`` is where the first update of pure feedforward starts, ``norm_optimal`` the solved
+    update of that law.
     """
 
     law: str
@@ -364,8 +293,8 @@ class Learner:
         return self._plan(plan.trial + 1, learned, learned_rate, tau_ff)
 
     def _norm_optimal_update(self, record: Record, gain: np.ndarray) -> Plan:
-        """The norm-optimal step (``runtime.norm_optimal``) on the feedforward; the reference
-        stays ``xD``.
+        """The norm-optimal step (``runtime.learning.norm_optimal``) on the feedforward; the
+        reference stays ``xD``.
 
         ``tau_{k+1} = tau_0 + Q(tau_k - tau_0 + du)``, ``du = (G^T Q G + R)^-1 G^T Q e_k``, with
         ``e_k`` less the start-state error's free response when ``start_response`` is set.
@@ -524,7 +453,7 @@ def make_learner(
                 "learning.lead_ticks: the norm-optimal law models the drivers' hold itself; "
                 f"it takes no lead (got {learning.lead_ticks})"
             )
-        from runtime.learning.laws.norm_optimal import NormOptimal, held_torque_response
+        from runtime.learning.norm_optimal import NormOptimal, held_torque_response
 
         # The response G: the model with every term it has (gravity, Coriolis), which the
         # law's own inverse model may leave out.

@@ -250,6 +250,32 @@ def test_sensor_noise_has_the_configured_spread_and_seed(make_arm):
     np.testing.assert_array_equal(state(a).qd, 0.0)  # only positions are noisy
 
 
+def test_the_slow_disturbance_is_a_torque_the_motor_does_not_report(make_arm):
+    """A torque A sin(2 pi t / P) on the shoulder of the horizontal arm, no motor torque: the
+    arm accelerates as the paper's equations say under that torque alone, and the reported
+    motor torque stays zero (the load is the world's, not the motor's)."""
+    period = 0.2
+    cfg = config("horizontal", **{"driver.sim.disturbance": [2.0, 0.0],
+                                  "driver.sim.disturbance_period_s": period})
+    arm = make_arm(cfg)
+    model, dt = true_arm("horizontal"), 1e-3
+    q, qd = np.array([0.3, 0.6]), np.zeros(2)
+    arm.reset_state(q, qd)
+    for tick in range(50):  # a quarter of the period
+        push = np.array([2.0 * np.sin(2 * np.pi * tick * dt / period), 0.0])
+        for _ in range(10):  # the model integrated finer than the sim's 4 substeps
+            qdd = np.linalg.solve(model.mass_matrix(q[None])[0],
+                                  push - model.inverse_dynamics(q[None], qd[None],
+                                                                np.zeros((1, 2)))[0])
+            qd = qd + qdd * dt / 10
+            q = q + qd * dt / 10
+        arm.step(ZERO, ZERO, ZERO, ZERO, ZERO)
+        assert np.all(state(arm).tau == 0.0)
+    moved = state(arm).q - np.array([0.3, 0.6])
+    np.testing.assert_allclose(moved, q - np.array([0.3, 0.6]), rtol=0.03, atol=1e-6)
+    assert abs(moved[0]) > 1e-3  # rad: it did move the arm
+
+
 def test_bad_urdf_and_joint_count_are_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="driver.sim.urdf"):
         missing = config(**{"driver.sim.urdf": str(tmp_path / "missing.urdf")})
@@ -257,7 +283,8 @@ def test_bad_urdf_and_joint_count_are_config_errors(tmp_path):
     ones = np.ones(3)
     three = ArmDescription(("a", "b", "c"), JointLimits(-ones, ones, ones, ones), 1e-3)
     with pytest.raises(ConfigError, match="movable joints"):
-        PyBulletArm(three, SimConfig(friction=[0.0] * 3, coulomb=[0.0] * 3))
+        PyBulletArm(three, SimConfig(friction=[0.0] * 3, coulomb=[0.0] * 3,
+                                     disturbance=[0.0] * 3))
     with pytest.raises(ConfigError, match=r"^driver.sim.friction: needs one entry per joint"):
         PyBulletArm(three)
 

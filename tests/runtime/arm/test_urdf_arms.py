@@ -279,6 +279,24 @@ def test_bad_names_stop_malc_check_and_run_with_one_line_and_exit_2(malc, tmp_pa
         assert "Traceback" not in result.stderr
 
 
+def test_every_soak_case_runs_with_noise_and_a_slow_load_its_model_does_not_know(tmp_path):
+    """A lockstep soak without them ends on an exact fixed point: every case has sensor noise
+    and a slow sinusoidal load of 1 % of each joint's torque limit; the payload cases carry the
+    kilogram on the 7-joint arms' flange."""
+    from drivers.sim.config import SimConfig
+    from runtime.bench.soak import case_config, soak_cases
+
+    for case in soak_cases():
+        config = case_config(case, tmp_path)
+        sim = config.driver.table_settings("sim", SimConfig)
+        assert sim.noise_rad == (1e-3 if case.name == "noise" else 2e-4), case.name
+        assert sim.disturbance == pytest.approx(
+            [0.01 * x for x in config.arm.limits.torque]), case.name
+        assert sim.disturbance_period_s == 600.0
+        if case.name.endswith("+1kg"):
+            assert config.joints == 7 and sim.payload_kg == 1.0
+
+
 def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_by_name(malc):
     """A thousand 7-joint trials take about an hour each: ``--soak`` runs the two-link cases it
     always ran, and ``--soak-case`` picks any case, the 7-joint arms among them."""
@@ -289,7 +307,8 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
                                       "masses+30%", "masses-30%", "friction", "payload",
                                       "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
-    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-circle", "panda"]
+    assert sorted(seven) == ["iiwa", "iiwa+1kg", "iiwa-can-emulated", "iiwa-circle", "panda",
+                             "panda+1kg"]
     assert [case.name for case in cases_named(["panda", "default", "panda"])] == ["panda",
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")

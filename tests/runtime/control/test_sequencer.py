@@ -298,6 +298,30 @@ def test_each_trial_starts_settled_at_the_start_state(plane):
         assert np.all(np.abs(q - seq.desired.start) <= tolerance)
 
 
+def test_the_trim_starts_each_trial_well_inside_the_settle_threshold():
+    """Without the trim the settle stops where the start error first crosses its threshold,
+    often mid-swing: trials start at about the threshold, which becomes the learned error's
+    floor. With it the hold comes to rest and its static error goes into the bias: the start
+    is a tenth of the threshold or better, seen at the plant (the simulation's own state)."""
+    worst = {}
+    for trim in (False, True):
+        cfg = config(**{"arm.plane": "vertical", "reset.trim": trim})
+        with build_driver(cfg) as driver:
+            driver.enable()
+            seq = sequencer(cfg, driver)
+            seq.on_trial = lambda summary: None
+            plan, errors = seq.learner.first_plan(), []
+            for trial in range(2):
+                assert seq.reset() is None
+                errors.append(np.abs(driver.arm._q - seq.desired.start).max())
+                record, _ = seq.play_trial(plan, trial)
+                plan = seq.learner.update(record)
+        worst[trim] = math.degrees(max(errors))
+    threshold = config().reset.settle_deg
+    assert worst[False] > 0.2 * threshold  # deg: the threshold's own size
+    assert worst[True] < 0.1 * threshold, worst
+
+
 class BrokenSensor(NullDriver):
     """A null arm whose velocity reading is NaN on one joint; keeps every command written."""
 

@@ -161,7 +161,8 @@ def test_a_fallback_to_the_best_plan_is_said_recorded_and_published(tmp_path):
         ("fallback", 1, 0), ("fallback", 2, 0)]
     fallbacks = [text for text in notices if ": fallback: " in text]
     assert fallbacks == [f"trial {e['trial']}: fallback: {e['reason']}" for e in events]
-    assert events[0]["reason"].endswith("; trial 1 plays trial 0's plan instead")
+    assert events[0]["reason"].endswith("; trial 1 plays trial 0's plan instead "
+                                        "(refused 1 of 3)")
     published = [fields["learning_event"] for (state, _), fields in
                  zip(status.states, status.fields, strict=True)
                  if state == "learning" and "learning_event" in fields]
@@ -214,12 +215,15 @@ def test_a_stop_before_the_first_trial_records_its_end_of_run_stop_for_trial_0(t
 # -- the settle's judgement -------------------------------------------------------------------
 
 
-def test_the_settle_ends_at_the_first_chunk_whose_last_quarter_is_at_the_start_and_still():
+@pytest.mark.parametrize("trim", [False, True])
+def test_the_settle_ends_at_the_first_chunk_whose_last_quarter_is_at_the_start_and_still(trim):
     # After the reset move, the settle holds in 20 ms chunks and judges each by the mean of
     # its last quarter (its first ticks carry what the chunk before left moving): the first
     # chunk whose last quarter is within settle_deg of the start and under settle_velocity
-    # ends it, and no chunk before it passed.
-    cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
+    # ends it, and no chunk before it passed. With the trim, that first chunk starts the wait
+    # for rest, the trim and the wait after it (two waits of trim_chunks), and the first chunk
+    # that passes after them ends it.
+    cfg = load_config("default").replace(**{"arm.plane": "horizontal", "reset.trim": trim})
     with build_driver(cfg) as driver:
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=lambda text: None)
@@ -250,7 +254,13 @@ def test_the_settle_ends_at_the_first_chunk_whose_last_quarter_is_at_the_start_a
                     and np.all(speed <= cfg.reset.settle_velocity))
 
     verdicts = [settled(k) for k in range(0, len(settle), chunk)]
-    assert verdicts[-1] and not any(verdicts[:-1])
+    assert verdicts[-1]
+    if not trim:
+        assert not any(verdicts[:-1])
+        return
+    first = verdicts.index(True)
+    judged = first + 1 + 2 * seq.settle.trim_chunks  # the chunks after the waits
+    assert len(verdicts) > judged and not any(verdicts[judged:-1])
 
 
 def test_a_settle_that_times_out_away_from_zero_says_how_far_from_the_start_it_is():

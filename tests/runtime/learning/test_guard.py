@@ -258,6 +258,75 @@ def test_the_fallback_is_bounded_then_lowers_the_gain_then_stops():
         events[-1].reason
 
 
+def with_errors(record: Record, degrees: tuple[float, float]) -> Record:
+    """``record`` with its measured motion replaced by the path less a constant per joint."""
+    again = Record.allocate(record.plan, DESIRED)
+    again.q[:] = DESIRED.q - np.radians(degrees)
+    again.qd[:] = DESIRED.qd
+    again.progress[0] = record.plan.ticks
+    return again
+
+
+def test_a_joint_whose_error_keeps_growing_is_answered_on_that_joint():
+    """The elbow's error grows three trials in a row to over twice its best while the shoulder
+    converges: the elbow's learning gain is halved (from what it learned with, the falling
+    gain included), the best plan is played, and the event carries the numbers."""
+    guard, config = guard_for(**{"learning.tolerance_deg": 0.1})
+    record = play(guard.first().plan, config)
+    plans = []
+    errors = [(3.0, 2.0), (0.5, 0.4), (0.16, 0.1), (0.08, 0.12), (0.05, 0.15), (0.03, 0.25)]
+    for k, degrees in enumerate(errors):
+        guard.observe(k, with_errors(record, degrees))
+        decision = guard.decide(k, with_errors(record, degrees))
+        plans.append(decision)
+        if k < len(errors) - 1:
+            assert decision.event is None, k
+    answer = plans[-1]
+    assert (answer.event, answer.source, answer.from_trial) == ("gain", "rollback", 3)
+    assert answer.plan is guard.watch.best_plan
+    assert guard.lowered.tolist() == [1.0, 0.5] and answer.gain == [1.0, 0.5]
+    divergence = answer.violation.to_dict()
+    assert divergence["joint"] == "elbow" and divergence["growing_trials"] == 3
+    assert divergence["error_deg"] == pytest.approx(0.25)
+    assert divergence["best_deg"] == pytest.approx(0.1) and divergence["gain"] == 0.5
+    assert answer.reason.startswith("elbow's error grew in 3 trials in a row, to 0.25 deg")
+    assert answer.reason.endswith("learning gain lowered to elbow 0.5 of its configured "
+                                  "value; trial 6 plays trial 3's plan")
+
+
+def test_the_learning_gain_falls_once_a_joint_stops_improving_and_returns_when_it_must():
+    """1 / (1 + m) after m trials in which a joint's error did not fall by a quarter, down to
+    settled_gain; the whole gain again once the error is over twice the joint's best."""
+    guard, config = guard_for(**{"learning.settled_gain": 0.3})
+    record = play(guard.first().plan, config)
+    gains = []
+    for k, degrees in enumerate([(3.0, 2.0), (0.5, 0.4), (0.16, 0.38), (0.08, 0.37),
+                                 (0.04, 0.36), (0.035, 0.37), (0.03, 0.9)]):
+        guard.observe(k, with_errors(record, degrees))
+        gains.append(guard.decide(k, with_errors(record, degrees)).gain)
+    assert gains == [[1.0, 1.0], [1.0, 1.0], [1.0, 0.5], [1.0, pytest.approx(1 / 3)],
+                     [1.0, 0.3], [0.5, 0.3], [pytest.approx(1 / 3), 1.0]]
+
+
+def test_a_falling_gain_takes_the_sensor_noise_out_of_the_plan():
+    """With 2e-4 rad of sensor noise, a law learning every trial's whole error puts each
+    trial's noise into the next plan; the falling gain averages it out. The arm's own error
+    (the plant's, not the noisy measurement) falls below 0.02 degrees."""
+    rng = np.random.default_rng(5)
+    true_error = {}
+    for settled_gain in (1.0, 0.1):
+        guard, config = guard_for(**{"learning.settled_gain": settled_gain})
+        plan, errors = guard.first().plan, []
+        for k in range(30):
+            record = play(plan, config, start_error_deg=float(rng.uniform(-2e-3, 2e-3)))
+            errors.append(np.degrees(record.max_error().max()))
+            record.q[:] += rng.normal(0.0, 2e-4, record.q.shape)
+            guard.observe(k, record)
+            plan = guard.decide(k, record).plan
+        true_error[settled_gain] = max(errors[-10:])
+    assert true_error[0.1] < 0.02 < true_error[1.0], true_error
+
+
 def test_a_first_plan_out_of_bounds_is_refused():
     guard, _ = guard_for(**{"arm.limits.torque": [3.0, 18.0]})  # the first plan asks 4.2 N m
     decision = guard.first()

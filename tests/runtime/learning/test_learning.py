@@ -373,7 +373,8 @@ def test_bad_learner_configs_are_config_errors():
     # The learner checks what it is given itself, also a config built around the validation.
     config = paper_config()
     bad_law = dataclasses.replace(config, learning=dataclasses.replace(config.learning, law="pid"))
-    with pytest.raises(ConfigError, match="must be one of mac, arimoto-d, arimoto-pd, got 'pid'"):
+    with pytest.raises(ConfigError,
+                       match="must be one of mac, norm-optimal, arimoto-d, arimoto-pd, got .pid."):
         make_learner(bad_law, DESIRED)
     short_s = dataclasses.replace(config, learning=dataclasses.replace(config.learning, s=[0.5]))
     with pytest.raises(ConfigError, match=r"learning.s: needs one entry per joint \(2\)"):
