@@ -382,10 +382,10 @@ class LearningConfig:
     )
     settled_gain: float = spec(
         0.1, min=0.0, exclusive_min=True, max=1.0,
-        help="once a joint's error stops falling, its learning gain falls as 1/(1 + m) over "
-        "the m trials since, down to this fraction of it (the plan then averages the noise of "
-        "about 1/settled_gain trials); back to 1 when the joint leaves the tolerance or twice "
-        "its best error; 1: off",
+        help="once the run has converged and a joint's error stops falling, its learning gain "
+        "falls as 1/(1 + m) over the m trials since, down to this fraction of it (the plan then "
+        "averages the noise of about 1/settled_gain trials); back to 1 when the joint leaves "
+        "the tolerance or twice its best error; 1: off",
     )
     fallback_limit: int = spec(
         3, min=0, max=1000,

@@ -54,9 +54,10 @@ LOWEST_GAIN = 1.0 / 16.0
 """The smallest fraction of a joint's configured learning gain the guard lowers it to: a plan
 still refused below it stops the run (exit 3) rather than falling back for ever."""
 
-STALL_RATIO = 0.75
+STALL_RATIO = 0.9
 """A joint's error has stopped falling when a trial's is more than this fraction of the one
-before (a converging law shrinks it to 0.3-0.5 per trial on the packaged arms)."""
+before (a converging law shrinks it to 0.3-0.5 per trial on the stiff packaged arms, to 0.82 in
+the paper's pure feedforward)."""
 GROWING_TRIALS = 3
 """A joint diverges when its error grew in this many trials in a row to over ``WORSE_FACTOR``
 times its best and over ``DIVERGING_FRACTION`` of the tolerance: the trend of a learning map
@@ -228,9 +229,9 @@ class JointDivergence:
 
 
 class JointWatch:
-    """Each joint's own trend: its best error, how many trials in a row it grew, and how many
-    trials it has not fallen in since it last was outside the tolerance or over twice its best
-    (``settled``), which the falling learning gain counts."""
+    """Each joint's own trend: its best error, how many trials in a row it grew, and, once the
+    run has converged, how many trials it has not fallen in since it was last outside the
+    tolerance or over twice its best (``settled``), which the falling learning gain counts."""
 
     def __init__(self, joints: int, tolerance: float) -> None:
         self.tolerance = float(tolerance)
@@ -238,15 +239,19 @@ class JointWatch:
         self.last = np.full(joints, np.inf)
         self.growing = np.zeros(joints, dtype=int)
         self.settled = np.zeros(joints, dtype=int)
+        self.converged = False
 
     def observe(self, errors: np.ndarray) -> None:
         """Take a complete trial's max |e| per joint (rad)."""
         errors = np.asarray(errors, dtype=float)
         grew = errors > self.last
         self.growing = np.where(grew, self.growing + 1, 0)
-        stalled = errors > STALL_RATIO * self.last
-        # Outside the tolerance, or over twice its best (a disturbance it must learn again), a
-        # joint learns at its whole gain again.
+        # Until the run has converged (a trial within the tolerance on every joint) no joint's
+        # gain falls: the falling gain is for converged runs and does not slow a run's way to
+        # the tolerance. Outside the tolerance, or over twice its best (a disturbance to learn
+        # again), a joint learns at its whole gain.
+        self.converged = self.converged or bool(np.all(errors <= self.tolerance))
+        stalled = self.converged & (errors > STALL_RATIO * self.last)
         away = (errors > self.tolerance) | (errors > WORSE_FACTOR * self.best)
         self.settled = np.where(away, 0, self.settled + stalled)
         self.best = np.minimum(self.best, errors)

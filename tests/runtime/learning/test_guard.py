@@ -295,13 +295,14 @@ def test_a_joint_whose_error_keeps_growing_is_answered_on_that_joint():
 
 
 def test_the_learning_gain_falls_once_a_joint_stops_improving_and_returns_when_it_must():
-    """1 / (1 + m) after m trials in which a joint's error did not fall by a quarter, down to
-    settled_gain; the whole gain again once the error is over twice the joint's best."""
+    """Once the run has converged, 1 / (1 + m) after m trials in which a joint's error did not
+    fall by a tenth, down to settled_gain; the whole gain again once the error is over twice
+    the joint's best."""
     guard, config = guard_for(**{"learning.settled_gain": 0.3})
     record = play(guard.first().plan, config)
     gains = []
     for k, degrees in enumerate([(3.0, 2.0), (0.5, 0.4), (0.16, 0.38), (0.08, 0.37),
-                                 (0.04, 0.36), (0.035, 0.37), (0.03, 0.9)]):
+                                 (0.04, 0.36), (0.038, 0.37), (0.037, 0.9)]):
         guard.observe(k, with_errors(record, degrees))
         gains.append(guard.decide(k, with_errors(record, degrees)).gain)
     assert gains == [[1.0, 1.0], [1.0, 1.0], [1.0, 0.5], [1.0, pytest.approx(1 / 3)],
