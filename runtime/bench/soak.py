@@ -49,6 +49,10 @@ DEFAULT_TRIALS = 1000
 
 SOAK_NOISE_RAD = 2e-4
 """Standard deviation of every case's position-sensor noise, rad (an encoder of 15 bits or so)."""
+QUIET_CASES: dict[str, dict[str, Any]] = {"paper-example-2": {"driver.sim.noise_rad": 2e-5}}
+"""Cases with less noise than ``SOAK_NOISE_RAD``, and why: paper-example-2 is open loop, so its
+settle asks 0.002 degrees (3.5e-5 rad) of the start state, which the settle's mean of five
+readings cannot resolve through 2e-4 rad of noise (it would never start a trial)."""
 SOAK_DISTURBANCE = 0.01
 """Amplitude of every case's slow load on each joint, as a fraction of its torque limit."""
 SOAK_DISTURBANCE_PERIOD_S = 600.0
@@ -96,7 +100,10 @@ def soak_cases() -> list[SoakCase]:
         joints = load_config(name).joints
         small = joints <= 2
         what = f"packaged config {name!r}" + ("" if small else f" ({joints} joints)")
-        cases.append(SoakCase(name, what, config=name, default=small))
+        changes = QUIET_CASES.get(name, {})
+        if changes:
+            what += f", sensor noise {changes['driver.sim.noise_rad']:g} rad (its settle)"
+        cases.append(SoakCase(name, what, config=name, changes=changes, default=small))
     cases += [
         SoakCase("masses+30%", "the arm's masses 30 % above Table I's (2.6 kg links)",
                  plant_masses=(2.6, 2.6)),

@@ -213,7 +213,6 @@ class JointDivergence:
     joint: str
     error: float  # rad, the trial's max |e| on the joint
     best: float  # rad, the joint's smallest so far
-    best_trial: int
     growing: int  # trials in a row it grew
     gain: float  # the joint's learning gain from now on, a fraction of the configured one
 
@@ -415,7 +414,7 @@ class LearningGuard:
             self.joints.growing[j] = 0
             divergence = JointDivergence(
                 trial, names[j], float(self.joints.last[j]), float(self.joints.best[j]),
-                int(watch.best_trial or 0), GROWING_TRIALS, float(self.lowered[j]),
+                GROWING_TRIALS, float(self.lowered[j]),
             )
             first = first or divergence
         assert first is not None

@@ -289,7 +289,8 @@ def test_every_soak_case_runs_with_noise_and_a_slow_load_its_model_does_not_know
     for case in soak_cases():
         config = case_config(case, tmp_path)
         sim = config.driver.table_settings("sim", SimConfig)
-        assert sim.noise_rad == (1e-3 if case.name == "noise" else 2e-4), case.name
+        noise = {"noise": 1e-3, "paper-example-2": 2e-5}.get(case.name, 2e-4)
+        assert sim.noise_rad == noise, case.name
         assert sim.disturbance == pytest.approx(
             [0.01 * x for x in config.arm.limits.torque]), case.name
         assert sim.disturbance_period_s == 600.0
@@ -303,17 +304,23 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
     from runtime.bench.soak import cases_named, default_cases, soak_cases
 
     default = [case.name for case in default_cases()]
-    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "paper-example-2",
-                                      "masses+30%", "masses-30%", "friction", "payload",
-                                      "noise"])
+    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "cia402-emulated",
+                                      "paper-example-2", "masses+30%", "masses-30%", "friction",
+                                      "payload", "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
-    assert sorted(seven) == ["iiwa", "iiwa+1kg", "iiwa-can-emulated", "iiwa-circle", "panda",
-                             "panda+1kg"]
+    assert sorted(seven) == ["iiwa", "iiwa+1kg", "iiwa-can-emulated", "iiwa-cia402-emulated",
+                             "iiwa-circle", "panda", "panda+1kg"]
+    # Every packaged run config is a case of its own (the linear plant of Example 1 is not an
+    # arm): a config merged later joins the soak without a list to keep.
+    folder = ROOT / "runtime" / "config" / "packaged"
+    packaged = {path.stem for path in folder.glob("*.toml")} - {"paper-example-1"}
+    assert {case.name for case in soak_cases() if case.name == case.config} == packaged
     assert [case.name for case in cases_named(["panda", "default", "panda"])] == ["panda",
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")
     assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert "--soak-case: no case 'no-such' (cases: can-emulated, default, iiwa" in result.stderr
+    assert ("--soak-case: no case 'no-such' (cases: can-emulated, cia402-emulated, default, "
+            "iiwa") in result.stderr
     result = malc("bench", "--soak", "--soak-case", "iiwa", "--soak-trials", "2", "--json")
     assert result.returncode == 0, result.stderr
     (case,) = json.loads(result.stdout)["soak"]
