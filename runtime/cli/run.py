@@ -133,6 +133,7 @@ class Progress:
         self.json = json_lines
         self.tolerance_deg = math.degrees(tolerance)
         self.joint_names: list[str] = []
+        self.first_trial = 0  # a resumed run's first trial number
         self.realtime = True
         self.period_ms = 1.0
         self.overrun_budget = 0
@@ -180,6 +181,7 @@ class Progress:
         """The header line: arm, joints, driver (and its bus), clock and rate, learning, logs,
         status."""
         self.stop = stop
+        self.first_trial = first_trial
         self.joint_names = list(config.arm.joints)
         self.realtime = config.loop.clock == "realtime"
         self.period_ms = 1e3 / config.loop.rate_hz
@@ -288,6 +290,13 @@ class Progress:
                 3: "aborted",
             }.get(exit_code, "ended")
             why = f" ({reason})" if reason and exit_code else ""
+            at = result.convergence.get("converged_at")
+            last = self.first_trial + result.trials - 1
+            if exit_code == 0 and at is not None and last > at:
+                # Learning went on past convergence (--forever): say how it held.
+                outside = result.convergence.get("trials_outside_since") or 0
+                why = (f" (converged at trial {at}; since then {outside} of "
+                       f"{_trials(last - at)} outside the tolerance)")
         where = f"; logs in {log_dir}" if log_dir else ""
         self._say(f"malc: {verdict} after {_trials(result.trials)}{why}{where}")
         return exit_code

@@ -305,6 +305,9 @@ class Sequencer:
         try:
             result = self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
             result.convergence = self.guard.watch.convergence()
+            # The run's verdict, not its last trial's: a run that learned on past convergence
+            # (--forever) has converged only if no trial since fell outside the tolerance.
+            result.converged = result.converged and not result.convergence["trials_outside_since"]
             if self.logger is not None:
                 self.logger.record_convergence({"converged": result.converged,
                                                 **result.convergence})

@@ -40,6 +40,34 @@ def test_forever_stops_at_the_requested_trials(malc, tmp_path):
                                        "trials_outside_since": 0}
 
 
+def test_a_run_that_fell_outside_after_converging_has_not_converged(malc, tmp_path):
+    """``converged`` is the run's verdict, not its last trial's: with sensor noise and a
+    tolerance at the noise's own size, trials fall in and out of it after the first converged
+    one. The last line says converged only if no trial since fell outside, and says when it
+    first converged and how many fell outside since, counted here from the trial lines."""
+    text = malc("config", "default").stdout
+    text = text.replace("tolerance_deg = 1.0", "tolerance_deg = 0.045")
+    text = text.replace("noise_rad = 0.0", "noise_rad = 2e-4")
+    result = malc("run", write_config(tmp_path, text), "--fast", "--no-status", "--json",
+                  "--forever", "--trials", "13", "--logs", str(tmp_path / "logs"))
+    assert result.returncode == 0, result.stderr
+    *trials, final = json_lines(result.stdout)
+    inside = [line["converged"] for line in trials]
+    first = inside.index(True)
+    outside = inside[first + 1 :].count(False)
+    assert outside > 0 and inside[-1]  # the case: in, out, and in again at the end
+    assert (final["converged_at"], final["trials_outside_since"]) == (first, outside)
+    assert final["converged"] is False
+    document = orjson.loads((only_run(tmp_path / "logs") / "run.json").read_bytes())
+    assert document["convergence"] == {"converged": False, "converged_at": first,
+                                       "trials_outside_since": outside}
+    human = malc("run", write_config(tmp_path, text), "--fast", "--no-status", "--forever",
+                 "--trials", "13", "--logs", str(tmp_path / "logs"))
+    assert human.stderr.splitlines()[-1].startswith(
+        f"malc: done after 13 trials (converged at trial {first}; since then {outside} of "
+        f"{12 - first} trials outside the tolerance)")
+
+
 def test_a_diverging_plan_is_never_played_and_stops_the_run(malc, tmp_path):
     """The default arm holds gravity with about 3 degrees of set-point offset: a drift bound of
     one degree makes trial 1's learned plan a divergence, which ``on_divergence = stop`` ends."""
