@@ -3,8 +3,9 @@
     python -m runtime.examples.04_verify_a_replay RUN_DIR
 
 The learning update is a pure function of the trial just played and the configuration, so a
-run's trial files carry everything needed to check it: trial k's record and the run's
-``run.json`` must give exactly the plan trial k + 1 played. ``malc replay RUN --verify`` does
+run's trial files carry everything needed to check it: trial k's record, the run's
+``run.json`` and the gain trial k + 1's summary says its plan was learned with must give exactly
+the plan trial k + 1 played. ``malc replay RUN --verify`` does
 this; here the same from Python, through the learner itself.
 """
 
@@ -17,6 +18,7 @@ import numpy as np
 from runtime.learning import RecordNotLearnable, make_learner
 from runtime.logs.reader import read_run
 from runtime.paths import desired_path
+from runtime.trial import ABSENT
 
 
 def main(argv: list[str]) -> int:
@@ -29,8 +31,12 @@ def main(argv: list[str]) -> int:
     for played, logged in zip(run.trials, run.trials[1:], strict=False):
         if logged.summary is not None and logged.summary.plan_source != "learned":
             continue  # a kept, rolled-back or fallback plan is not the update of the last trial
+        # The guard may have learned at a lowered gain (a joint diverging, or settled and
+        # averaging the noise); the plan's summary says which, per joint.
+        gain = None if logged.summary is None else logged.summary.learning_gain
         try:
-            plan = learner.update(played.record)
+            plan = learner.update(played.record,
+                                  None if gain in (None, ABSENT) else np.asarray(gain))
         except RecordNotLearnable as exc:
             print(f"  trial {played.trial}: {exc}")
             continue

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import orjson
+
 from tests.helpers.malc import ROOT, run_malc
 from tests.helpers.trial_files import alter_command
 
@@ -58,6 +60,26 @@ def test_example_4_finds_a_changed_plan(tmp_path: Path):
     verified = example(EXAMPLES[3], str(run_dir))
     assert verified.returncode == 1, verified.stderr
     assert "DIFFERS" in verified.stdout
+
+
+def test_example_4_verifies_plans_the_guard_learned_at_a_lowered_gain(tmp_path: Path):
+    """Once converged, a joint whose error stops falling learns at a falling gain (the noise
+    averaged): its plan is the update at the gain its summary names, and that verifies too."""
+    text = run_malc("config", "default").stdout
+    text = text.replace("tolerance_deg = 1.0", "tolerance_deg = 0.045")
+    text = text.replace("noise_rad = 0.0", "noise_rad = 2e-4")
+    config = tmp_path / "noisy.toml"
+    config.write_text(text)
+    logs = tmp_path / "logs"
+    logged = run_malc("run", str(config), "--fast", "--no-status", "--json", "--forever",
+                      "--trials", "14", "--logs", str(logs))
+    assert logged.returncode == 0, logged.stderr
+    gains = [line.get("learning_gain") for line in map(orjson.loads, logged.stdout.splitlines())]
+    assert any(gain and min(gain) < 1.0 for gain in gains)  # the case: a gain lowered
+    (run_dir,) = logs.iterdir()
+    verified = example(EXAMPLES[3], str(run_dir))
+    assert verified.returncode == 0, verified.stdout
+    assert verified.stdout.splitlines()[-1] == "13 update(s) recomputed, 0 differ"
 
 
 def test_example_3_holds_its_own_driver_at_the_target():
