@@ -60,7 +60,7 @@ errors in rad, times in ns) and a last one for the run.
 examples:
   malc run                               the default arm in real time at 1 kHz
   malc run --fast --no-status            lockstep (deterministic), no Zenoh status
-  malc run paper-example-2 --fast        the paper's own setting: 19 trials
+  malc run paper-example-2 --fast        the paper's own setting: 18 trials (17 updates)
   malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
   malc run --resume logs/<run_id>        continue a stopped or killed run
 
