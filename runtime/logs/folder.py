@@ -9,6 +9,9 @@ A run folder may be writable by others (a shared ``logs/``), so nothing in it is
   itself, never the file it points to;
 - a finished file is put in place without replacing anything (``link_into_place``: a hard link,
   which fails if the name exists, then the temporary name is removed);
+- both are durable when they return: the file's data is synced before it gets its name, and
+  the folder after (``sync_folder``), so a power cut never leaves the name of a file whose data
+  is not on disk, nor loses a name already reported;
 - files are read only if they are regular files, not through a symlink (``read_regular``);
 - one process at a time works in a folder: ``RunFolderLock`` holds an advisory ``flock`` on
   ``<run>/.lock`` for the run's lifetime (and its writer process's: the descriptor is passed on),
@@ -50,8 +53,25 @@ def unique_temporary(folder: Path, name: str, mode: int = 0o644) -> tuple[int, P
     return fd, Path(tmp)
 
 
+def sync_folder(folder: Path) -> None:
+    """fsync ``folder`` itself: the names created, renamed and removed in it are on disk.
+
+    A rename or link is only as durable as the folder holding the name (``fsync(2)``: syncing
+    a file does not sync the entry naming it). A file system that cannot sync a folder
+    (``EINVAL``: some network and FUSE ones) keeps its own guarantees."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+            raise
+    finally:
+        os.close(fd)
+
+
 def write_atomically(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data``: a unique temporary, fsync, then rename over ``path``."""
+    """Replace ``path`` by ``data``: a unique temporary, fsync, rename over ``path``, fsync of
+    the folder."""
     fd, tmp = unique_temporary(path.parent, path.name)
     try:
         with os.fdopen(fd, "wb") as stream:
@@ -63,13 +83,15 @@ def write_atomically(path: Path, data: bytes) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+    sync_folder(path.parent)
 
 
 def link_into_place(tmp: Path, final: Path) -> None:
     """Give the finished file ``tmp`` the name ``final`` without replacing anything there.
 
     ``FileExistsError`` if ``final`` exists (a file, or a symlink planted there). Where the file
-    system has no hard links, falls back to a rename after checking that ``final`` is free."""
+    system has no hard links, falls back to a rename after checking that ``final`` is free.
+    ``tmp``'s data must be synced already; the folder is synced here, after the new name."""
     try:
         os.link(tmp, final, follow_symlinks=False)
     except OSError as exc:
@@ -78,8 +100,9 @@ def link_into_place(tmp: Path, final: Path) -> None:
         if os.path.lexists(final):
             raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(final)) from exc
         os.rename(tmp, final)
-        return
-    os.unlink(tmp)
+    else:
+        os.unlink(tmp)
+    sync_folder(final.parent)
 
 
 def free_name(folder: Path, stem: str, suffix: str) -> Path:
