@@ -81,6 +81,31 @@ def test_a_closed_logger_reports_no_fault(tmp_path):
     assert not faults.event.wait(0.5)
 
 
+
+def test_a_writer_that_reported_a_fault_takes_no_new_trial(tmp_path):
+    # The fault here leaves the writer process alive and able to write (the trial's file was
+    # deleted, the folder is fine): the logger itself must refuse the next trial, so that the
+    # run stops on the fault instead of logging on past it.
+    faults = Faults()
+    with RunLogger(tmp_path, "run", load_config(), JOINTS, on_fault=faults) as logger:
+        plan, desired = make_path(20001)
+        record = logger.begin_trial(0, plan, desired, {})
+        fill_rows(record, 0, 100)
+        (logger.run_dir / "trial-0000.mcap.part").unlink()
+        fill_rows(record, 100, 200)
+        assert faults.event.wait(5.0), "never reported"
+        assert "the trial file was deleted" in faults.reasons[0]
+        with pytest.raises(LogWriterError, match="the trial file was deleted"):
+            logger.end_trial(record, summary_of(record, 0))
+        plan.trial = 1
+        with pytest.raises(LogWriterError, match="the trial file was deleted") as err:
+            logger.begin_trial(1, plan, desired, {})
+        assert err.value.exit_code == EXIT_SAFETY
+        assert os.waitpid(logger.writer_pid, os.WNOHANG) == (0, 0)  # alive: it would have
+        assert not list(logger.run_dir.glob("trial-0001*"))
+    assert len(faults.reasons) == 1
+
+
 @pytest.mark.parametrize("change", ["remove", "readonly"])
 def test_a_folder_removed_or_made_read_only_is_reported_while_the_trial_runs(tmp_path, change):
     if change == "readonly" and os.geteuid() == 0 and not os.environ.get("MALC_IN_USERNS"):
