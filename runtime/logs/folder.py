@@ -12,7 +12,8 @@ A run folder may be writable by others (a shared ``logs/``), so nothing in it is
 - both are durable when they return: the file's data is synced before it gets its name, and
   the folder after (``sync_folder``), so a power cut never leaves the name of a file whose data
   is not on disk, nor loses a name already reported;
-- files are read only if they are regular files, not through a symlink (``read_regular``);
+- files are read only if they are regular files, not through a symlink (``open_regular``,
+  ``read_regular``);
 - one process at a time works in a folder: ``RunFolderLock`` holds an advisory ``flock`` on
   ``<run>/.lock`` for the run's lifetime (and its writer process's: the descriptor is passed on),
   so a second run or a resume of a live run is refused.
@@ -28,6 +29,7 @@ import stat
 import tempfile
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 from runtime.errors import LogFileError
 
@@ -115,8 +117,11 @@ def free_name(folder: Path, stem: str, suffix: str) -> Path:
     return candidate
 
 
-def read_regular(path: Path, limit: int) -> bytes:
-    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes (no symlink)."""
+def open_regular(path: Path) -> BinaryIO:
+    """``path`` open for reading if it is a regular file, never through a symlink.
+
+    ``LogFileError`` (one line) for a symlink, a name that cannot be opened, or anything but a
+    regular file (opened without blocking, so a FIFO planted there is not waited on)."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
     except OSError as exc:
@@ -124,10 +129,17 @@ def read_regular(path: Path, limit: int) -> bytes:
             raise LogFileError(f"{path}: is a symlink; malc does not follow links in a run "
                                "folder") from exc
         raise LogFileError(f"{path}: cannot open: {exc.strerror}") from exc
-    with os.fdopen(fd, "rb") as stream:
+    stream = os.fdopen(fd, "rb")
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        stream.close()
+        raise LogFileError(f"{path}: not a regular file")
+    return stream
+
+
+def read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes (no symlink)."""
+    with open_regular(path) as stream:
         info = os.fstat(stream.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise LogFileError(f"{path}: not a regular file")
         if info.st_size > limit:
             raise LogFileError(f"{path}: {info.st_size} bytes, more than the {limit} allowed")
         return stream.read(limit + 1)[:limit]

@@ -20,6 +20,9 @@ what a malc configuration can make (``MAX_TICKS``, ``MAX_JOINTS``). Messages are
 time straight into the record's arrays, so memory follows the record, not the file's message
 count.
 
+Trial files are read only as regular files, never through a symlink (``runtime.logs.folder``):
+one given by name is refused, one in a run folder is left out and named in ``unreadable``.
+
 Recovery (``resume_point``) never gives up a readable trial and never destroys bytes: a ``.part``
 is rewritten as a finished ``trial-NNNN.interrupted.mcap`` (then ``-2``, ``-3``, ... for a trial
 killed more than once), checked by reading it back before the ``.part`` is removed; a ``.part``
@@ -53,6 +56,7 @@ from runtime.logs.folder import (
     LOCK_NAME,
     free_name,
     link_into_place,
+    open_regular,
     read_regular,
     unique_temporary,
 )
@@ -384,11 +388,7 @@ class _TrialScan:
 
     def run(self) -> _TrialScan:
         path = self.path
-        try:
-            stream = open(path, "rb")  # noqa: SIM115 - closed below
-        except OSError as exc:
-            raise LogFileError(f"{path}: cannot open: {exc.strerror}") from exc
-        with stream:
+        with open_regular(path) as stream:
             if stream.read(8) != b"\x89MCAP0\r\n":
                 raise LogFileError(f"{path}: not an MCAP file")
             stream.seek(0)
@@ -469,7 +469,7 @@ def read_trial(path: Path | str) -> TrialLog:
     of the module docstring.
     """
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise LogFileError(f"{path}: no such file")
     return _read_trial(path, lenient=is_recovered_name(path.name))
 
@@ -523,20 +523,32 @@ def _brake_metadata(metadata: dict[str, str] | None) -> dict | None:
 # -- run folders ------------------------------------------------------------------------------
 
 
-def _trial_files(run_dir: Path) -> tuple[dict[int, Path], list[Path]]:
-    """Trial index -> the file to read (finished preferred over .part); interrupted files."""
+def _trial_files(
+    run_dir: Path,
+) -> tuple[dict[int, Path], list[Path], list[tuple[Path, str]]]:
+    """Trial index -> the file to read (finished preferred over .part); interrupted files; the
+    names of trial files that are symlinks or not regular files, with why they are not read."""
     main: dict[int, Path] = {}
     interrupted: list[Path] = []
+    refused: list[tuple[Path, str]] = []
     for entry in sorted(run_dir.iterdir()):
         match = _TRIAL_FILE.match(entry.name)
-        if not match or entry.is_symlink() or not entry.is_file():
+        if not match:
+            continue
+        if entry.is_symlink() or not entry.is_file():
+            try:
+                open_regular(entry).close()  # the one-line reason it is not read
+                why = f"{entry}: not a regular file"
+            except LogFileError as exc:
+                why = str(exc)
+            refused.append((entry, why))
             continue
         index, suffix = int(match.group(1)), match.group(2)
         if suffix not in (ch.FINISHED_SUFFIX, ch.PART_SUFFIX):
             interrupted.append(entry)
         elif suffix == ch.FINISHED_SUFFIX or index not in main:
             main[index] = entry
-    return main, interrupted
+    return main, interrupted, refused
 
 
 def read_run_json(run_dir: Path) -> tuple[dict, RunConfig]:
@@ -561,17 +573,18 @@ def read_run(path: Path | str, *, allow_empty: bool = False) -> RunLog:
 
     A folder without ``run.json``, or (unless ``allow_empty``) without trial files, is a
     ``LogFileError``, and so is a finished trial that cannot be read. A file that was never
-    finished (``.part``, ``.interrupted.mcap``) and cannot be read is left out and listed in
-    ``unreadable``: the rest of the run still reads.
+    finished (``.part``, ``.interrupted.mcap``) and cannot be read, and a symlink (or anything
+    but a regular file) under a trial file's name, are left out and listed in ``unreadable``:
+    the rest of the run still reads.
     """
     run_dir = Path(path)
     if not run_dir.is_dir():
         raise LogFileError(f"{run_dir}: no such run folder")
     document, config = read_run_json(run_dir)
-    files, interrupted = _trial_files(run_dir)
+    files, interrupted, refused = _trial_files(run_dir)
     if not files and not interrupted and not allow_empty:
         raise LogFileError(f"{run_dir}: no trial files (trial-NNNN.mcap) in the run folder")
-    unreadable: list[tuple[Path, str]] = []
+    unreadable: list[tuple[Path, str]] = list(refused)
 
     def readable(file: Path) -> TrialLog | None:
         try:
@@ -611,7 +624,7 @@ def _finish_recovered(part: Path, target: Path) -> None:
             writer.start(profile="", library=f"malc {__version__} (recovered)")
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
-            with open(part, "rb") as source:
+            with open_regular(part) as source:
                 try:
                     for record in _records(source):
                         if isinstance(record, Schema):
@@ -670,7 +683,7 @@ def resume_point(run_dir: Path | str) -> tuple[RunLog, int, TrialLog | None]:
         raise LogFileError(f"{run_dir}: no such run folder")
     read_run_json(run_dir)  # not a run folder: nothing is touched
     _refuse_planted(run_dir)
-    files, _ = _trial_files(run_dir)
+    files, _, _ = _trial_files(run_dir)
     set_aside: list[tuple[Path, str]] = []
     for index, file in sorted(files.items()):
         if not file.name.endswith(ch.PART_SUFFIX):

@@ -154,7 +154,8 @@ _CAPPED_LAUNCHER = """
 import json, os, resource, subprocess, sys
 cap = int(sys.argv[1])
 def limit():
-    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+    if cap > 0:
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 child = subprocess.Popen(sys.argv[2:], stdout=subprocess.DEVNULL, preexec_fn=limit)
 _, status, usage = os.wait4(child.pid, 0)
 print(json.dumps([os.waitstatus_to_exitcode(status), usage.ru_maxrss,
@@ -162,11 +163,11 @@ print(json.dumps([os.waitstatus_to_exitcode(status), usage.ru_maxrss,
 """
 
 
-def replay_capped(path: Path) -> tuple[int, str, float, float]:
-    """``malc replay PATH`` under a 1 GiB address-space cap: exit code, stderr, peak RSS (MiB)
-    and CPU seconds of that process alone."""
+def replay_capped(path: Path, cap: int = CAP_BYTES) -> tuple[int, str, float, float]:
+    """``malc replay PATH`` under an address-space cap (default 1 GiB; 0: none): exit code,
+    stderr, peak RSS (MiB) and CPU seconds of that process alone."""
     launched = subprocess.run(
-        [sys.executable, "-I", "-c", _CAPPED_LAUNCHER, str(CAP_BYTES),
+        [sys.executable, "-I", "-c", _CAPPED_LAUNCHER, str(cap),
          sys.executable, "-m", "runtime", "replay", str(path)],
         capture_output=True, text=True, timeout=300,
     )
@@ -272,3 +273,29 @@ def test_a_large_valid_trial_reads_in_memory_that_follows_its_record(tmp_path):
     # (kept, they cost 1 GB for twice as many).
     assert rss_mib < 250, rss_mib
     assert np.isfinite(cpu_s)
+
+
+# -- a trial file that is a symlink -------------------------------------------------------------
+
+def test_a_symlinked_trial_file_is_refused_and_one_in_a_run_folder_is_named(finished_run,
+                                                                            tmp_path):
+    outside = tmp_path / "outside.mcap"
+    outside.write_bytes((finished_run / "trial-0000.mcap").read_bytes())
+    link = tmp_path / "trial-0000.mcap"
+    link.symlink_to(outside)
+    result = malc("replay", str(link))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == (f"malc: error: {link}: is a symlink; malc does not follow "
+                                     "links in a run folder")
+    # In a run folder, the rest of the run replays and the link is named, not silently left out.
+    run_dir = copy_run(finished_run, tmp_path / "run")
+    (run_dir / "trial-0001.mcap").symlink_to(outside)
+    result = malc("replay", str(run_dir))
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip() == ("malc: trial-0001.mcap: unreadable, left out "
+                                     f"({run_dir / 'trial-0001.mcap'}: is a symlink; malc does "
+                                     "not follow links in a run folder)")
+    assert "1 trial(s)" in result.stdout
+    run = read_run(run_dir)
+    assert [t.trial for t in run.trials] == [0]
+    assert [p.name for p, _ in run.unreadable] == ["trial-0001.mcap"]
