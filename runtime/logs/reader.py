@@ -17,8 +17,10 @@ chunks) and is decompressed only that far; a chunk holds only the records MCAP a
 no channel carries more messages than the ``malc.layout`` metadata's ticks (plus
 ``SPARE_MESSAGES``), which must come before the first message; the layout itself is bounded by
 what a malc configuration can make (``MAX_TICKS``, ``MAX_JOINTS``). Messages are decoded one at a
-time straight into the record's arrays, so memory follows the record, not the file's message
-count.
+time straight into the record's arrays, which grow with the ticks the file holds, not with what
+its layout claims: memory follows the ticks read. The record of a trial that ended early spans
+its layout's ticks all the same, the ticks it never played NaN; a file that holds too few of
+them to be worth that padding (``MAX_PADDING_BYTES``) is refused instead.
 
 Trial files are read only as regular files, never through a symlink (``runtime.logs.folder``):
 one given by name is refused, one in a run folder is left out and named in ``unreadable``.
@@ -77,6 +79,12 @@ MAX_TICKS = 600 * 20_000 + 1
 MAX_JOINTS = 64
 SPARE_MESSAGES = 16
 """Messages a channel may carry beyond the layout's ticks (the trial summary and the like)."""
+FIRST_ROWS = 4096
+"""Ticks the record's arrays hold before the first message; they double as the file needs."""
+MAX_PADDING_BYTES = 512 * 1024 * 1024
+"""Largest padding a read adds for the ticks a trial that ended early never played: a trial of 7
+joints at 1 kHz killed at its first tick pads a million ticks within it, a file claiming the
+12 million of ``MAX_TICKS`` and holding 10 would take 2 GiB for 2 joints and is refused."""
 _CHUNK_RECORDS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)
 
 
@@ -251,31 +259,54 @@ def _layout(metadata: dict[str, str], path: Path) -> _Layout:
 _MEASURED = (("q", "position"), ("qd", "velocity"), ("tau", "effort"))
 
 
+_JOINT_ARRAYS = ("q", "qd", "tau", "q_ref", "qd_ref", "tau_ff", "des_q", "des_qd", "des_qdd")
+
+
+def _resized(array: np.ndarray, rows: int, fill: float) -> np.ndarray:
+    """``array``'s rows followed by ``fill`` up to ``rows`` rows."""
+    grown = np.full((rows, *array.shape[1:]), fill, dtype=array.dtype)
+    grown[: array.shape[0]] = array
+    return grown
+
+
 class _TrialRows:
-    """The arrays of one trial, filled message by message as the file is read."""
+    """The arrays of one trial, filled message by message as the file is read, grown as the
+    ticks come (module docstring)."""
 
     def __init__(self, layout: _Layout) -> None:
         ticks, n = layout.ticks, len(layout.joint_names)
         self.ticks, self.n = ticks, n
         self.joint_index = {name: k for k, name in enumerate(layout.joint_names)}
-
-        def rows() -> np.ndarray:
-            return np.full((ticks, n), np.nan)
-
-        self.arrays = {name: rows() for name in (
-            "q", "qd", "tau", "q_ref", "qd_ref", "tau_ff", "des_q", "des_qd", "des_qdd")}
-        self.plan_t = np.full(ticks, np.nan)
-        self.desired_t = np.full(ticks, np.nan)
-        self.timing = {name: np.zeros(ticks, dtype=np.int64)
+        self.arrays = {name: np.empty((0, n)) for name in _JOINT_ARRAYS}
+        self.plan_t = np.empty(0)
+        self.desired_t = np.empty(0)
+        self.timing = {name: np.empty(0, dtype=np.int64)
                        for name in ("scheduled_ns", "actual_ns", "lateness_ns")}
-        self.overrun = np.zeros(ticks, dtype=bool)
+        self.overrun = np.empty(0, dtype=bool)
+        self.capacity = 0
+        self._grow(min(ticks, FIRST_ROWS))
         self.gains: dict[str, list[Any]] | None = None
         self.counts = dict.fromkeys(ch.PER_TICK, 0)
+
+    def _grow(self, rows: int) -> None:
+        self.arrays = {name: _resized(a, rows, np.nan) for name, a in self.arrays.items()}
+        self.plan_t = _resized(self.plan_t, rows, np.nan)
+        self.desired_t = _resized(self.desired_t, rows, np.nan)
+        self.timing = {name: _resized(a, rows, 0) for name, a in self.timing.items()}
+        self.overrun = _resized(self.overrun, rows, False)
+        self.capacity = rows
+
+    def padding_bytes(self) -> int:
+        """What the rows the file did not reach would cost to pad to the layout's ticks."""
+        row = (len(_JOINT_ARRAYS) * self.n + 2 + len(self.timing)) * 8 + 1
+        return (self.ticks - self.capacity) * row
 
     def put(self, topic: str, data: bytes) -> None:
         i = self.counts[topic]
         if i >= self.ticks:
             raise _Bound(f"more {topic} messages than the layout's {self.ticks} ticks")
+        if i >= self.capacity:
+            self._grow(min(self.ticks, 2 * self.capacity))
         self._decoders[topic](self, i, orjson.loads(data))
         self.counts[topic] = i + 1
 
@@ -341,6 +372,9 @@ class _TrialRows:
     }
 
     def record(self, done: int, plan_trial: int) -> Record:
+        """The trial's Record, spanning the layout's ticks (padded: ``padding_bytes``)."""
+        if self.capacity < self.ticks:
+            self._grow(self.ticks)
         a, n = self.arrays, self.n
         gains = self.gains or {"kp": [np.nan] * n, "kd": [np.nan] * n}
         plan = Plan(
@@ -487,6 +521,11 @@ def _read_trial(path: Path, lenient: bool) -> TrialLog:
     if not lenient and len(set(counts.values())) != 1:
         detail = ", ".join(f"{c} {t}" for t, c in counts.items())
         raise LogFileError(f"{path}: per-tick channels disagree ({detail})")
+    if rows.padding_bytes() > MAX_PADDING_BYTES:
+        raise LogFileError(
+            f"{path}: holds {done} of the {layout.ticks} ticks its {ch.METADATA_LAYOUT} metadata "
+            f"says; the rest would take {rows.padding_bytes() >> 20} MiB to pad, over the "
+            f"{MAX_PADDING_BYTES >> 20} MiB a read adds")
     record = rows.record(done, layout.plan_trial)
     summary = scan.summary
     if summary is not None:

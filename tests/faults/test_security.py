@@ -18,7 +18,7 @@ from mcap.records import Chunk, DataEnd, Footer, Header, Metadata
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from runtime.logs import channels as ch
-from runtime.logs.reader import read_run
+from runtime.logs.reader import MAX_TICKS, read_run, read_trial
 
 MALC = Path(sys.executable).with_name("malc")  # the console script: sys.path[0] is not the cwd
 
@@ -273,6 +273,33 @@ def test_a_large_valid_trial_reads_in_memory_that_follows_its_record(tmp_path):
     # (kept, they cost 1 GB for twice as many).
     assert rss_mib < 250, rss_mib
     assert np.isfinite(cpu_s)
+
+
+# A layout that claims more than the file holds: without an address-space cap (under one, an
+# allocation that fails is its own one-line error, which would hide one that succeeds), so the
+# peak RSS shows what the claim cost.
+
+@pytest.mark.parametrize(("ticks", "why"), [
+    (MAX_TICKS + 1, f"beyond what malc writes ({MAX_TICKS} ticks"),
+    (MAX_TICKS, f"holds 10 of the {MAX_TICKS} ticks its malc.layout metadata says"),
+])
+def test_a_huge_layout_is_a_one_line_error_in_bounded_memory(tmp_path, ticks, why):
+    huge = tmp_path / "trial-0000.mcap"
+    write_trial_file(huge, ticks=ticks, messages=10)
+    code, stderr, rss_mib, cpu_s = replay_capped(huge, cap=0)
+    assert code == 2, stderr
+    assert len(stderr.strip().splitlines()) == 1 and why in stderr, stderr
+    # Padding 12 million ticks of 2 joints to NaN would take 2 GiB.
+    assert rss_mib < 300 and cpu_s < 20, (rss_mib, cpu_s)
+
+
+def test_a_cut_trial_is_padded_to_its_layout_with_nothing_invented(tmp_path):
+    part = tmp_path / "trial-0000.mcap.part"
+    write_trial_file(part, ticks=100_000, messages=10)
+    log = read_trial(part)
+    assert log.record.plan.ticks == 100_000 and log.record.ticks_done == 10
+    assert np.isnan(log.record.q[10:]).all() and np.isnan(log.record.plan.t[10:]).all()
+    assert not log.record.actual_ns[10:].any() and not log.record.complete
 
 
 # -- a trial file that is a symlink -------------------------------------------------------------
