@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pytest
 from mcap.reader import make_reader
@@ -127,18 +128,35 @@ def alter_command(src: Path, dst: Path, tick: int | None, field: str = "tau_ff",
         writer.finish()
 
 
-def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path):
+@pytest.mark.parametrize(("field", "tick", "where"), [
+    ("tau_ff", 17, "tick 17"),
+    ("q_ref", 17, "tick 17"),
+    ("qd_ref", 17, "tick 17"),  # the learned velocity reference: a plan is all of its arrays
+    ("qd_ref", 640, "tick 640"),
+    ("kp", 0, "gains"),
+    ("kd", 0, "gains"),
+])
+def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path, field,
+                                                                   tick, where):
     altered = tmp_path / run_dir.name
     altered.mkdir()
     for path in run_dir.iterdir():
         (altered / path.name).write_bytes(path.read_bytes())
-    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17)
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=tick,
+                  field=field)
+    changed = getattr(read_trial(altered / "trial-0001.mcap").record.plan, field)
+    logged = getattr(read_trial(run_dir / "trial-0001.mcap").record.plan, field)
+    rows = np.flatnonzero(changed != logged) if where == "gains" else \
+        np.flatnonzero((changed != logged).any(axis=1))
+    assert rows.tolist() == [1 if where == "gains" else tick], "the file was not altered"
     result = run_malc("replay", str(altered), "--verify")
     assert result.returncode == 1
     assert "verify: FAILED: trial 1 (trial-0001.mcap):" in result.stdout
-    assert "tau_ff at tick 17" in result.stdout
+    assert f"{field} at {where}" in result.stdout
     final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
-    assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17
+    assert final["mismatch"]["trial"] == 1 and final["mismatch"]["field"] == field
+    assert final["mismatch"]["tick"] == (-1 if where == "gains" else tick)
+    assert final["verified"] is False and final["exit_code"] == 1
 
 
 def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
