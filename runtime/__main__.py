@@ -1,10 +1,10 @@
 """``python -m runtime`` and the ``malc`` command: the CLI, with Ctrl-C handled from the start.
 
-Until ``runtime.cli.main`` takes over, a Ctrl-C (SIGINT) ends the process quietly with exit code
-130: nothing is open yet while the command's modules are still being imported, and a traceback
-of an interrupted import helps nobody. A command that a Ctrl-C ended before it took signals over
-itself also ends without the interpreter's teardown: an extension module whose import was cut
-(PyBullet, numpy) can crash in it.
+Until ``runtime.cli.main`` takes over, a Ctrl-C (SIGINT) or a SIGTERM ends the process quietly
+with exit code 130: nothing is open yet while the command's modules are still being imported,
+and a traceback of an interrupted import helps nobody. A command that a Ctrl-C ended before it
+took signals over itself also ends without the interpreter's teardown: an extension module
+whose import was cut (PyBullet, numpy) can crash in it.
 
 Once the command has returned its exit code, the result is final: the arm is stopped and the
 logs are closed. A signal that arrives after that (a Ctrl-C a moment too late) is ignored, so it
@@ -23,7 +23,8 @@ def _interrupted_early(signum: int, frame: object) -> None:
 
 
 def main() -> int:
-    signal.signal(signal.SIGINT, _interrupted_early)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _interrupted_early)
     from runtime import cli
 
     code = cli.main()

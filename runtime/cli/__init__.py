@@ -313,10 +313,12 @@ def interrupted_early() -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        # Ctrl-C is a KeyboardInterrupt from here on (commands that move an arm install their
-        # own handlers); before, ``runtime.__main__`` ends the process quietly.
-        if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-            signal.signal(signal.SIGINT, _interrupt)
+        # Ctrl-C and SIGTERM are a KeyboardInterrupt from here on, so every command ends on
+        # either with exit 130 (commands that move an arm install their own handlers); before,
+        # ``runtime.__main__`` ends the process quietly.
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                signal.signal(signum, _interrupt)
         return _main(argv)
     except KeyboardInterrupt:
         print("malc: interrupted", file=sys.stderr)
