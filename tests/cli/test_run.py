@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
 import time
-from importlib import resources
 
 import numpy as np
 import pytest
@@ -19,6 +19,7 @@ from runtime.control.loop import LockstepClock, Loop
 from runtime.control.sequencer import Sequencer
 from runtime.learning import make_learner
 from runtime.paths import desired_path
+from tests.helpers.malc import ROOT
 
 
 def write_config(tmp_path, text: str, name: str = "run.toml") -> str:
@@ -187,6 +188,15 @@ def test_paper_example_two_through_the_runtime_matches_malc_paper(malc, tmp_path
     assert abs(updates - expected) <= 1
 
 
+def wait_for_trial_file(logs, process, timeout: float = 240.0) -> None:
+    """Until the run's first trial is streaming to its file (the trial has begun)."""
+    deadline = time.monotonic() + timeout
+    while not list(logs.glob("*/trial-0000.mcap.part")):
+        assert process.poll() is None, process.stderr.read()
+        assert time.monotonic() < deadline, "the first trial never began"
+        time.sleep(0.02)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_trial_safely_and_exits_130(tmp_path, signum):
     # A shared test machine may overrun now and then: this test is about signals, not timing.
@@ -197,17 +207,23 @@ def test_a_signal_stops_the_trial_safely_and_exits_130(tmp_path, signum):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        time.sleep(4.0)  # real time: the reset and part of the first trial
+        # Real time: the signal lands in the first trial, once it has begun (its log file is
+        # there), however long the host took to start the run and reset the arm.
+        wait_for_trial_file(tmp_path, process)
         process.send_signal(signum)
-        stdout, stderr = process.communicate(timeout=30)
+        stdout, stderr = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()
             process.wait()
     assert process.returncode == 130, stderr
-    final = json_lines(stdout)[-1]
+    lines = json_lines(stdout)
+    final = lines[-1]
     assert final["exit_code"] == 130
     assert "Traceback" not in stderr
+    name = signal.Signals(signum).name
+    assert final["reason"] == f"stopped by {name}"
+    assert lines[-2]["trial"] == 0 and lines[-2]["aborted"] is True  # stopped inside it
 
 
 def test_a_stop_during_the_reset_move_brakes_the_arm_to_rest():
@@ -236,38 +252,27 @@ def test_a_stop_during_the_reset_move_brakes_the_arm_to_rest():
 def test_resume_after_a_stop_in_the_first_open_loop_trial_learns_as_if_never_stopped(
     malc, tmp_path
 ):
-    # Real time, so that a signal can land inside trial 0 of the paper's open-loop setting.
-    source = (resources.files("runtime.config") / "packaged" / "paper-example-2.toml").read_text()
-    assert 'clock = "lockstep"' in source
-    config = write_config(
-        tmp_path,
-        source.replace('clock = "lockstep"', 'clock = "realtime"\noverrun_budget = 100000'),
-        "p2.toml",
-    )
+    # Lockstep, with the signal sent by the run itself on its 300th command of trial 0
+    # (tests/helpers/fault_probe.py): the stop lands inside the paper's open-loop trial 0 on
+    # any host, as a real-time run could only make likely.
     logs = tmp_path / "logs"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "runtime", "run", config, "--no-status", "--logs", str(logs)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while not list(logs.glob("*/trial-0000.mcap.part")) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.4)
-        process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=30)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    assert process.returncode == 130, stderr
+    probe = {"signals": {"phase": "trial", "after": 300, "count": 1, "signum": 2}}
+    stopped = subprocess.run(
+        [sys.executable, "-m", "tests.helpers.fault_probe", str(tmp_path / "probe.json"), "run",
+         "paper-example-2", "--no-status", "--logs", str(logs)],
+        capture_output=True, text=True, timeout=300, cwd=ROOT,
+        env={**os.environ, "MALC_PROBE": json.dumps(probe)})
+    assert stopped.returncode == 130, stopped.stderr
     (run_dir,) = logs.iterdir()
+    (part,) = run_dir.glob("trial-0000.mcap*")
+    assert part.name == "trial-0000.mcap", part  # the stopped trial 0, finished as stopped
     resumed = malc("run", "--resume", str(run_dir), "--fast", "--no-status", "--json",
                    "--trials", "2")
     assert resumed.returncode == 0, resumed.stderr
     fresh = malc("run", "paper-example-2", "--no-status", "--json", "--trials", "2",
                  "--logs", str(tmp_path / "fresh"))
     resumed_trials, fresh_trials = json_lines(resumed.stdout)[:-1], json_lines(fresh.stdout)[:-1]
+    assert [t["trial"] for t in resumed_trials] == [1, 2]  # after the stopped trial 0
     assert [t["max_error"] for t in resumed_trials] == [t["max_error"] for t in fresh_trials]
     verify = malc("replay", str(run_dir), "--verify")
     assert verify.returncode == 0, verify.stdout + verify.stderr

@@ -165,9 +165,14 @@ def test_a_signal_stop_in_real_time_says_stopped_not_aborted(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        time.sleep(4.0)
+        # In the first trial once it has begun (its log file is there), however long the host
+        # took to get there.
+        deadline = time.monotonic() + 240
+        while not list(tmp_path.glob("*/trial-0000.mcap.part")):
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
         process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=30)
+        _, stderr = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()
