@@ -234,6 +234,15 @@ def test_bad_paths_are_one_line_errors_with_exit_2(run_dir, tmp_path):
         assert "Traceback" not in result.stderr
 
 
+def process_state(pid: int) -> bytes:
+    """The ``State:`` line of ``/proc/PID/status`` (empty once the process is gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_bytes()
+    except (FileNotFoundError, ProcessLookupError):
+        return b""
+    return next((line for line in status.splitlines() if line.startswith(b"State:")), b"")
+
+
 def test_sigkill_mid_trial_then_resume_converges_and_verifies(tmp_path):
     logs = tmp_path / "logs"
     # Real time (1 s trials), so the kill lands inside a trial's streaming; on a shared test
@@ -245,21 +254,32 @@ def test_sigkill_mid_trial_then_resume_converges_and_verifies(tmp_path):
          str(logs), "--no-status", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    writer = None
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 240
         part = None
         while time.monotonic() < deadline and part is None:
-            time.sleep(0.05)
+            time.sleep(0.01)
             parts = list(logs.glob("*/trial-0001.mcap.part"))
-            if parts and parts[0].stat().st_size > 20_000:
-                part = parts[0]
+            try:
+                if parts and parts[0].stat().st_size > 20_000:
+                    part = parts[0]
+            except FileNotFoundError:  # trial 1 ended between the glob and the stat
+                pass
         assert part is not None, "trial 1 never started streaming"
-        time.sleep(0.2)
+        # Killed at once: trial 1 is streaming (a real-time trial only lasts longer on a loaded
+        # host). Its writer, the run's only child, outlives it to drain the shared record.
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        (writer,) = (int(pid) for pid in children
+                     if b"_writer_process" in Path(f"/proc/{pid}/cmdline").read_bytes())
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate()
     run_dir = part.parent
-    time.sleep(0.5)  # the writer process drains the shared record and exits
+    deadline = time.monotonic() + 60
+    while Path(f"/proc/{writer}").exists() and b"zombie" not in process_state(writer):
+        assert time.monotonic() < deadline, "the writer process never finished the .part"
+        time.sleep(0.02)
 
     replay = run_malc("replay", str(run_dir), "--verify", "--json")
     assert replay.returncode == 0, replay.stdout + replay.stderr

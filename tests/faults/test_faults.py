@@ -309,6 +309,18 @@ def new_parts(logs: Path, seen: set[int]) -> set[int]:
     return found - seen
 
 
+def part_size(logs: Path, inodes: set[int]) -> int:
+    """The size of trial 0's ``.part`` among ``inodes`` (0 once it is gone)."""
+    for part in logs.glob("*/trial-0000.mcap.part"):
+        try:
+            info = part.stat()
+        except FileNotFoundError:
+            continue
+        if info.st_ino in inodes:
+            return info.st_size
+    return 0
+
+
 def test_a_trial_killed_twice_keeps_both_kills_and_resumes(tmp_path):
     """SIGKILL mid-trial, resume, SIGKILL in the same trial again, resume: both kills kept."""
     config = config_file(tmp_path, "sim", REALTIME_SIM)
@@ -326,7 +338,11 @@ def test_a_trial_killed_twice_keeps_both_kills_and_resumes(tmp_path):
                 assert time.monotonic() < deadline and process.poll() is None
                 time.sleep(0.05)
             seen.update(parts)
-            time.sleep(0.5)  # inside trial 0
+            # Killed as soon as trial 0 has rows on disk: inside it however slow the host is
+            # (a real-time trial only gets longer on a loaded host).
+            while part_size(logs, parts) < 20_000:
+                assert time.monotonic() < deadline and process.poll() is None
+                time.sleep(0.01)
             process.send_signal(signal.SIGKILL)
             process.wait(timeout=30)
         finally:
