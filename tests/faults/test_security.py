@@ -124,8 +124,10 @@ def test_a_resume_of_a_live_run_is_refused_and_the_live_run_goes_on(tmp_path):
         assert "in use by another malc process" in second.stderr
         assert live.poll() is None  # untouched: still learning
         before = len(list(run_dir.glob("trial-*.mcap")))
-        time.sleep(1.0)
-        assert len(list(run_dir.glob("trial-*.mcap"))) > before
+        deadline = time.monotonic() + 120  # the live run's next trial, however slow the host
+        while len(list(run_dir.glob("trial-*.mcap"))) <= before:
+            assert time.monotonic() < deadline and live.poll() is None, "the live run stalled"
+            time.sleep(0.05)
         live.send_signal(signal.SIGTERM)
         stdout, stderr = live.communicate(timeout=60)
     finally:

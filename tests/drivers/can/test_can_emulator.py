@@ -178,8 +178,12 @@ def test_realtime_clock_and_command_timeout() -> None:
             host.send(IDS[j], ENTER_MOTOR_MODE)
             host.send(IDS[j], command(1.0, 0, 50.0, 1.0, 0.0, j))
         assert len(host.replies(4)) == 4  # real time: answered at once
-        time.sleep(0.15)
-        assert emu.stats.ticks > 50  # its own clock advanced the plant
+        # Its own clock advances the plant, and 20 ms without a command times each motor out
+        # (how soon on a loaded host is the host's: waited for, not slept).
+        deadline = time.monotonic() + 30
+        while not (emu.stats.ticks > 50 and emu.stats.timeouts == 2):
+            assert time.monotonic() < deadline, emu.stats
+            time.sleep(0.01)
         assert emu.stats.timeouts == 2
         assert emu.command_of(1) == (0.0, 0.0, 0.0, 0.0, 0.0)
         assert emu.in_motor_mode(1) and emu.in_motor_mode(2)  # stays in motor mode

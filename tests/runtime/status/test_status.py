@@ -92,9 +92,23 @@ def collect(session: zenoh.Session, key: str) -> tuple[list[tuple[str, dict]], o
     return got, session.declare_subscriber(key, on_sample)
 
 
+def declared(publisher: StatusPublisher, watcher: zenoh.Session) -> None:
+    """Return once the publisher knows ``watcher``'s subscribers declared so far.
+
+    A declaration takes its time to reach the publisher, and what is published before it
+    arrives is not delivered: rather than sleeping for a time a loaded host may exceed, a
+    subscriber declared last (declarations travel in order on the session's link) is waited
+    for with a status published until it arrives."""
+    got, sub = collect(watcher, "malc/arm1/status")
+    try:
+        wait_for(lambda: publisher.publish_state("idle") or got, timeout=60.0)
+    finally:
+        sub.undeclare()
+
+
 def test_status_reaches_a_plain_zenoh_subscriber_with_the_documented_fields(publisher, watcher):
     got, sub = collect(watcher, "malc/**")
-    time.sleep(0.2)  # the subscriber's declaration reaches the daemon
+    declared(publisher, watcher)
     record = make_record(101)
     record.q[:] = record.desired.q - 0.01
     record.progress[0] = 101
@@ -102,10 +116,14 @@ def test_status_reaches_a_plain_zenoh_subscriber_with_the_documented_fields(publ
     publisher.publish_state("running")
     publisher.publish_state("learning", summary)
     publisher.publish_state("resetting")
-    wait_for(lambda: len(got) >= 3)
+
+    def published() -> list[tuple[str, dict]]:  # without the idle ones sent to find out
+        return [(key, message) for key, message in list(got) if message["state"] != "idle"]
+
+    wait_for(lambda: len(published()) >= 3)
     sub.undeclare()
-    assert [key for key, _ in got] == ["malc/arm1/status"] * 3
-    running, learning, resetting = (message for _, message in got)
+    assert [key for key, _ in published()] == ["malc/arm1/status"] * 3
+    running, learning, resetting = (message for _, message in published())
     assert running["arm"] == "arm1" and running["state"] == "running"
     assert abs(running["time_ns"] - time.time_ns()) < 5e9
     assert SUMMARY_FIELDS <= learning.keys()
@@ -134,7 +152,7 @@ def test_telemetry_is_decimated_and_tracks_the_trial(port):
     config = StatusConfig(listen=[loopback(port)], telemetry_hz=50.0)
     with StatusPublisher(config, "arm1") as publisher, watching(port) as watcher:
         got, sub = collect(watcher, "malc/arm1/telemetry")
-        time.sleep(0.2)
+        declared(publisher, watcher)
         record = make_record(1001, trial=4)
         error = np.c_[np.linspace(0, 0.03, 1001), np.full(1001, -0.002)]
         error[500, 1] = 0.05  # one spike: the running maximum must catch it
