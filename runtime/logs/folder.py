@@ -129,11 +129,15 @@ def open_regular(path: Path) -> BinaryIO:
             raise LogFileError(f"{path}: is a symlink; malc does not follow links in a run "
                                "folder") from exc
         raise LogFileError(f"{path}: cannot open: {exc.strerror}") from exc
-    stream = os.fdopen(fd, "rb")
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        stream.close()
-        raise LogFileError(f"{path}: not a regular file")
-    return stream
+    try:
+        # Before the descriptor becomes a stream: a folder is refused by fdopen itself, as an
+        # OSError naming the descriptor.
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise LogFileError(f"{path}: not a regular file")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def read_regular(path: Path, limit: int) -> bytes:
