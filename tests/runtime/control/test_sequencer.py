@@ -379,7 +379,8 @@ def test_a_refused_real_time_request_is_noticed_once_and_the_run_goes_on():
     with build_driver(cfg) as driver:
         driver.enable()
         desired = desired_path(cfg)
-        loop = Loop(driver, RealTimeClock(), PERIOD_NS)
+        # No overrun budget: the subject is the notice, not how often a loaded host overruns.
+        loop = Loop(driver, RealTimeClock(), PERIOD_NS, overrun_budget=2**62)
         seq = Sequencer(cfg, driver, make_learner(cfg, desired), desired, loop=loop,
                         run_id="test", on_notice=notices.append)
         assert seq.reset() is None and seq.reset() is None

@@ -483,7 +483,7 @@ def test_a_stops_refused_real_time_request_is_noticed():
     with build_driver(cfg) as driver:
         driver.enable()
         seq = sequencer(cfg, driver, on_notice=notices.append)
-        seq.loop = Loop(driver, RealTimeClock(), PERIOD_NS)
+        seq.loop = Loop(driver, RealTimeClock(), PERIOD_NS, overrun_budget=2**62)
         seq.brake_and_hold()
     assert len(notices) == 1 and notices[0].startswith("CPU affinity refused")
 
