@@ -121,3 +121,103 @@ def test_the_emulated_plant_gives_each_joint_its_motors_torque_through_its_gear(
             _, _, applied = arm.joint_state()
             assert applied == pytest.approx(sign * limits, rel=1e-9), (sign, applied, limits)
         driver.disable()
+
+
+# -- what a driver is told and built from ---------------------------------------------------
+
+
+def test_a_driver_is_told_the_arm_in_its_own_terms():
+    from drivers.sim.driver import SimDriver
+
+    cfg = load_config("panda")
+    arm = arm_description(cfg, start=[0.1] * 7)
+    assert arm.joint_names == tuple(cfg.arm.joints) and arm.name == cfg.arm.name
+    limits = cfg.arm.limits
+    for key in ("position_min", "position_max", "velocity", "torque"):
+        values = getattr(arm.limits, key)
+        assert values.dtype == np.float64 and values.tolist() == list(getattr(limits, key))
+    assert arm.period_s == cfg.period and arm.plane == "3d"
+    assert arm.damping == tuple(cfg.safety.damping_kd)
+    assert all(type(k) is float for k in arm.damping)
+    assert arm.locked == (("panda_finger_joint1", 0.02), ("panda_finger_joint2", 0.02))
+    assert arm.gravity == (0.0, 0.0, -9.81) and arm.start == (0.1,) * 7
+    assert all(type(q) is float for q in arm.start)
+    assert arm_description(cfg).start == ()
+    assert isinstance(build_driver(cfg), SimDriver)
+
+
+@pytest.mark.parametrize(("path", "j", "value", "says"), [
+    ("learning.kd", 0, 30.0, "learning.kd[0]: 30 exceeds the range of motor AK10-9 (0..5); "
+                             "the protocol cannot send it"),
+    ("reset.kp", 1, 600.0, "reset.kp[1]: 600 exceeds the range of motor AK80-9 (0..500); "
+                           "the protocol cannot send it"),
+    ("safety.damping_kd", 1, 5.5, "safety.damping_kd[1]: 5.5 exceeds the range of motor AK80-9 "
+                                  "(0..5); the protocol cannot send it"),
+    ("arm.limits.torque", 1, 18.5, "arm.limits.torque[1]: 18.5 N m exceeds the range of motor "
+                                   "AK80-9 (+-18 N m)"),
+])
+def test_each_refusal_names_its_key_value_motor_and_range(path, j, value, says):
+    data = load_config("can-emulated").to_dict()
+    section, _, key = path.rpartition(".")
+    node = data
+    for part in section.split("."):
+        node = node[part]
+    node[key] = [*node[key][:j], value, *node[key][j + 1:]]
+    with pytest.raises(ConfigError) as refused:
+        build_driver(config_from_dict(data))
+    assert str(refused.value) == says
+
+
+def test_a_driver_that_drives_another_number_of_joints_is_refused(monkeypatch):
+    # A plug-in driver whose own settings describe another arm: the runtime's check, after
+    # the driver's own (the built-in drivers refuse such settings themselves).
+    from drivers.sim.driver import SimDriver
+    from runtime.control import hardware
+
+    class ThreeJoints(SimDriver):
+        @property
+        def joints(self) -> int:
+            return 3
+
+    monkeypatch.setattr(hardware, "get_driver", lambda name: ThreeJoints)
+    with pytest.raises(ConfigError) as refused:
+        build_driver(load_config("default"))
+    assert str(refused.value) == "driver 'sim' drives 3 joints, arm.joints names 2"
+
+
+def test_a_real_time_emulator_under_a_lockstep_loop_is_refused():
+    cfg = load_config("can-emulated").replace(**{"driver.mit_can.emulator_mode": "realtime"})
+    assert cfg.loop.clock == "lockstep"
+    with pytest.raises(ConfigError) as refused:
+        build_driver(cfg)
+    assert str(refused.value) == (
+        "driver.mit_can.emulator_mode: 'realtime' needs loop.clock = 'realtime' (a lockstep "
+        "loop does not wait for the emulator's clock)")
+    build_driver(cfg.replace(**{"loop.clock": "realtime"})).close()
+
+
+def test_the_emulator_is_served_on_each_bus_and_the_driver_opens_it_there():
+    from drivers.can.emulator.bus import EmulatorBus  # noqa: F401 - the interface registered
+
+    one = build_driver(load_config("can-emulated"))
+    assert one.settings.interface == "malc-emulator" and not one.settings.buses
+    two = build_driver(IIWA)
+    assert [b.interface for b in two.settings.buses] == ["malc-emulator"] * 2
+    assert [b.channel for b in two.settings.buses] == ["malc-iiwa-can0", "malc-iiwa-can1"]
+    assert IIWA.driver.settings.buses[0].interface != "malc-emulator"  # the config unchanged
+
+
+def test_an_emulated_arm_without_gears_gets_its_motors_own_torque():
+    cfg = load_config("can-emulated")
+    assert not cfg.driver.settings.gear_ratio
+    limits = np.array([MOTOR_MODELS[m].t_max for m in cfg.driver.settings.models])
+    q, qd, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    with build_driver(cfg) as driver:
+        driver.enable()
+        driver.read_into(q, qd, tau)
+        plant = driver.emulators[0].plant
+        arm = plant.arm if hasattr(plant, "arm") else None
+        driver.send(q - 1.0, np.zeros(2), np.array([500.0, 500.0]), np.zeros(2), np.zeros(2))
+        applied = arm.joint_state()[2] if arm is not None else driver.emulators[0].plant_state()[2]
+        assert applied == pytest.approx(-limits, rel=1e-9)
+        driver.disable()
