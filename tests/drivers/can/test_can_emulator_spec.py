@@ -671,7 +671,7 @@ def simulated_clock(monkeypatch, where: str, until: float, stall_at: float = mat
     thread; frames handed in) or on a bus of its own (its reading thread), with an
     ENTER_MOTOR_MODE frame at each of ``frames_at``; its plant, and the replies sent, each with
     its simulated time (us)."""
-    import drivers.can.emulator as emulator_module
+    import drivers.can.emulator.motors as emulator_module
 
     sim = SimulatedTime(until, stall_at, stall_s)
     monkeypatch.setattr(emulator_module, "time", sim)
