@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import signal
 import time
 from pathlib import Path
 
@@ -20,13 +21,24 @@ from runtime.cli.replay import LAW_VERSION, Mismatch, format_table, newest_run
 from runtime.logs.reader import read_run
 
 
+def malc(*args: str) -> int:
+    """``runtime.cli.main`` here, with this process's signal handlers kept (a command installs
+    its own, and ``malc run`` ignores signals once its result is decided)."""
+    kept = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return cli.main(list(args))
+    finally:
+        for signum, handler in kept.items():
+            signal.signal(signum, handler)
+
+
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> Path:
     """Two lockstep runs of the default arm: one of two trials, a newer one of one."""
     root = tmp_path_factory.mktemp("logs")
     for trials in ("2", "1"):
-        assert cli.main(["run", "--fast", "--no-status", "--trials", trials, "--logs",
-                         str(root)]) == 0
+        assert malc("run", "--fast", "--no-status", "--trials", trials, "--logs",
+                    str(root)) == 0
         time.sleep(0.01)  # distinct folder times
     return root
 
@@ -36,7 +48,7 @@ def runs(logs: Path) -> list[Path]:
 
 
 def replayed(capsys, *args: str) -> tuple[int, str, str]:
-    code = cli.main(["replay", *args])
+    code = malc("replay", *args)
     out = capsys.readouterr()
     return code, out.out, out.err
 
