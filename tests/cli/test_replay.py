@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pytest
 from mcap.reader import make_reader
@@ -93,18 +94,35 @@ def test_verify_recomputes_every_plan_bit_for_bit(run_dir):
     assert final["verified"] is True and final["verified_trials"] == list(range(n))
 
 
-def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path):
+@pytest.mark.parametrize(("field", "tick", "where"), [
+    ("tau_ff", 17, "tick 17"),
+    ("q_ref", 17, "tick 17"),
+    ("qd_ref", 17, "tick 17"),  # the learned velocity reference: a plan is all of its arrays
+    ("qd_ref", 640, "tick 640"),
+    ("kp", 0, "gains"),
+    ("kd", 0, "gains"),
+])
+def test_verify_fails_naming_the_trial_and_tick_of_an_altered_plan(run_dir, tmp_path, field,
+                                                                   tick, where):
     altered = tmp_path / run_dir.name
     altered.mkdir()
     for path in run_dir.iterdir():
         (altered / path.name).write_bytes(path.read_bytes())
-    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=17)
+    alter_command(run_dir / "trial-0001.mcap", altered / "trial-0001.mcap", tick=tick,
+                  field=field)
+    changed = getattr(read_trial(altered / "trial-0001.mcap").record.plan, field)
+    logged = getattr(read_trial(run_dir / "trial-0001.mcap").record.plan, field)
+    rows = np.flatnonzero(changed != logged) if where == "gains" else \
+        np.flatnonzero((changed != logged).any(axis=1))
+    assert rows.tolist() == [1 if where == "gains" else tick], "the file was not altered"
     result = run_malc("replay", str(altered), "--verify")
     assert result.returncode == 1
     assert "verify: FAILED: trial 1 (trial-0001.mcap):" in result.stdout
-    assert "tau_ff at tick 17" in result.stdout
+    assert f"{field} at {where}" in result.stdout
     final = json_lines(run_malc("replay", str(altered), "--verify", "--json").stdout)[-1]
-    assert final["mismatch"]["trial"] == 1 and final["mismatch"]["tick"] == 17
+    assert final["mismatch"]["trial"] == 1 and final["mismatch"]["field"] == field
+    assert final["mismatch"]["tick"] == (-1 if where == "gains" else tick)
+    assert final["verified"] is False and final["exit_code"] == 1
 
 
 def test_a_command_without_a_field_of_its_type_is_a_one_line_error_naming_it(run_dir, tmp_path):
@@ -182,6 +200,15 @@ def test_bad_paths_are_one_line_errors_with_exit_2(run_dir, tmp_path):
         assert "Traceback" not in result.stderr
 
 
+def process_state(pid: int) -> bytes:
+    """The ``State:`` line of ``/proc/PID/status`` (empty once the process is gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_bytes()
+    except (FileNotFoundError, ProcessLookupError):
+        return b""
+    return next((line for line in status.splitlines() if line.startswith(b"State:")), b"")
+
+
 def test_sigkill_mid_trial_then_resume_converges_and_verifies(tmp_path):
     logs = tmp_path / "logs"
     # Real time (1 s trials), so the kill lands inside a trial's streaming; on a shared test
@@ -193,21 +220,32 @@ def test_sigkill_mid_trial_then_resume_converges_and_verifies(tmp_path):
          str(logs), "--no-status", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    writer = None
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 240
         part = None
         while time.monotonic() < deadline and part is None:
-            time.sleep(0.05)
+            time.sleep(0.01)
             parts = list(logs.glob("*/trial-0001.mcap.part"))
-            if parts and parts[0].stat().st_size > 20_000:
-                part = parts[0]
+            try:
+                if parts and parts[0].stat().st_size > 20_000:
+                    part = parts[0]
+            except FileNotFoundError:  # trial 1 ended between the glob and the stat
+                pass
         assert part is not None, "trial 1 never started streaming"
-        time.sleep(0.2)
+        # Killed at once: trial 1 is streaming (a real-time trial only lasts longer on a loaded
+        # host). Its writer, the run's only child, outlives it to drain the shared record.
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        (writer,) = (int(pid) for pid in children
+                     if b"_writer_process" in Path(f"/proc/{pid}/cmdline").read_bytes())
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate()
     run_dir = part.parent
-    time.sleep(0.5)  # the writer process drains the shared record and exits
+    deadline = time.monotonic() + 60
+    while Path(f"/proc/{writer}").exists() and b"zombie" not in process_state(writer):
+        assert time.monotonic() < deadline, "the writer process never finished the .part"
+        time.sleep(0.02)
 
     replay = run_malc("replay", str(run_dir), "--verify", "--json")
     assert replay.returncode == 0, replay.stdout + replay.stderr
