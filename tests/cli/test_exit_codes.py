@@ -23,7 +23,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from tests.helpers.can import can_config, malc_run
+from tests.helpers.can_runs import can_config, malc_run
 from tests.helpers.malc import run_malc
 
 

@@ -22,7 +22,7 @@ from runtime.config import load_config
 from runtime.logs import LogWriterError, RunLogger
 from runtime.logs.folder import LOCK_NAME, RunFolderLock
 from runtime.logs.reader import read_trial, resume_point
-from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 KEEP = b"someone else's bytes\n"
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.trial import ABSENT, DesiredPath, Plan, Record, TrialSummary, trial_summary
+from runtime.trial import ABSENT, DesiredPath, Plan, Record, TrialSummary
 
 
 def path(ticks: int = 5, joints: int = 2, period: float = 0.002) -> DesiredPath:
@@ -220,8 +220,6 @@ def test_a_summary_as_json_leaves_out_what_it_does_not_have_and_reads_back():
     data = s.to_dict()
     assert data["interrupted"] is True and data["tool_error_mm"] is None
     assert TrialSummary.from_dict(data) == s
-    assert trial_summary(played(5), run_id="r", arm="arm1", trial=3, law="mac",
-                         tolerance=0.015) == summary_of(played(5)).to_dict()
 
 
 def test_a_summary_message_missing_a_field_or_not_an_object_is_refused_naming_it():

@@ -25,7 +25,7 @@ SCRIPT = textwrap.dedent(
     import sys
     from pathlib import Path
     sys.path.insert(0, {root!r})
-    from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+    from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
     from runtime.config import load_config
     from runtime.logs import RunLogger
     with RunLogger(Path({logs!r}), "run", load_config(), JOINTS) as logger:

@@ -27,7 +27,7 @@ from runtime.logs.reader import (
     read_trial,
 )
 from runtime.logs.writer import RunLogger
-from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 TWO = [0.25, -0.5]
 

@@ -29,7 +29,7 @@ from runtime.logs.writer import (
     isolated_python,
 )
 from runtime.trial import Record
-from tests.helpers.logs import JOINTS, fill_rows, make_path, summary_of
+from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 
 @pytest.fixture
