@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import functools
 import json
 import types
@@ -75,8 +76,7 @@ def parse_section(cls: type[T], data: Any, where: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(k for k in data if k not in fields)
     if unknown:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(f"{_join(where, unknown[0])}: unknown key (known: {known})")
+        raise ConfigError(unknown_key(where, unknown[0], fields))
     values: dict[str, Any] = {}
     for key, raw in data.items():
         values[key] = _convert(hints[key], raw, _join(where, key), fields[key].metadata)
@@ -86,6 +86,17 @@ def parse_section(cls: type[T], data: Any, where: str) -> T:
         ):
             raise ConfigError(f"{_join(where, name)}: missing")
     return cls(**values)
+
+
+def unknown_key(where: str, key: str, known: Collection[str]) -> str:
+    """The one-line error for ``key``, not one of ``known`` in section ``where``: the nearest
+    known key first when there is one close enough to be a typo (``difflib``), then them all."""
+    near = difflib.get_close_matches(key, list(known), n=1, cutoff=0.6)
+    if not near:
+        # A key in another case, or a dash for an underscore, is a typo too.
+        near = [k for k in known if k.lower().replace("-", "_") == key.lower().replace("-", "_")]
+    hint = f"; did you mean {_join(where, near[0])}?" if near else ""
+    return f"{_join(where, key)}: unknown key{hint} (known: {', '.join(sorted(known))})"
 
 
 def _join(where: str, key: str) -> str:

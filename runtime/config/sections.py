@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import json
 import math
 import re
@@ -155,6 +156,23 @@ def driver_settings(name: str, table: Any, where: str = "") -> Any:
     return parse_section(driver.settings_type, {} if table is None else table, where)
 
 
+def _misspelt_table(key: str, table: str) -> bool:
+    """Whether ``key`` is no known driver's table but close to ``table`` (``mit-can``,
+    ``mitcan`` for ``mit_can``)."""
+    from drivers import driver_names, get_driver
+
+    tables = set()
+    for known in driver_names():
+        try:
+            tables.add(get_driver(known).table_name())
+        except MalcError:
+            continue  # a plug-in that does not load is not this table's concern
+    if key in tables:
+        return False
+    squash = key.lower().replace("-", "_")
+    return squash == table or bool(difflib.get_close_matches(squash, [table], cutoff=0.75))
+
+
 def parse_driver_section(data: Any) -> DriverConfig:
     """``[driver]``: the name, looked up in the registry, then the driver's own table."""
     if not isinstance(data, dict):
@@ -170,10 +188,17 @@ def parse_driver_section(data: Any) -> DriverConfig:
         if key == "name":
             continue
         if not isinstance(value, dict):
+            near = "; did you mean driver.name?" if difflib.get_close_matches(
+                key, ["name"], cutoff=0.6) else ""
             raise ConfigError(
-                f"driver.{key}: unknown key (known: name, and one table per driver, "
+                f"driver.{key}: unknown key{near} (known: name, and one table per driver, "
                 f"[driver.{table}] for {name!r})"
             )
+        if key != table and _misspelt_table(key, table):
+            # Another driver's table is kept unchecked; a near miss of this driver's own would
+            # be ignored silently, and the run would take the driver's defaults.
+            raise ConfigError(f"driver.{key}: not a driver's table; did you mean "
+                              f"[driver.{table}] (driver {name!r})?")
         if key != table:
             tables[key] = value
     settings = driver_settings(name, data.get(table), f"driver.{table}")
