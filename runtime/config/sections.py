@@ -22,6 +22,7 @@ import dataclasses
 import difflib
 import json
 import math
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -30,8 +31,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeVar, get_type_hints
 
 from drivers.base import GRAVITY
-from drivers.settings import describe, parse_section, spec, to_toml, toml_value
-from drivers.urdf.files import UrdfError, UrdfInfo, read_urdf, resolve_urdf_path
+from drivers.settings import describe, parse_section, path_keys, spec, to_toml, toml_value
+from drivers.urdf.files import UrdfError, UrdfInfo, names_a_file, read_urdf, resolve_urdf_path
 from runtime.errors import ConfigError, MalcError
 
 if TYPE_CHECKING:
@@ -70,7 +71,8 @@ class ArmConfig:
 
     name: str = spec("arm1", help="names the log folder and the status keys: 1-64 of A-Za-z0-9_.-")
     urdf: str = spec(
-        "", help="the arm's URDF (a path, or pybullet_data/<path>); empty: the two-link arm"
+        "", path=True, help="the arm's URDF (a path relative to this file, or "
+        "pybullet_data/<path>); empty: the two-link arm",
     )
     joints: list[str] = spec(
         ["shoulder", "elbow"], help="joint names; their number sets every per-joint list's length"
@@ -319,7 +321,9 @@ class ModelConfig:
         0.4, min=0.0, exclusive_min=True, max=100.0, unit="m", help="modelled length of each link"
     )
     urdf: str = spec(
-        "", help="kind = urdf: the URDF with the modelled masses and lengths; empty: arm.urdf"
+        "", path=True,
+        help="kind = urdf: the URDF with the modelled masses and lengths (a path relative to "
+        "this file); empty: arm.urdf",
     )
     scale: float = spec(
         1.0, min=0.0, exclusive_min=True, max=100.0,
@@ -483,7 +487,10 @@ class LogsConfig:
     """The MCAP log of every trial."""
 
     enabled: bool = spec(True, help="write run.json and one MCAP file per trial")
-    dir: str = spec("logs", help="folder of the runs; each run writes <dir>/<run_id>/ (--logs)")
+    dir: str = spec(
+        "logs", help="folder of the runs, relative to the working folder as --logs is; each run "
+        "writes <dir>/<run_id>/",
+    )
     can_frames: Literal["off", "log", "asc", "trc"] = spec(
         "off",
         help="mit-can: every CAN frame of each trial in trial-NNNN.can.<format> beside its "
@@ -636,7 +643,8 @@ TEMPLATE_HEADER = """\
 # malc run configuration {source!r}, complete: every key with its value (`malc config`).
 # A file needs only the keys it changes; the others take malc's defaults. Units are SI (rad,
 # rad/s, N m, s) unless the comment says otherwise. "one per joint": one entry per arm.joints.
-# Only the driver section that driver.name picks is used.
+# Only the driver section that driver.name picks is used. A relative file path (arm.urdf,
+# model.urdf, driver.sim.urdf) is relative to the folder of the file that names it.
 #
 #   malc check FILE    validate this file and its task against the limits; nothing moves
 #   malc run FILE      run it
@@ -689,6 +697,7 @@ def validate(config: RunConfig) -> RunConfig:
     for j in range(n):
         if not limits.position_min[j] < limits.position_max[j]:
             raise ConfigError(f"arm.limits.position_min[{j}]: must be below position_max[{j}]")
+    check_position_units(config)
     if config.task.kind == "waypoints":
         for i, point in enumerate(config.task.waypoints.points):
             if len(point) != n:
@@ -722,6 +731,56 @@ def validate(config: RunConfig) -> RunConfig:
         raise ConfigError(f"model.urdf: a URDF path is needed for model.kind = "
                           f"{config.model.kind!r} (or set arm.urdf)")
     return config
+
+
+TURN = 2 * math.pi
+"""A revolute joint's position limits beyond one turn either way are a unit mistake."""
+
+
+def check_position_units(config: RunConfig) -> None:
+    """Refuse position limits a unit mistake would produce: beyond one turn (2 pi rad) on a
+    revolute joint (the two-link arm's, a URDF's ``revolute`` ones), or beyond the URDF's own
+    ``<limit>``; where the value read as degrees would fit, the error asks whether it is.
+
+    ``continuous`` joints may turn further (their limits are the config's own), prismatic ones
+    are in metres: only the URDF's limits bound those.
+    """
+    joints: list[Any] = [None] * config.joints
+    urdf = ""
+    if config.arm.urdf:
+        info = urdf_info(config.arm.urdf, "arm.urdf")
+        joints = [info.joint(name) for name in config.arm.joints]
+        urdf = info.path.name
+    limits = config.arm.limits
+    for j, joint in enumerate(joints):
+        kind = joint.type if joint is not None else "revolute"
+        for key, value in (("position_min", limits.position_min[j]),
+                           ("position_max", limits.position_max[j])):
+            where = f"arm.limits.{key}[{j}]"
+            bound, what = math.inf, ""
+            if kind == "revolute":
+                bound, what = TURN, "a revolute joint's turn (2 pi = 6.283 rad)"
+            if joint is not None and kind in ("revolute", "prismatic"):
+                own = joint.lower if key == "position_min" else joint.upper
+                if (value < own - 1e-9) if key == "position_min" else (value > own + 1e-9):
+                    unit = "m" if kind == "prismatic" else "rad"
+                    raise ConfigError(
+                        f"{where}: {value:g} {unit} is beyond {joint.name}'s own limit in {urdf} "
+                        f"({own:.4g} {unit}){_degrees_hint(value, abs(own), kind)}; leave the "
+                        f"key out to take the URDF's"
+                    )
+            if abs(value) > bound + 1e-9:
+                raise ConfigError(f"{where}: {value:g} rad is beyond {what}"
+                                  f"{_degrees_hint(value, bound, kind)}")
+
+
+def _degrees_hint(value: float, bound: float, kind: str) -> str:
+    """``: degrees typed into radians? ...`` when ``value`` is more than a turn in rad and read
+    as degrees is within ``bound``."""
+    if kind == "prismatic" or abs(value) <= TURN or abs(math.radians(value)) > bound + 1e-9:
+        return ""
+    return (f": degrees typed into radians? ({value:g} deg = {math.radians(value):.4g} rad; "
+            f"the config's angles are in rad)")
 
 
 def _default(section: str, key: str) -> Any:
@@ -969,16 +1028,65 @@ def read_config_document(name_or_path: str | None = None) -> tuple[dict[str, Any
 def load_config(name_or_path: str | None = None) -> RunConfig:
     """Load, validate and return a run configuration (packaged name or TOML path)."""
     data, source = read_config_document(name_or_path)
-    return config_from_dict(data, source=source)
+    return config_from_dict(data, source=source, base=document_folder(source))
+
+
+def document_folder(source: str) -> Path:
+    """The folder the relative paths of a config document are relative to: the file's own
+    folder (``source`` as ``read_config_document`` names it), or the packaged configs'."""
+    path = Path(source)
+    if path.suffix == ".toml" or path.exists():
+        return path.expanduser().absolute().parent
+    return Path(str(resources.files("runtime.config") / "packaged"))
+
+
+def resolve_paths(data: dict[str, Any], base: Path) -> None:
+    """Make the document's relative file paths (the keys declared ``spec(path=True)``: the
+    arm's, the model's and the simulated plant's URDF, a plug-in driver's files) absolute, taken
+    relative to ``base``, the config file's folder; a file that is not there is an error saying
+    relative to what. Only the sections a run parses are looked at (the selected driver's tables,
+    ``_driver_tables``)."""
+    hints = get_type_hints(RunConfig)
+    sections: list[tuple[str, dict[str, Any], type[Any]]] = [
+        (name, data[name], hints[name]) for name in hints
+        if name not in ("driver", "source") and isinstance(data.get(name), dict)
+    ]
+    driver = data.get("driver")
+    if isinstance(driver, dict):
+        for name, settings_type in _driver_tables(driver):
+            if isinstance(driver.get(name), dict):
+                sections.append((f"driver.{name}", driver[name], settings_type))
+    for where, table, section_type in sections:
+        for key_path in path_keys(section_type):
+            inner: Any = table
+            for part in key_path[:-1]:
+                inner = inner.get(part) if isinstance(inner, dict) else None
+            if not isinstance(inner, dict):
+                continue
+            value = inner.get(key_path[-1])
+            if not isinstance(value, str) or not names_a_file(value) or "\x00" in value:
+                continue  # not a path (parse_section says what is wrong with a non-string)
+            path = Path(value).expanduser()
+            if path.is_absolute():
+                continue
+            full = Path(os.path.normpath(base / path))
+            if not full.exists():
+                key = ".".join((where, *key_path))
+                raise ConfigError(f"{key}: no such file: {value} (relative to the config "
+                                  f"file's folder, {base})")
+            inner[key_path[-1]] = str(full)
 
 
 def config_from_dict(
-    data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True
+    data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True,
+    base: Path | None = None,
 ) -> RunConfig:
     """Validate a parsed TOML document into a RunConfig.
 
     ``[driver]`` is parsed after the registry lookup of ``driver.name`` (``DriverConfig``).
-    Errors name the key, after ``source`` unless ``prefix`` is false.
+    Errors name the key, after ``source`` unless ``prefix`` is false. ``base`` is the folder
+    the document's relative file paths are relative to (``document_folder``: the config file's);
+    without it they stay as written, relative to the working folder.
     """
     try:
         if not isinstance(data, dict):
@@ -990,6 +1098,8 @@ def config_from_dict(
         if "source" in data:
             raise ConfigError("source: unknown key")
         data = copy.deepcopy(data)
+        if base is not None:
+            resolve_paths(data, base)
         _expand_urdf_arm(data)
         _broadcast(data)
         rest = {k: v for k, v in data.items() if k != "driver"}

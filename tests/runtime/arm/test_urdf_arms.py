@@ -266,7 +266,8 @@ def test_the_readme_s_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
     ('[arm]\nurdf = "pybullet_data/kuka_iiwa/model.urdf"\n[learning]\nkp = 1\nkd = 1\n'
      '[task]\nkind = "cartesian"\n[task.cartesian]\ntool_link = "flange"\nstart = 0\n',
      "task.cartesian.tool_link: model.urdf has no link 'flange'"),
-    ('[arm]\nurdf = "no/such/arm.urdf"\n', "arm.urdf: no such URDF file: no/such/arm.urdf"),
+    ('[arm]\nurdf = "no/such/arm.urdf"\n',
+     "arm.urdf: no such file: no/such/arm.urdf (relative to the config file's folder, "),
 ])
 def test_bad_names_stop_malc_check_and_run_with_one_line_and_exit_2(malc, tmp_path, text, message):
     path = tmp_path / "arm.toml"
