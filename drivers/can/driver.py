@@ -203,15 +203,39 @@ def with_bus_override(
 
 def open_bus(bus: CanBusConfig | MitCanConfig) -> can.BusABC:
     """A python-can bus for ``bus`` (a ``MitCanConfig``: its first bus); a bad interface name
-    is BadInput, a failure DriverFault."""
+    is BadInput, a failure DriverFault whose message ends with what to check (``open_checks``).
+    """
     if isinstance(bus, MitCanConfig):
         bus = bus.bus_list()[0]
     try:
         return can.Bus(interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
     except can.CanInterfaceNotImplementedError as exc:
         raise BadInput(f"driver.mit_can.interface: cannot use {bus.interface!r}: {exc}") from exc
-    except (can.CanError, OSError, ValueError) as exc:
-        raise DriverFault(f"mit-can: cannot open CAN bus {bus.name}: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 - an interface raises what its vendor library does
+        reason = str(exc) if isinstance(exc, can.CanError | OSError | ValueError) else (
+            f"{type(exc).__name__}: {exc}")
+        reason = reason.rstrip(". ")
+        raise DriverFault(f"mit-can: cannot open CAN bus {bus.name}: {reason}; "
+                          f"{open_checks(bus, exc)}") from exc
+
+
+def open_checks(bus: CanBusConfig, exc: BaseException) -> str:
+    """What to check when ``bus`` did not open with ``exc``: one clause, the commands to try."""
+    errno = getattr(exc, "errno", None)
+    name, rate = bus.channel, bus.bitrate
+    if bus.interface == "socketcan":
+        if errno == 97:  # EAFNOSUPPORT: the kernel has no CAN sockets here
+            return ("this system has no SocketCAN: load it (sudo modprobe can_raw), or on a "
+                    "container or VM give it the host's CAN interface")
+        if errno == 19:  # ENODEV: no such network interface
+            return (f"no network interface {name}: `ip link show` lists them; plug the adapter "
+                    f"in (dmesg says what the kernel saw), or for a test: sudo ip link add dev "
+                    f"{name} type vcan && sudo ip link set {name} up")
+        return (f"check: `ip -details link show {name}` (up, bitrate {rate}?), then "
+                f"sudo ip link set {name} up type can bitrate {rate}")
+    return (f"check: the interface name ({bus.interface!r}, as python-can names it), the channel "
+            f"({name!r}), that the adapter is plugged in and its vendor driver installed, and "
+            f"the bit rate ({rate} bit/s, every node alike)")
 
 
 class _Bus:
@@ -322,7 +346,7 @@ class MitCanDriver(Driver):
                 f"motor {m}" + (f" at gear {g:g}" if g != 1 else "")
                 for m, g in zip(self.settings.models, gear, strict=True)
             ),
-            reason="the protocol cannot send it",
+            reason="the protocol cannot send it (the motor models are driver.mit_can.models)",
         )
 
     # -- what the driver counted --------------------------------------------------------------

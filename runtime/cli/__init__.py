@@ -127,10 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n"
         "  malc config > my-arm.toml                 start your own arm from the default\n"
         "  malc config can-emulated > my-can.toml    start from MIT motors on CAN\n"
+        "  malc config --driver mit-can              the default with [driver.mit_can]'s keys\n"
         "  malc config my-arm.toml                   your file, completed with every default\n",
     )
     config.add_argument("config", nargs="?", metavar="CONFIG",
                         help="TOML file or packaged config name (default: default)")
+    config.add_argument("--driver", metavar="NAME",
+                        help="switch to driver NAME (sim, mit-can, a plug-in's) and print its "
+                        "table; says on stderr which gains it cannot carry")
 
     paper = sub.add_parser(
         "paper", help="reproduce the paper's two examples",

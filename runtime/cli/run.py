@@ -22,6 +22,7 @@ import numpy as np
 import orjson
 
 from drivers import get_driver
+from drivers.base import DriverState
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
@@ -437,9 +438,10 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
         raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
 
+    install_signal_handlers(stop)  # a signal from here on stops the run cleanly (exit 130)
+    open_driver(driver, progress)
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
     logger = None
-    install_signal_handlers(stop)
     try:
         if config.status.enabled:
             from runtime.status.publisher import open_status
@@ -486,12 +488,33 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                     part.close()
                 except Exception as exc:  # noqa: BLE001 - the run's own result comes first
                     progress.notice(f"closing {type(part).__name__}: {exc}")
+        if driver.state is not DriverState.CLOSED:
+            driver.close()  # opened, then something else refused the run before it moved
         # The arm is at rest and the logs are closed: the result is decided, and a signal from
         # now on (a Ctrl-C a moment too late) must not turn it into a death by signal.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     log_dir = str(logger.run_dir) if logger is not None else None
     return progress.done(result, run_id, log_dir)
+
+
+def open_driver(driver: Driver, progress: Progress) -> None:
+    """Open the driver's hardware (a CAN bus, the simulation) before anything else is set up:
+    a bus that cannot open is a setup error (exit 2, the checks to try in its one line), said
+    before a log folder is made or a header printed. Nothing has been sent to the arm yet."""
+    try:
+        driver.open()
+    except DriverFault as exc:
+        raise BadInput(str(exc)) from exc
+    from runtime.control.hardware import emulated_channels
+
+    channels = emulated_channels(driver)
+    if channels:
+        progress.notice(
+            f"note: driver.mit_can.emulator = true: the motors on channel "
+            f"{', '.join(channels)} are EMULATED in this process (interface malc-emulator); "
+            f"nothing is sent on a real CAN bus (emulator = false drives real motors)"
+        )
 
 
 def drive(

@@ -610,6 +610,13 @@ class RunConfig:
         head = ["[driver]"] + [f"# {line.strip()}" for line in doc.splitlines()]
         default_name = name_field.default if driver.name != name_field.default else None
         comment = describe(name_field, str, default=default_name)
+        from drivers import driver_names
+
+        others = [name for name in driver_names() if name != driver.name]
+        if others:
+            # Only the selected driver's table is printed: say how to see the others'.
+            head.append("# another driver's keys: " + ", ".join(
+                f"`malc config --driver {name}`" for name in others))
         head.append(f"# {comment}\nname = {json.dumps(driver.name)}")
         parts = ["\n".join(head)]
         if dataclasses.is_dataclass(driver.settings) and not isinstance(driver.settings, type):
@@ -1063,18 +1070,28 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
                 inner = inner.get(part) if isinstance(inner, dict) else None
             if not isinstance(inner, dict):
                 continue
+            key = ".".join((where, *key_path))
             value = inner.get(key_path[-1])
-            if not isinstance(value, str) or not names_a_file(value) or "\x00" in value:
-                continue  # not a path (parse_section says what is wrong with a non-string)
-            path = Path(value).expanduser()
-            if path.is_absolute():
-                continue
-            full = Path(os.path.normpath(base / path))
-            if not full.exists():
-                key = ".".join((where, *key_path))
-                raise ConfigError(f"{key}: no such file: {value} (relative to the config "
-                                  f"file's folder, {base})")
-            inner[key_path[-1]] = str(full)
+            if isinstance(value, list):  # one file per joint (a drive's EDS)
+                inner[key_path[-1]] = [_resolved(v, base, f"{key}[{i}]")
+                                       for i, v in enumerate(value)]
+            else:
+                inner[key_path[-1]] = _resolved(value, base, key)
+
+
+def _resolved(value: Any, base: Path, key: str) -> Any:
+    """``value`` made absolute against ``base`` if it is a relative file path (else as it is:
+    parse_section says what is wrong with a non-string); a missing file is a ``ConfigError``."""
+    if not isinstance(value, str) or not names_a_file(value) or "\x00" in value:
+        return value
+    path = Path(value).expanduser()
+    if path.is_absolute():
+        return value
+    full = Path(os.path.normpath(base / path))
+    if not full.exists():
+        raise ConfigError(f"{key}: no such file: {value} (relative to the config file's "
+                          f"folder, {base})")
+    return str(full)
 
 
 def config_from_dict(

@@ -59,32 +59,48 @@ def arm_description(config: RunConfig, start: Sequence[float] = ()) -> ArmDescri
 
 
 def check_capabilities(config: RunConfig, caps: DriverCapabilities) -> None:
-    """Refuse gains and torques the driver cannot carry, naming the key (exit 2).
+    """Refuse gains and torques the driver cannot carry, every key at once (exit 2).
 
     The learner's and the reset's ``kp``/``kd`` (the reset's gains are also the settle hold's
-    and the stop's), the stop's ``damping_kd`` and the arm's torque limit.
+    and the stop's), the stop's ``damping_kd`` and the arm's torque limit. One line names every
+    value beyond its range, what carries it (``caps.carrier``: the motor model), why
+    (``caps.reason``), and where to start from: a config switched to another driver
+    (``--driver mit-can`` on the default) typically carries gains the motors cannot.
     """
+    problems = capability_problems(config, caps)
+    if not problems:
+        return
+    start = STARTING_POINTS.get(config.driver.name)
+    where = (f"lower them, or start from a config made for these motors: {start}" if start
+             else "lower them")
+    raise ConfigError(f"{', '.join(problems)}; {caps.reason}; {where}")
+
+
+STARTING_POINTS = {"mit-can": "malc config can-emulated > my-can.toml",
+                   "cia402-can": "malc config cia402-emulated > my-drives.toml"}
+"""Per driver, the command that prints a packaged config whose gains its motors carry."""
+
+
+def capability_problems(config: RunConfig, caps: DriverCapabilities) -> list[str]:
+    """Each gain or torque of ``config`` beyond what ``caps`` carries, as ``key[j]: value
+    exceeds the range of <carrier> (<range>)``."""
+    problems = []
     for section in ("learning", "reset"):
         gains = getattr(config, section)
         for key, top in (("kp", caps.kp_max), ("kd", caps.kd_max)):
             for j, value in enumerate(getattr(gains, key)):
                 if value > top[j]:
-                    raise ConfigError(
-                        f"{section}.{key}[{j}]: {value:g} exceeds the range of {caps.carrier[j]} "
-                        f"(0..{top[j]:g}); {caps.reason}"
-                    )
+                    problems.append(f"{section}.{key}[{j}]: {value:g} exceeds the range of "
+                                    f"{caps.carrier[j]} (0..{top[j]:g})")
     for j, value in enumerate(config.safety.damping_kd):
         if value > caps.kd_max[j]:
-            raise ConfigError(
-                f"safety.damping_kd[{j}]: {value:g} exceeds the range of {caps.carrier[j]} "
-                f"(0..{caps.kd_max[j]:g}); {caps.reason}"
-            )
+            problems.append(f"safety.damping_kd[{j}]: {value:g} exceeds the range of "
+                            f"{caps.carrier[j]} (0..{caps.kd_max[j]:g})")
     for j, value in enumerate(config.arm.limits.torque):
         if value > caps.torque_max[j]:
-            raise ConfigError(
-                f"arm.limits.torque[{j}]: {value:g} N m exceeds the range of {caps.carrier[j]} "
-                f"(+-{caps.torque_max[j]:g} N m)"
-            )
+            problems.append(f"arm.limits.torque[{j}]: {value:g} N m exceeds the range of "
+                            f"{caps.carrier[j]} (+-{caps.torque_max[j]:g} N m)")
+    return problems
 
 
 def emulator_plant(
@@ -205,6 +221,48 @@ def check_lockstep_buses(config: RunConfig, driver: Driver) -> None:
             )
 
 
+EMULATOR_INTERFACE = "malc-emulator"
+
+
+def refuse_real_bus_for_emulator(mc: MitCanConfig) -> None:
+    """A real interface named (``socketcan``) while ``emulator = true`` is a mistake: the run
+    would answer with emulated motors and send nothing on that bus. Refused, naming the key
+    (``--interface`` sets the same key). python-can's in-process ``virtual`` bus is no real bus
+    (the emulator's bus mirrors onto it)."""
+    if not mc.emulator:
+        return
+    where = ["driver.mit_can"] if not mc.buses else [
+        f"driver.mit_can.buses[{i}]" for i in range(len(mc.buses))]
+    for key, bus in zip(where, mc.bus_list(), strict=True):
+        if bus.interface not in ("", EMULATOR_INTERFACE, "virtual"):
+            channel = f":{bus.channel}" if bus.channel else ""
+            raise ConfigError(
+                f"{key}.interface: {bus.interface!r} names a real bus, but "
+                f"driver.mit_can.emulator = true answers with motors emulated in this process "
+                f"and sends nothing on {bus.interface}{channel}: set emulator = false to drive "
+                f"the motors there, or leave interface empty to emulate them"
+            )
+
+
+def emulated_channels(driver: Driver) -> list[str]:
+    """The channels of a mit-can driver's emulated buses whose names are not malc's own
+    (``malc0``, ``malc1``, ...): a real bus's name (``can0``, taken from the config or python-
+    can's configuration) on which the motors are emulated, which the run says loudly."""
+    settings = getattr(driver, "settings", None)
+    if driver.name != "mit-can" or settings is None or not getattr(settings, "emulator", False):
+        return []
+    return [bus.channel for bus in settings.bus_list()
+            if not (bus.channel.startswith("malc") and bus.channel[4:].isdigit())]
+
+
+def check_driver(config: RunConfig) -> None:
+    """What ``build_driver`` checks of the driver's settings and capabilities, without serving
+    an emulator or resolving a bus (``malc config --driver``: nothing is opened or started)."""
+    cls = get_driver(config.driver.name)
+    driver = cls.from_settings(config.driver.settings, arm_description(config))
+    check_capabilities(config, driver.capabilities())
+
+
 def build_driver(
     config: RunConfig, *, gui: bool = False, start: Sequence[float] = ()
 ) -> Driver:
@@ -215,6 +273,8 @@ def build_driver(
     settings = config.driver.settings
     if config.driver.name == "mit-can":
         from drivers.can.driver import resolve_bus
+
+        refuse_real_bus_for_emulator(settings)
 
         settings = resolve_bus(settings)  # what the config leaves unset, from python-can's
     if config.driver.name == "mit-can" and settings.emulator:

@@ -112,8 +112,9 @@ class Cia402Config:
              "[[driver.cia402_can.buses]])",
     )
     eds: list[str] = spec(
-        ["", ""], per_joint=True,
-        help="EDS or DCF file of each joint's drive; \"\": the packaged generic CST drive's",
+        ["", ""], per_joint=True, path=True,
+        help="EDS or DCF file of each joint's drive (a path relative to this file); \"\": the "
+             "packaged generic CST drive's",
     )
     position_resolution: list[float] = spec(
         [], min=0.0, exclusive_min=True, per_joint=True,

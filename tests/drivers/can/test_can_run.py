@@ -58,10 +58,17 @@ def test_quantised_can_path_follows_the_sim_driver() -> None:
 def test_default_gains_are_beyond_what_the_protocol_can_send(tmp_path: Path) -> None:
     code, lines, err = malc_run(tmp_path, "--driver", "mit-can", "--fast")
     assert code == 2
+    # Every key at once, the motor model of each, why, and where to start from instead.
     assert err.strip().splitlines() == [
-        "malc: error: learning.kd[0]: 30 exceeds the range of motor AK10-9 (0..5); "
-        "the protocol cannot send it"
+        "malc: error: learning.kd[0]: 30 exceeds the range of motor AK10-9 (0..5), "
+        "learning.kd[1]: 10 exceeds the range of motor AK80-9 (0..5), "
+        "reset.kd[0]: 30 exceeds the range of motor AK10-9 (0..5), "
+        "reset.kd[1]: 10 exceeds the range of motor AK80-9 (0..5); "
+        "the protocol cannot send it (the motor models are driver.mit_can.models); "
+        "lower them, or start from a config made for these motors: "
+        "malc config can-emulated > my-can.toml"
     ]
+    assert not (tmp_path / "logs").exists()
 
 
 def test_silent_motor_aborts_with_exit_3_naming_it(tmp_path: Path) -> None:
