@@ -192,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="examples:\n"
         "  malc monitor                     live, until Ctrl-C\n"
-        "  malc monitor --once --timeout 5  the current picture; exit 1 if no arm answers\n"
+        "  malc monitor --once --timeout 30 the picture once an arm answers (waits up to\n"
+        "                                   30 s for a daemon to start); exit 1 if none does\n"
         "  malc monitor --connect tcp/10.0.0.7:7447 --json\n"
         "  malc monitor --connect tcp/127.0.0.1:7447 --connect tcp/10.0.0.8:7447\n"
         "                                   every arm of a cell, through its two routers\n"
@@ -203,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     monitor.add_argument("--connect", metavar="ENDPOINT", action="append",
                          help="Zenoh endpoint to connect to (repeatable)")
     monitor.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                         help="--once: seconds to wait for answers (default 1)")
+                         help="--once: seconds to wait for an arm to answer, asking again "
+                         "until one does (default 1)")
     monitor.add_argument("--zenoh-config", metavar="FILE",
                          help="a Zenoh configuration file (JSON5) for the session: TLS, user "
                          "and password")

@@ -2,8 +2,10 @@
 
 Watch the arms. Without ``--connect`` the monitor connects to 127.0.0.1 ports 7447 to 7456, one
 per arm on this host (``runtime.status.session``); ``--connect ROUTER`` (repeatable) watches every
-arm a cell's routers know. ``--once`` prints the current picture and exits 0, or 1 when no
-arm answered within ``--timeout`` seconds. The live view runs until Ctrl-C or SIGTERM (exit 130).
+arm a cell's routers know. ``--once`` waits until an arm answers with its status (asking again
+every quarter second, so a daemon still starting is waited for), prints the picture and exits 0,
+or 1 when no arm answered within ``--timeout`` seconds, with what to do about it. The live view
+runs until Ctrl-C or SIGTERM (exit 130).
 """
 
 from __future__ import annotations

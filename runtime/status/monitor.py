@@ -11,7 +11,8 @@ joint in degrees, converged, lateness p99 and overruns; alive or gone from the l
 the last message. While a trial runs, telemetry adds its progress and the running maximum error.
 
 - ``snapshot``: the current picture, from ``get`` on ``<prefix>/*/status`` (the queryables) and
-  on the liveliness tokens ``<prefix>/*/alive``.
+  on the liveliness tokens ``<prefix>/*/alive``; ``first_picture`` (``--once``) asks again until
+  an arm has answered or the timeout, so a daemon that is still starting is waited for.
 - ``watch``: subscribers on status, telemetry and liveliness, the table redrawn in place about
   5 times a second on a terminal (ANSI), or one line per change otherwise; ``json=True`` prints
   each changed row as one JSON object per line.
@@ -323,6 +324,25 @@ def snapshot(session: zenoh.Session, prefix: str = "malc", timeout: float = 1.0)
     return picture
 
 
+def first_picture(
+    session: zenoh.Session, prefix: str = "malc", timeout: float = 1.0, again_s: float = 0.25
+) -> Picture:
+    """``--once``: the picture as soon as an arm has answered with its status, asking again
+    every ``again_s`` until ``timeout`` (a daemon takes seconds to start: its port opens, then
+    its status). At the timeout, what there is: maybe an arm alive without a status yet, maybe
+    nothing."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        picture = snapshot(session, prefix, max(0.1, min(left, 1.0)))
+        if any(row["state"] is not None for row in picture.rows()):
+            return picture
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return picture
+        time.sleep(min(again_s, left))
+
+
 def subscribe(session: zenoh.Session, picture: Picture) -> list[Any]:
     """Feed ``picture`` from status, telemetry, liveliness and the routers' links; returns what
     to undeclare.
@@ -517,10 +537,14 @@ def main_monitor(
     with monitor_session(connect, zenoh_config=zenoh_config) as session:
         try:
             if once:
-                seen = print_picture(snapshot(session, prefix, timeout), out, as_json=as_json)
+                seen = print_picture(first_picture(session, prefix, timeout), out,
+                                     as_json=as_json)
                 if not seen:
                     where = ", ".join(connect) if connect else "127.0.0.1 ports 7447-7456"
-                    print(f"malc monitor: no arm seen on {where}", file=sys.stderr)
+                    print(f"malc monitor: no arm answered on {where} within {timeout:g} s: "
+                          f"start one (malc run CONFIG; its first line names its status "
+                          f"endpoint), give a daemon that is starting longer (--timeout S), or "
+                          f"name another endpoint (--connect tcp/HOST:PORT)", file=sys.stderr)
                 return 0 if seen else 1
             watch(session, Picture(prefix), out, as_json=as_json)
         except BrokenPipeError:

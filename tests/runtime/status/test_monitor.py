@@ -62,11 +62,66 @@ def test_once_prints_a_table_for_people():
     assert "alive" in row
 
 
-def test_once_with_nothing_there_exits_1_in_one_line():
-    result = run_malc("monitor", "--once", "--connect", loopback(free_port()),
-                      "--timeout", "0.3", timeout=30)
+def test_once_with_nothing_there_exits_1_in_one_line_that_says_what_to_do():
+    port = free_port()
+    result = run_malc("monitor", "--once", "--connect", loopback(port), "--timeout", "0.3",
+                      timeout=30)
     assert result.returncode == 1
-    assert result.stdout == "" and result.stderr.count("\n") == 1 and "no arm" in result.stderr
+    assert result.stdout == "" and result.stderr.count("\n") == 1
+    assert result.stderr == (
+        f"malc monitor: no arm answered on {loopback(port)} within 0.3 s: start one (malc run "
+        f"CONFIG; its first line names its status endpoint), give a daemon that is starting "
+        f"longer (--timeout S), or name another endpoint (--connect tcp/HOST:PORT)\n")
+
+
+# A daemon that is slow to start: its port opens seconds after it was started (a ``malc run``
+# sets up its arm first), then it learns.
+SLOW_DAEMON = """
+import json, sys, time
+from runtime.config import StatusConfig
+from runtime.status.publisher import StatusPublisher
+arm, endpoint, summary = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+time.sleep(3.0)
+publisher = StatusPublisher(StatusConfig(listen=[endpoint], lease_ms=1000), arm)
+publisher.publish_state("learning", {**summary, "arm": arm})
+sys.stdin.read()
+publisher.close()
+"""
+
+
+def test_once_waits_for_a_daemon_that_starts_after_it():
+    """The tour's race: the daemon takes seconds to start, the monitor is asked at once. Here
+    the daemon's port opens 5 s after the monitor started (later on a loaded host); ``--once``
+    keeps trying its endpoint and returns once the daemon answers, not at its timeout."""
+    port = free_port()
+    began = time.monotonic()
+    monitor = subprocess.Popen(
+        [sys.executable, "-m", "runtime", "monitor", "--once", "--json", "--connect",
+         loopback(port), "--timeout", "120"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    slow = None
+    try:
+        time.sleep(2.0)
+        slow = subprocess.Popen(
+            [sys.executable, "-c", SLOW_DAEMON, "late", loopback(port), json.dumps(SUMMARY)],
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        stdout, stderr = monitor.communicate(timeout=110)
+    finally:
+        for process in (monitor, slow):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait()
+    assert monitor.returncode == 0, stderr
+    (row,) = [json.loads(line) for line in stdout.splitlines()]
+    assert row["arm"] == "late" and row["state"] in ("idle", "learning") and row["alive"]
+    assert time.monotonic() - began < 100  # it answered once the daemon did
+
+
+def test_the_monitor_asks_again_for_a_port_not_up_yet_every_second_at_most():
+    from runtime.status.session import monitor_config
+
+    retry = json.loads(monitor_config(None).get_json("connect/retry"))
+    assert retry["period_max_ms"] <= 1000 and retry["period_init_ms"] <= retry["period_max_ms"]
 
 
 @pytest.mark.parametrize("args", [["--connect", "localhost:7447"], ["--timeout", "0"]])
