@@ -167,7 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
         "  malc replay logs/<run_id> --verify   recompute every learning update, bit for bit\n"
         "  malc replay logs --plots fig/        tracking error, torque, paths per trial (PNG)\n"
         "  malc replay logs --drive sim         play the logged plans through a driver again\n"
-        "  malc replay logs --foxglove          the run again in the Foxglove app, at its pace\n\n"
+        "  malc replay logs --foxglove          the run again in the Foxglove app, at its pace,\n"
+        "                                       once a client has connected\n"
+        "  malc replay logs --foxglove --loop   again and again, until Ctrl-C\n\n"
         "exit 0 when all is well, 1 when --verify finds a difference, 2 for unreadable files\n",
     )
     replay.add_argument("path", metavar="PATH", help="run folder, trial file or folder of runs")
@@ -180,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
                         help="serve the run to the Foxglove app at its real pace "
                         "(default 127.0.0.1:8765)")
+    replay.add_argument("--wait", type=float, metavar="S",
+                        help="--foxglove: wait at most S seconds for a client, then play anyway "
+                        "(default: until one connects)")
+    replay.add_argument("--loop", action="store_true",
+                        help="--foxglove: play the run again and again, until Ctrl-C")
     replay.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     replay.add_argument("--json", action="store_true", help="JSON lines: one per trial, a last one")
 

@@ -14,7 +14,8 @@ and marked as recovered.
   state and reports how far the new trajectory is from the logged one (degrees).
 - ``--plots DIR`` writes PNG figures; ``--publish`` republishes the run's status over Zenoh.
 - ``--foxglove[=[HOST:]PORT]`` serves the run to the Foxglove app at its real pace
-  (``runtime.foxglove.replay``), with ``--publish`` over Zenoh at the same time.
+  (``runtime.foxglove.replay``), with ``--publish`` over Zenoh at the same time: once a client
+  has connected (``--wait S``: at most S seconds), again and again with ``--loop``.
 
 Exit 0 when all is well, 1 when verification fails, 2 for unreadable files.
 """
@@ -484,6 +485,11 @@ def _needs_config(config: RunConfig | None, option: str, path: Path) -> RunConfi
 
 def main(args: argparse.Namespace) -> int:
     path = Path(args.path)
+    wait = getattr(args, "wait", None)
+    if (wait is not None or getattr(args, "loop", False)) and args.foxglove is None:
+        raise BadInput(f"{'--wait' if wait is not None else '--loop'}: only with --foxglove")
+    if wait is not None and not (math.isfinite(wait) and 0 <= wait <= 86400):
+        raise BadInput(f"--wait: must be a number of seconds in [0, 86400], got {wait}")
     newest = newest_run(path)
     run, trials, document, config = load(newest or path)
     if newest is not None:
@@ -566,7 +572,8 @@ def main(args: argparse.Namespace) -> int:
         from runtime.foxglove.replay import serve_run
 
         # With --publish too, the same replay drives Zenoh status alongside.
-        served = serve_run(run, args.foxglove or None, zenoh=args.publish)
+        served = serve_run(run, args.foxglove or None, zenoh=args.publish,
+                           wait=getattr(args, "wait", None), loop=getattr(args, "loop", False))
         if served != EXIT_OK and exit_code == EXIT_OK:
             exit_code = served
     elif args.publish:

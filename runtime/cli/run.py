@@ -441,6 +441,7 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     install_signal_handlers(stop)  # a signal from here on stops the run cleanly (exit 130)
     open_driver(driver, progress)
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
+    live: Any = None
     logger = None
     try:
         if config.status.enabled:
@@ -455,7 +456,10 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
             from runtime.foxglove.live import StatusFanout, open_live_view
 
             live = open_live_view(config, args.foxglove or None)
-            progress.notice(f"foxglove: live view at {live.url} (open it in the Foxglove app)")
+            live.on_client = lambda client: progress.notice(f"foxglove: client {client} "
+                                                            f"connected")
+            progress.notice(f"foxglove: live view at {live.url} (in the Foxglove app: Open "
+                            f"connection, Foxglove WebSocket, that URL)")
             status = StatusFanout(status, live)
         if config.logs.enabled:
             from runtime.logs import RunLogger
@@ -481,6 +485,10 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
                        bus=getattr(driver, "bus_name", ""))
         result = drive(driver, sequencer, decision, first_trial, args, progress)
+        if live is not None:
+            progress.notice(f"foxglove: watched by {live.watchers()}" if live.clients else
+                            f"foxglove: no client connected during the run (connect the app to "
+                            f"{live.url} while it runs; --forever keeps it running)")
     finally:
         for part in (logger, status):
             if part is not None:

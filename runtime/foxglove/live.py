@@ -120,12 +120,14 @@ def _in_helper_thread(work: Callable[[], Any], loop_cpu: int | None) -> Any:
 
 
 class _Listener(ServerListener):
-    """Re-sends the latched messages (URDF, static transforms, last summary) on subscribe."""
+    """Re-sends the latched messages (URDF, static transforms, last summary) on subscribe, and
+    notes who subscribed (``LiveView.clients``)."""
 
     def __init__(self, view: LiveView) -> None:
         self.view = view
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.view._subscribed(int(client.id), channel.topic)
         self.view._resend(channel.topic)
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
@@ -177,6 +179,9 @@ class LiveView:
         self._stop = threading.Event()
         self._last_summary: bytes | None = None
         self._last_time_ns = 0
+        self._clients: dict[int, list[str]] = {}  # every client that subscribed: its topics
+        self._client_came = threading.Event()
+        self.on_client: Callable[[int], None] | None = None  # called once per new client
         self._context = foxglove.Context()
         self.channels: dict[str, foxglove.Channel] = {}
         for topic, schema_name in ch.SCHEMA_NAMES.items():
@@ -283,6 +288,34 @@ class LiveView:
                 self._last_time_ns = t_ns
             if stopping or self._closed:
                 return
+
+    def _subscribed(self, client: int, topic: str) -> None:
+        with self._lock:
+            new = client not in self._clients
+            self._clients.setdefault(client, []).append(topic)
+        self._client_came.set()
+        if new and self.on_client is not None:
+            self.on_client(client)
+
+    @property
+    def clients(self) -> dict[int, list[str]]:
+        """Every client that subscribed to something so far (by the server's client id), with
+        the topics it subscribed to: who watched."""
+        with self._lock:
+            return {client: list(topics) for client, topics in self._clients.items()}
+
+    def wait_for_client(self, timeout: float | None = None) -> bool:
+        """Wait until a client has subscribed (at once if one has); False after ``timeout`` s
+        (None: no limit) without one."""
+        return self._client_came.wait(timeout)
+
+    def watchers(self) -> str:
+        """Who watched, for a person: ``no client``, ``1 client (client 1)``, ..."""
+        ids = sorted(self.clients)
+        if not ids:
+            return "no client"
+        return (f"{len(ids)} client{'s' if len(ids) > 1 else ''} "
+                f"({', '.join(f'client {i}' for i in ids)})")
 
     def clients_subscribed(self, topic: str = ch.JOINT_STATES) -> bool:
         """Whether any client is subscribed to ``topic`` right now."""

@@ -6,10 +6,12 @@ one shell and in order, in an empty folder that holds only ``.venv`` (a link to 
 environment), as a fresh clone's root would after the set-up. A command's expected exit code is
 0 unless its README comment says ``(exit N)``.
 
-The tour's runs publish status on malc's default port, 127.0.0.1:7447. So that it cannot collide
-with another malc on a shared machine, the shell runs in a network namespace of its own (a
-private loopback) where the system allows one; otherwise it needs that port free and is skipped
-with the reason when it is not.
+The tour's runs publish status on malc's default port, 127.0.0.1:7447, and serve Foxglove's on
+8765. So that it cannot collide with another malc on a shared machine, the shell runs in a
+network namespace of its own (a private loopback) where the system allows one; otherwise it needs
+those ports free and is skipped with the reason when they are not. Beside the tour's commands, a
+Foxglove client plays the person with the Foxglove app open (``tests/helpers/foxglove_watcher.py``:
+it connects to ws://127.0.0.1:8765 whenever a live view is there), as the tour's live lines ask.
 """
 
 from __future__ import annotations
@@ -110,13 +112,18 @@ def test_the_tour_runs_as_printed(tmp_path):
     (tmp_path / ".venv").symlink_to(venv)
     run_part = setup_commands()[0].removeprefix(INSTALL + " && ")
     steps = [(run_part, 0), *tour_commands()]
-    script = ["exec 2>&1"]
+    watcher = ROOT / "tests" / "helpers" / "foxglove_watcher.py"
+    # Not a job of the tour's shell (a subshell starts it), so the tour's %1 stays its own.
+    script = ["exec 2>&1", f"(exec .venv/bin/python {watcher} ws://127.0.0.1:8765 watcher.log "
+                           f"> watcher.out 2>&1 &)"]
     for i, (command, _) in enumerate(steps):
         script += [f"echo {shlex.quote(f'@@@ {i} {command}')}", command, f"echo \"@@@ {i} = $?\""]
+    script.append("kill $(sed -n 's/^pid //p' watcher.log)")
     prefix = private_network()
     if prefix is None:
-        if not port_free(7447):
-            pytest.skip("port 7447 is taken and no private network namespace is available")
+        if not (port_free(7447) and port_free(8765)):
+            pytest.skip("port 7447 or 8765 is taken and no private network namespace is "
+                        "available")
         shell = ["bash", "-c", "\n".join(script)]
     else:
         shell = [*prefix, "bash", "-c", "ip link set lo up\n" + "\n".join(script)]
@@ -150,3 +157,7 @@ def test_the_tour_runs_as_printed(tmp_path):
     assert len(runs) == sum(1 for c, _ in steps if c.startswith(("malc run", ".venv/bin/malc run")))
     assert "verify: ok" in output and "converged" in output
     assert sorted(p.name for p in (tmp_path / "bag").iterdir()) == ["bag.mcap", "metadata.yaml"]
+    # The live lines were watched: the run and the replay each say so.
+    assert re.search(r"^malc: foxglove: watched by \d+ clients? \(client", output, re.M), output
+    assert re.search(r"^replay: Foxglove client \d+ connected$", output, re.M), output
+    assert (tmp_path / "watcher.log").read_text().count("connected") >= 2

@@ -387,6 +387,9 @@ def test_live_run_streams_joint_states_in_foxglove_layout_to_a_websocket_client(
         summary_schema.validate(summary)
         assert summary == printed[summary["trial"]], "the trial's own summary"
     assert "foxglove: live view at ws://127.0.0.1:" in err.decode()
+    said = err.decode()
+    assert re.search(r"^malc: foxglove: client \d+ connected$", said, re.M), said
+    assert re.search(r"^malc: foxglove: watched by 1 client \(client \d+\)$", said, re.M), said
 
 
 def test_live_view_next_to_zenoh_status(tmp_path):
@@ -465,6 +468,99 @@ def test_replay_serves_a_logged_run_at_its_pace(tmp_path):
     positions = {tuple(j["position"] for j in m["joints"]) for _, m in states}
     logged_q = {tuple(row) for t in logged for row in t.record.q.tolist()}
     assert positions <= logged_q, "the logged values, only the times move"
+    said = err.decode()
+    assert re.search(r"^replay: Foxglove client (\d+) connected$", said, re.M), said
+    client = re.search(r"client (\d+) connected", said).group(1)
+    assert said.rstrip().endswith(f"watched by 1 client (client {client})"), said
+
+
+def a_logged_run(tmp_path: Path, trials: int = 1) -> Path:
+    run = malc("run", "--fast", "--no-status", "--trials", str(trials), "--logs",
+               str(tmp_path), "--json")
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err
+    return Path(orjson.loads(out.splitlines()[-1])["log_dir"])
+
+
+def test_replay_waits_for_a_client_before_it_plays(tmp_path):
+    """Nobody connected for 3 s: the replay is still waiting (it says how to connect); the
+    client that comes then sees the run from its first trial."""
+    run_dir = a_logged_run(tmp_path)
+    port = free_port()
+    proc = malc("replay", str(run_dir), f"--foxglove={port}")
+    try:
+        time.sleep(3.0)
+        assert proc.poll() is None, proc.communicate()
+        with connect(f"ws://127.0.0.1:{port}", proc) as client:
+            client.wait_for_topics([ch.TRIAL])
+            client.subscribe([ch.TRIAL])
+            (topic, _, data), = [next(client.messages(timeout=60.0))]
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert topic == ch.TRIAL and orjson.loads(data)["trial"] == 0
+    said = err.decode()
+    assert (f"replay: waiting for a client: in the Foxglove app, Open connection, Foxglove "
+            f"WebSocket, ws://127.0.0.1:{port}; Ctrl-C ends") in said
+
+
+def test_replay_with_a_bounded_wait_plays_to_nobody_and_says_so(tmp_path):
+    run_dir = a_logged_run(tmp_path)
+    proc = malc("replay", str(run_dir), f"--foxglove={free_port()}", "--wait", "0.5")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    lines = err.decode().splitlines()
+    assert "replay: no client within 0.5 s: playing anyway" in lines
+    assert lines[-1].startswith("replay: played run ") and lines[-1].endswith(
+        "watched by no client")
+
+
+def test_replay_loop_plays_again_until_ctrl_c(tmp_path):
+    run_dir = a_logged_run(tmp_path)
+    port = free_port()
+    proc = malc("replay", str(run_dir), f"--foxglove={port}", "--loop")
+    try:
+        with connect(f"ws://127.0.0.1:{port}", proc) as client:
+            client.wait_for_topics([ch.TRIAL])
+            client.subscribe([ch.TRIAL])
+            summaries = []
+            for _, _, data in client.messages(timeout=60.0):
+                summaries.append(orjson.loads(data))
+                if len(summaries) == 3:
+                    break
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert [s["trial"] for s in summaries] == [0, 0, 0]  # one trial, three passes
+    said = err.decode()
+    assert "replay: pass 1 played; again from the start" in said
+    assert re.search(r"replay: stopped after \d+ whole pass\(es\), watched by 1 client", said)
+    assert "Traceback" not in said
+
+
+@pytest.mark.parametrize("flags", [["--wait", "3"], ["--loop"]])
+def test_replay_wait_and_loop_are_for_foxglove(tmp_path, flags):
+    proc = malc("replay", str(tmp_path), *flags)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and err.decode().count("\n") == 1
+    assert "only with --foxglove" in err.decode()
+
+
+def test_a_live_run_nobody_watched_says_so(tmp_path):
+    proc = malc("run", "--fast", "--no-status", "--trials", "1", "--logs", str(tmp_path),
+                f"--foxglove={free_port()}")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert re.search(r"^malc: foxglove: no client connected during the run \(connect the app to "
+                     r"ws://127\.0\.0\.1:\d+ while it runs; --forever keeps it running\)$",
+                     err.decode(), re.M), err.decode()
 
 
 # -- layout and bench ---------------------------------------------------------------------------
