@@ -271,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="examples:\n"
         "  malc check my-arm.toml\n"
+        "  malc check my-arm.toml --limits   its limits only, no convergence estimate\n"
         "  malc check paper-example-1    rho = ||I - L PM S|| for the paper's Example 1\n",
     )
     check.add_argument("config", nargs="?", metavar="CONFIG",
@@ -278,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", action="store_true", help="one JSON object on stdout")
     check.add_argument("--compare", action="store_true",
                        help="also the paper's law as published, on the same arm (slower)")
+    check.add_argument("--limits", action="store_true",
+                       help="the config, task and first plan against the arm's limits only: "
+                       "no convergence estimate (seconds, not tens of seconds)")
 
     layout = sub.add_parser(
         "foxglove-layout", help="print the Foxglove layout for an arm",

@@ -12,6 +12,10 @@ ever?) and its norm (does every trial shrink the correction?).
 It also builds the driver from the config without opening it (so the mit-can driver's checks
 of motor ids, models and protocol ranges run) and checks the status endpoints.
 
+``--limits`` stops before the learning map: the config, the task and the first plan against the
+arm's limits (a URDF arm's from its URDF), in a second or two rather than the map's tens of
+seconds.
+
 Exit 0 when the config is valid and its law converges (for a linear plant, ``rho < 1``), 1 when
 it does not (for a linear plant, when ``S`` does not contract), 2 for bad input, a task out of
 the limits or a first plan out of bounds.
@@ -26,7 +30,7 @@ import numpy as np
 import orjson
 
 from runtime.config import config_from_dict, document_folder, read_config_document
-from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
 
 
 def main(args: argparse.Namespace) -> int:
@@ -34,6 +38,8 @@ def main(args: argparse.Namespace) -> int:
     from runtime.paper.condition import check_linear_plant, format_check, is_linear_plant
 
     if is_linear_plant(data):
+        if getattr(args, "limits", False):
+            raise BadInput(f"--limits: {source} is a linear plant, it has no arm limits")
         report = check_linear_plant(data, source)
         print(orjson.dumps(report).decode() if args.json else format_check(report))
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
@@ -65,9 +71,10 @@ def main(args: argparse.Namespace) -> int:
         **demands,
         "torque_limit": list(config.arm.limits.torque),
         "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
-        "learning_map": check_arm(config, desired, learner, compare=args.compare),
+        "learning_map": None if getattr(args, "limits", False) else check_arm(
+            config, desired, learner, compare=args.compare),
     }
-    converges = report["learning_map"]["converges"] is not False
+    converges = report["learning_map"] is None or report["learning_map"]["converges"] is not False
     if args.json:
         print(orjson.dumps(report).decode())
         return EXIT_OK if converges else EXIT_NOT_CONVERGED
@@ -87,12 +94,17 @@ def main(args: argparse.Namespace) -> int:
         f"law {config.learning.law}, model {config.model.kind}, "
         f"tolerance {config.learning.tolerance_deg:g} deg"
     )
+    limits = config.arm.limits
+    print(row("position min", list(limits.position_min), "deg", 180 / math.pi))
+    print(row("position max", list(limits.position_max), "deg", 180 / math.pi))
     print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
+    print(row("velocity limit", list(limits.velocity), "rad/s"))
     print(row("peak velocity", demands["peak_velocity"], "rad/s"))
     print(row("peak torque (model)", demands["peak_torque"], "N m"))
     print(row("torque limit", list(config.arm.limits.torque), "N m"))
     print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
     print("  the task and the first plan are within the arm's limits; nothing moved")
-    for line in format_arm_check(report["learning_map"]):
-        print(line)
+    if report["learning_map"] is not None:
+        for line in format_arm_check(report["learning_map"]):
+            print(line)
     return EXIT_OK if converges else EXIT_NOT_CONVERGED
