@@ -30,6 +30,7 @@ host's stalls set the number, not malc, and the verdict says so.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -77,6 +78,7 @@ class Target:
     bound: float
     unit: str = ""
     bare_key: str | None = None  # the same figure of the bare loop, measured beside it
+    why: str = ""  # what in malc sets the figure: said when it misses on a host that was quiet
 
     def met(self, value: float) -> bool:
         if self.op == "<":
@@ -86,46 +88,71 @@ class Target:
         return value >= self.bound
 
 
+_OWN_WORK = "the runtime's own work per tick (loop, safety checks, record) grew: a regression"
+_EMULATED = ("the emulated motors answer from threads of this process, which share its CPUs "
+             "and the GIL with the driver; real motors answer on the wire")
+
 TARGETS = (
     Target("tick_cost", "runtime_per_tick_us",
-           "runtime's own work per tick, 2 joints (null driver)", "<", 15.0, "us"),
+           "runtime's own work per tick, 2 joints (null driver)", "<", 15.0, "us",
+           why=_OWN_WORK),
     Target("lockstep", "ratio_vs_bare_impedance",
-           "lockstep ticks/s against bare PyBullet with the impedance law", ">=", 0.5),
+           "lockstep ticks/s against bare PyBullet with the impedance law", ">=", 0.5,
+           why="the sim driver's tick around PyBullet grew: a regression"),
     Target("lockstep", "ratio_vs_step_only",
-           "lockstep ticks/s against bare stepSimulation alone", ">=", 0.5),
+           "lockstep ticks/s against bare stepSimulation alone", ">=", 0.5,
+           why="the sim driver applies the motor's impedance law at each physics substep (a "
+           "state read and a torque write), which bare stepping does not; substeps = 1 halves "
+           "the tick"),
     Target("loop", "sim.lateness_p99_us", "real-time loop lateness p99, sim driver", "<", 20.0,
-           "us", bare_key="bare.lateness_p99_us"),
+           "us", bare_key="bare.lateness_p99_us",
+           why="the bare loop beside it met the target: the sim driver's tick made it late"),
     Target("loop", "sim.overruns", "real-time loop overruns, sim driver", "<=", 0.0,
-           bare_key="bare.overruns"),
-    Target("logging", "p99_delta_us", "MCAP logging on minus off, lateness p99", "<", 5.0, "us"),
+           bare_key="bare.overruns",
+           why="the bare loop beside it met the target: the sim driver's tick made it late"),
+    Target("logging", "p99_delta_us", "MCAP logging on minus off, lateness p99", "<", 5.0, "us",
+           why="the log writer process disturbed the loop"),
     Target("status", "p99_delta_us_median",
-           "Zenoh status on minus off, lateness p99 (median of rounds)", "<", 5.0, "us"),
+           "Zenoh status on minus off, lateness p99 (median of rounds)", "<", 5.0, "us",
+           why="the status thread disturbed the loop"),
     Target("cell", "p99_delta_us_median",
            "router link and ROS 2 publisher on minus off, lateness p99 (median of rounds)", "<",
-           5.0, "us"),
+           5.0, "us", why="the router link or the ROS 2 publisher's thread disturbed the loop"),
     Target("can", "motors_2.round_trip_us.p99",
-           "CAN round trip p99, 2 motors, within the reply deadline", "<", 600.0, "us"),
+           "CAN round trip p99, 2 motors, within the reply deadline", "<", 600.0, "us",
+           why=_EMULATED),
     Target("can", "motors_6.round_trip_us.p99",
-           "CAN round trip p99, 6 motors, within the reply deadline", "<", 600.0, "us"),
+           "CAN round trip p99, 6 motors, within the reply deadline", "<", 600.0, "us",
+           why=_EMULATED),
     Target("can", "motors_7_buses_2.round_trip_us.p99",
            "CAN round trip p99, 7 motors on 2 buses, within the reply deadline", "<", 600.0,
-           "us"),
+           "us", why=_EMULATED),
     *(target
       for case, what in (("mit_2", "2 MIT motors"), ("mit_7_buses_2", "7 MIT motors on 2 buses"),
                          ("cia402_2", "2 CiA 402 axes"))
       for target in (
           Target("can_process", f"{case}.own_process.round_trip_us.p99",
-                 f"CAN round trip p99, {what}, motors in their own process", "<", 600.0, "us"),
+                 f"CAN round trip p99, {what}, motors in their own process", "<", 600.0, "us",
+                 why="the local bus between the processes, or the emulated motors' process, "
+                 "answered late"),
           Target("can_process", f"{case}.own_process.missed_fraction",
-                 f"CAN missed replies, {what}, motors in their own process", "<", 0.001),
+                 f"CAN missed replies, {what}, motors in their own process", "<", 0.001,
+                 why="replies missed their tick's deadline on the local bus"),
       )),
     Target("tick_cost_7", "runtime_per_tick_us",
-           "runtime's own work per tick, 7 joints (null driver)", "<", 15.0, "us"),
+           "runtime's own work per tick, 7 joints (null driver)", "<", 15.0, "us",
+           why=_OWN_WORK),
     Target("lockstep_7", "ratio_vs_bare_impedance",
-           "lockstep ticks/s against bare PyBullet with the impedance law, 7 joints", ">=", 0.5),
+           "lockstep ticks/s against bare PyBullet with the impedance law, 7 joints", ">=", 0.5,
+           why="the sim driver's tick around PyBullet grew: a regression"),
     Target("learning_update_7", "update_s",
-           "learning update between trials, 7 joints, 10 s at 1 kHz", "<", 1.0, "s"),
+           "learning update between trials, 7 joints, 10 s at 1 kHz", "<", 1.0, "s",
+           why="the learning update grew (the URDF model's inverse dynamics is most of it)"),
 )
+
+BUSY = 1.0
+"""A host whose load average was above this many runnable tasks per CPU while a section ran was
+busy with other work: a figure that missed there says so rather than blame malc."""
 
 
 def _lookup(results: dict[str, Any], section: str, key: str) -> float | None:
@@ -138,19 +165,30 @@ def _lookup(results: dict[str, Any], section: str, key: str) -> float | None:
 
 
 def verdicts(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each target of ``TARGETS`` whose section ran: the figure, its value, met or not, why."""
+    """Each target of ``TARGETS`` whose section ran: the figure, its value, met or not, and for
+    one not met who missed it, ``blame`` (``host`` or ``malc``), and why in one line."""
     found = []
+    host = results.get("host", {})
+    cpus = int(host.get("cpus") or os.cpu_count() or 1)
     for target in TARGETS:
         value = _lookup(results, target.section, target.key)
         if value is None:
             continue
         met = target.met(value)
-        note = ""
+        note, blame = "", None
+        load = host.get("load", {}).get(target.section)
         if not met and target.bare_key is not None:
             bare = _lookup(results, target.section, target.bare_key)
             if bare is not None and not target.met(bare):
                 note = (f"the bare loop, which does nothing, misses it too ({bare:.4g}"
                         f"{' ' + target.unit if target.unit else ''}): the host's stalls")
+                blame = "host"
+        if not met and blame is None and load is not None and load > BUSY * cpus:
+            note = (f"the host was busy: load average {load:.1f} on {cpus} CPUs while it ran "
+                    f"(other work took the CPU); measure again on a quiet host")
+            blame = "host"
+        if not met and blame is None:
+            note, blame = target.why, "malc"
         found.append({
             "section": target.section,
             "key": target.key,
@@ -159,6 +197,7 @@ def verdicts(results: dict[str, Any]) -> list[dict[str, Any]]:
             "unit": target.unit,
             "value": value,
             "met": met,
+            "blame": blame,
             "note": note,
         })
     return found

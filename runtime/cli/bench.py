@@ -10,19 +10,23 @@ the packaged 7-joint arms among them.
 
 Every comparison is measured in the same run, one right after the other, so the ratios hold on
 a shared machine where absolute numbers drift. ``--quick`` runs each part for a few seconds
-(a smoke check); the default runs the real-time loop for 60 s as the README's targets state.
+(a smoke check); the default runs the real-time loop for 60 s as the targets state
+(runtime/bench/BENCH.md).
 ``--section NAME`` (repeatable) runs only the sections named.
 
 After the sections come the verdicts: every figure with a target (``runtime.bench.suite.TARGETS``),
-its value, and whether it met the target; a real-time figure that misses says whether the bare
-loop beside it missed too (the host, not malc). ``--json`` prints one object with every number
-and a ``verdicts`` list. Exit 0 once the measurements ran: a missed target is a finding, not a
+its value, and whether it met the target; then every figure not met on a line of its own, saying
+who missed it and why: the host (the bare loop beside a real-time figure missed too, or the load
+average was above the CPUs while its section ran) or malc (what in malc sets that figure).
+``--json`` prints one object with every number, the host's CPUs and load per section, and a
+``verdicts`` list. Exit 0 once the measurements ran: a missed target is a finding, not a
 failure of the command.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any
 
@@ -62,12 +66,17 @@ def main(args: argparse.Namespace) -> int:
 
         raise BadInput(f"--section: no section {unknown[0]!r} (known: {', '.join(sections)})")
     results: dict[str, Any] = {"quick": bool(args.quick)}
+    host: dict[str, Any] = {"cpus": len(os.sched_getaffinity(0)), "load": {}}
     for name in chosen:
         run = sections[name]
         print(f"malc bench: {name} ...", file=sys.stderr, flush=True)
+        before = os.getloadavg()[0]
         results[name] = run()
+        # The busier of the section's ends (a 1-minute average lags the load it measures).
+        host["load"][name] = max(before, os.getloadavg()[0])
         if not args.json:
             print(format_section(name, results[name]), flush=True)
+    results["host"] = host
     results["verdicts"] = bench.verdicts(results)
     if args.json:
         print(orjson.dumps(results, option=orjson.OPT_SERIALIZE_NUMPY, default=float).decode())
@@ -105,14 +114,20 @@ def _soak(args: argparse.Namespace) -> int:
 
 
 def format_verdicts(verdicts: list[dict[str, Any]]) -> str:
-    """The targets as a table: figure, target, measured value, met or not met and why."""
+    """The targets as a table: figure, target, measured value, met or not met; then each one
+    not met on a line of its own: who missed it (the host or malc) and why."""
     width = max(len(v["figure"]) for v in verdicts) if verdicts else 10
     lines = ["verdicts:", f"  {'figure':<{width}}  {'target':>12}  {'measured':>12}  verdict"]
+    missed = [v for v in verdicts if not v["met"]]
     for v in verdicts:
         unit = f" {v['unit']}" if v["unit"] else ""
-        verdict = "met" if v["met"] else "NOT MET" + (f": {v['note']}" if v["note"] else "")
+        verdict = "met" if v["met"] else f"NOT MET ({v.get('blame') or 'malc'})"
         lines.append(f"  {v['figure']:<{width}}  {v['target'] + unit:>12}  "
                      f"{_fmt(v['value']) + unit:>12}  {verdict}")
+    lines.append(f"{len(verdicts) - len(missed)} of {len(verdicts)} met"
+                 + (":" if missed else ""))
+    for v in missed:
+        lines.append(f"  NOT MET ({v.get('blame') or 'malc'}): {v['figure']}: {v['note']}")
     return "\n".join(lines)
 
 
