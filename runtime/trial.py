@@ -449,6 +449,14 @@ class Brake:
             "note": self.note,
         }
 
+    def outcome(self) -> str:
+        """How the arm ended, in a few words for a trial's or a run's last line: ``braked to
+        rest``, ``damped to rest``, or ``released NOT at rest after 3.00 s``."""
+        kind = "damped" if self.damped else "braked"
+        if self.at_rest:
+            return f"{kind} to rest"
+        return f"{kind}, released NOT at rest after {self.duration_s:.2f} s"
+
     def describe(self) -> str:
         known = [v for v in self.speed_released if v is not None]
         fastest = f"{max(known):.3g} rad/s" if known else "unknown"

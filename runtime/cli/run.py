@@ -25,7 +25,13 @@ from drivers import get_driver
 from drivers.base import DriverState
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import check_lockstep_buses
-from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.control.loop import (
+    ESCALATE_AT_SIGNALS,
+    LockstepClock,
+    Loop,
+    RealTimeClock,
+    StopFlag,
+)
 from runtime.control.preflight import TaskRefused, preflight
 from runtime.control.sequencer import RunResult, Sequencer
 from runtime.errors import (
@@ -38,7 +44,7 @@ from runtime.errors import (
 )
 from runtime.learning.guard import Decision
 from runtime.logs.folder import RunFolderLock
-from runtime.trial import ABSENT, TrialSummary
+from runtime.trial import ABSENT, Brake, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.base import Driver
@@ -140,6 +146,7 @@ class Progress:
         self.stop: StopFlag | None = None
         self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
         self.trials = 0  # trials reported so far
+        self.stops: list[Brake] = []  # the sequencer's account of each stop (Sequencer.stops)
         self.fault_told = False
         self._overruns_explained = False
 
@@ -226,7 +233,9 @@ class Progress:
         elif summary.aborted and self.stop:
             tick = summary.abort_tick
             at = f" at tick {tick}" if tick not in (None, ABSENT) else ""
-            line += f"  {self.stop.reason}{at}: braked to rest, not learned from"
+            # The trial's own stop (logged before its summary): how the arm really ended.
+            how = self.stops[-1].outcome() if self.stops else "stopped"
+            line += f"  {self.stop.reason}{at}: {how}, not learned from"
         elif summary.aborted:
             line += f"  aborted: {summary.abort_reason}"
         self._say(line)
@@ -271,7 +280,9 @@ class Progress:
                           f"logs in {log_dir}")
             return exit_code
         if exit_code == EXIT_INTERRUPTED:
-            verdict = f"{reason or 'stopped'}: the arm was braked to rest"
+            # The run's last stop is the one before the motors were let go.
+            how = f"the arm was {self.stops[-1].outcome()}" if self.stops else "the arm stopped"
+            verdict = f"{reason or 'stopped'}: {how}"
             why = ""
         else:
             verdict = {
@@ -292,9 +303,31 @@ def _trials(n: int) -> str:
 def install_signal_handlers(stop: StopFlag) -> None:
     def handler(signum: int, frame: object) -> None:
         stop.set(f"stopped by {signal.Signals(signum).name}", signum)
+        acknowledge(signal.Signals(signum).name, stop.signals)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def acknowledge(name: str, count: int) -> None:
+    """Say at once that signal number ``count`` of the run was heard, and what it does.
+
+    Written with ``os.write``: a handler runs between two bytecodes of the main thread, maybe
+    inside a ``print`` of its own, which a buffered write would enter again."""
+    if count == 1:
+        text = ("stopping: the trial ends at the next tick and the arm is braked to rest "
+                f"({ESCALATE_AT_SIGNALS - 1} more signals: a damped stop instead)")
+    elif count < ESCALATE_AT_SIGNALS:
+        text = f"counted ({count}): the brake goes on to rest"
+    elif count == ESCALATE_AT_SIGNALS:
+        text = (f"counted ({count}): immediate damped stop; the arm is no longer held against "
+                "gravity")
+    else:
+        text = f"counted ({count}): the damped stop goes on, to rest or its time bound"
+    try:
+        os.write(2, f"malc: {name}: {text}\n".encode())
+    except OSError:
+        pass  # stderr's reader has gone: the stop goes on regardless
 
 
 def main(args: argparse.Namespace) -> int:
@@ -425,6 +458,7 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         on_notice=progress.notice,
         guard=guard,
     )
+    progress.stops = sequencer.stops
     if resume is not None:
         check_resume(resume[0], sequencer, desired)
         # The next plan is decided as the run would have decided it (the guard's watch replayed

@@ -100,6 +100,7 @@ class Sequencer:
         self.status = status
         self.on_trial = on_trial or (lambda summary: None)
         self.on_notice = on_notice or (lambda text: print(f"malc: {text}", file=sys.stderr))
+        self.stops: list[Brake] = []  # every stop of this run so far, in order (how it went)
         limits = driver.limits
         self.safety = SafetyMonitor(
             limits,
@@ -170,6 +171,7 @@ class Sequencer:
 
     def _log_stop(self, phase: str, brake: Brake) -> None:
         """The stop goes to ``run.json``; a release that was not at rest is said at once."""
+        self.stops.append(brake)
         if not brake.at_rest or brake.damped:
             self.on_notice(brake.describe())
         if self.logger is not None:

@@ -82,13 +82,14 @@ class Outcome:
 
 def run_probe(tmp_path: Path, config: Path, *args: str, probe: dict | None = None,
               wrapper: tuple[str, ...] = (), logs: Path | None = None, fast: bool = True,
-              timeout: float = 600) -> Outcome:
+              timeout: float = 600, json: bool = True) -> Outcome:
     logs = logs or tmp_path / "logs"
     report = tmp_path / f"report-{uuid.uuid4().hex[:6]}.json"
     env = {**os.environ, "MALC_PROBE": orjson.dumps(probe or {}).decode()}
     done = subprocess.run(
         [*wrapper, sys.executable, str(PROBE), str(report), "run", str(config), "--no-status",
-         "--json", "--logs", str(logs), *(["--fast"] if fast else []), *args],
+         *(["--json"] if json else []), "--logs", str(logs), *(["--fast"] if fast else []),
+         *args],
         capture_output=True, text=True, timeout=timeout, env=env,
     )
     lines = [orjson.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
@@ -155,6 +156,44 @@ def test_a_third_signal_turns_the_brake_into_a_damped_stop(tmp_path):
     released = max(out.released_speeds())
     assert released < max(REST, max(stops[-1]["speed_released"]) + 0.01)
     assert "damped stop" in out.stderr
+
+
+@pytest.mark.parametrize("signals", [1, 2, 3, 4])
+def test_each_signal_is_acknowledged_and_the_stop_lines_agree(tmp_path, signals):
+    """What a person pressing Ctrl-C reads: each signal acknowledged at once, and the trial's
+    line and the run's last line saying how the arm really ended (never "braked to rest" for a
+    stop that let the arm go moving)."""
+    spec = {"phase": "trial", "after": 500, "count": signals, "gap": 20}
+    out = run_probe(tmp_path, config_file(tmp_path, "sim"), probe={"signals": spec}, json=False)
+    assert out.code == 130, out.stderr
+    lines = out.stderr.splitlines()
+    heard = [line for line in lines if line.startswith("malc: SIGINT: ")]
+    expected = [
+        "malc: SIGINT: stopping: the trial ends at the next tick and the arm is braked to rest "
+        "(2 more signals: a damped stop instead)",
+        "malc: SIGINT: counted (2): the brake goes on to rest",
+        "malc: SIGINT: counted (3): immediate damped stop; the arm is no longer held against "
+        "gravity",
+        "malc: SIGINT: counted (4): the damped stop goes on, to rest or its time bound",
+    ]
+    assert heard == expected[:signals]
+    stops = out.run_json()["stops"]
+    trial_stop, last_stop = stops[0], stops[-1]
+    (trial_line,) = [line for line in lines if line.startswith("trial   0")]
+    (last_line,) = [line for line in lines if line.startswith("malc: stopped by SIGINT")]
+
+    def outcome(stop: dict) -> str:
+        kind = "damped" if stop["damped"] else "braked"
+        if stop["at_rest"]:
+            return f"{kind} to rest"
+        return f"{kind}, released NOT at rest after {stop['duration_s']:.2f} s"
+
+    assert trial_line.endswith(f": {outcome(trial_stop)}, not learned from"), trial_line
+    assert last_line.endswith(f"the arm was {outcome(last_stop)}"), last_line
+    assert trial_stop["damped"] == (signals >= 3)
+    for stop in stops:
+        if not stop["at_rest"]:
+            assert "braked to rest" not in out.stderr.replace("is braked to rest (", "")
 
 
 # -- driver faults on the CAN motors ------------------------------------------------------------

@@ -13,7 +13,7 @@ import pytest
 from drivers.can.config import CanBusConfig, MitCanConfig
 from drivers.can.driver import open_checks
 from runtime.config import config_from_dict
-from tests.helpers.can import can_config, malc_run
+from tests.helpers.can_runs import can_config, malc_run
 
 
 def mit_can_keys(cls: type = MitCanConfig) -> set[str]:
