@@ -281,9 +281,8 @@ class Progress:
             return exit_code
         if exit_code == EXIT_INTERRUPTED:
             # The run's last stop is the one before the motors were let go.
-            how = f"the arm was {self.stops[-1].outcome()}" if self.stops else "the arm stopped"
-            verdict = f"{reason or 'stopped'}: {how}"
-            why = ""
+            verdict = reason or "stopped"
+            why = f": the arm was {self.stops[-1].outcome()}" if self.stops else ""
         else:
             verdict = {
                 0: "converged" if result.converged else "done",

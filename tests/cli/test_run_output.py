@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from runtime.cli.run import Progress
 from runtime.config import load_config
 from runtime.control.loop import StopFlag
 from runtime.control.sequencer import RunResult
-from runtime.trial import TrialSummary
+from runtime.trial import Brake, TrialSummary
 
 
 def summary(trial=0, errors=(0.05, 0.02), **changes):
@@ -81,16 +82,43 @@ def test_a_signal_stop_reads_as_a_stop_and_an_abort_as_an_abort(capsys):
     progress.trial(summary(0, aborted=True, abort_reason="tick 17: torque limit on elbow",
                            abort_tick=17))
     stop.set("stopped by SIGINT", signal.SIGINT)
+    progress.stops.append(brake(at_rest=True))  # the trial's stop, logged before its summary
     progress.trial(summary(1, aborted=True, abort_reason="tick 523: stopped by SIGINT",
                            abort_tick=523))
     aborted, stopped = capsys.readouterr().err.splitlines()
     assert aborted.endswith("  aborted: tick 17: torque limit on elbow")
     assert stopped.endswith("  stopped by SIGINT at tick 523: braked to rest, not learned from")
     assert "ABORTED" not in aborted + stopped
+    progress.stops.append(brake(at_rest=True))  # the end of the run's
     code = progress.done(RunResult(130, 2, False, [], "stopped by SIGINT"), "r", "logs/r")
     assert code == 130
     assert capsys.readouterr().err == (
-        "malc: stopped by SIGINT: the arm was braked to rest after 2 trials; logs in logs/r\n")
+        "malc: stopped by SIGINT after 2 trials: the arm was braked to rest; logs in logs/r\n")
+
+
+def brake(*, at_rest: bool, damped: bool = False) -> Brake:
+    return Brake(why="stopped by SIGINT", ticks=3000, duration_s=3.0, speed_before=[1.0, 1.0],
+                 speed_released=[0.0, 0.3], position_released=[0.1, 0.2], at_rest=at_rest,
+                 damped=damped)
+
+
+@pytest.mark.parametrize(("at_rest", "damped", "said"), [
+    (True, False, "braked to rest"),
+    (True, True, "damped to rest"),
+    (False, False, "braked, released NOT at rest after 3.00 s"),
+    (False, True, "damped, released NOT at rest after 3.00 s"),
+])
+def test_a_stopped_trial_and_the_run_say_how_the_arm_ended(capsys, at_rest, damped, said):
+    progress, stop = started("lockstep")
+    capsys.readouterr()
+    stop.set("stopped by SIGINT", signal.SIGINT)
+    progress.stops.append(brake(at_rest=at_rest, damped=damped))
+    progress.trial(summary(0, aborted=True, abort_reason="tick 40: stopped by SIGINT",
+                           abort_tick=40))
+    progress.done(RunResult(130, 1, False, [], "stopped by SIGINT"), "r", "logs/r")
+    trial, last = capsys.readouterr().err.splitlines()
+    assert trial.endswith(f"  stopped by SIGINT at tick 40: {said}, not learned from")
+    assert last == f"malc: stopped by SIGINT after 1 trial: the arm was {said}; logs in logs/r"
 
 
 def run_in_shell(command: str, tmp_path: Path) -> tuple[int, str, str]:
@@ -177,5 +205,5 @@ def test_a_signal_stop_in_real_time_says_stopped_not_aborted(tmp_path):
             process.wait()
     assert process.returncode == 130, stderr
     assert "ABORTED" not in stderr and "aborted" not in stderr
-    assert stderr.splitlines()[-1].startswith(
-        "malc: stopped by SIGINT: the arm was braked to rest after ")
+    assert re.fullmatch(r"malc: stopped by SIGINT after \d+ trials?: the arm was braked to rest; "
+                        r"logs in \S+", stderr.splitlines()[-1]), stderr

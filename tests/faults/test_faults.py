@@ -189,7 +189,8 @@ def test_each_signal_is_acknowledged_and_the_stop_lines_agree(tmp_path, signals)
         return f"{kind}, released NOT at rest after {stop['duration_s']:.2f} s"
 
     assert trial_line.endswith(f": {outcome(trial_stop)}, not learned from"), trial_line
-    assert last_line.endswith(f"the arm was {outcome(last_stop)}"), last_line
+    assert re.fullmatch(rf"malc: stopped by SIGINT after 1 trial: the arm was "
+                        rf"{re.escape(outcome(last_stop))}; logs in \S+", last_line), last_line
     assert trial_stop["damped"] == (signals >= 3)
     for stop in stops:
         if not stop["at_rest"]:
