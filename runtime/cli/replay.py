@@ -317,6 +317,7 @@ def plots(
     tolerance: float | None = None,
     torque_limit: list[float] | None = None,
     realtime: bool = True,
+    run_id: str = "",
 ) -> list[Path]:
     """The run's figures, written as PNG into ``folder``; returns the paths written.
 
@@ -329,8 +330,15 @@ def plots(
       clock never waits, so its lateness is zero by construction).
 
     Trials are coloured along one sequential colour map, the first light and the last dark,
-    with a colour bar; ``tolerance`` is in rad, ``torque_limit`` per joint in N m.
+    with a colour bar; ``tolerance`` is in rad, ``torque_limit`` per joint in N m. Every title
+    names the run (``run_id``), so a figure taken out of its folder still says what it shows;
+    log axes carry enough labelled ticks to read a value off (``readable_log_ticks``).
     """
+    from runtime.paper.figures import readable_log_ticks
+
+    def titled(text: str) -> str:
+        return f"run {run_id}: {text}" if run_id else text
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -367,7 +375,7 @@ def plots(
     def joint_panels(title: str) -> tuple[Any, Any]:
         fig, axes = plt.subplots(n, 1, figsize=(9, 2.4 * n + 0.8), sharex=True, squeeze=False,
                                  layout="constrained")
-        fig.suptitle(title)
+        fig.suptitle(titled(title))
         axes[-1, 0].set_xlabel("t (s)")
         return fig, axes[:, 0]
 
@@ -426,7 +434,8 @@ def plots(
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel("max |qD - q| over the trial (deg)")
-    ax.set_title("Maximum tracking error per trial")
+    ax.set_title(titled("Maximum tracking error per trial"))
+    readable_log_ticks(ax.yaxis)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=9)
     written.append(_save(fig, folder / "error_per_trial.png"))
@@ -448,7 +457,9 @@ def plots(
                        label=f"one period, {period_us:g} us: overruns beyond it: {over}")
         ax.set_xlabel(f"lateness after the tick's deadline (us; {floor:g} and less at {floor:g})")
         ax.set_ylabel("ticks")
-        ax.set_title(f"Loop lateness over {late.size} ticks")
+        ax.set_title(titled(f"Loop lateness over {late.size} ticks"))
+        readable_log_ticks(ax.xaxis)
+        readable_log_ticks(ax.yaxis)
         ax.legend(fontsize=9)
         written.append(_save(fig, folder / "lateness.png"))
     return written
@@ -524,7 +535,7 @@ def main(args: argparse.Namespace) -> int:
         figures = plots(
             trials, joint_names, Path(args.plots), tolerance=tolerance,
             torque_limit=list(config.arm.limits.torque) if config is not None else None,
-            realtime=realtime,
+            realtime=realtime, run_id=str(run_id),
         )
     exit_code = EXIT_OK if verification is None or verification.ok else EXIT_NOT_CONVERGED
 

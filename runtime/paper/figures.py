@@ -100,7 +100,7 @@ def write_figures(results: list[ExampleResult], folder: str | Path) -> list[Path
 
 def _error_figure(results: list[ExampleResult], folder: Path, plt: Any) -> Path:
     """Max |e| per iteration: one panel per example, every law and component, the tolerance."""
-    from matplotlib.ticker import MaxNLocator, NullFormatter
+    from matplotlib.ticker import MaxNLocator
 
     examples = sorted({r.example for r in results})
     fig, axes = plt.subplots(1, len(examples), figsize=(6.5 * len(examples), 4.6),
@@ -117,7 +117,7 @@ def _error_figure(results: list[ExampleResult], folder: Path, plt: Any) -> Path:
         ax.axhline(shown[0].tolerance, color="crimson", ls="--", lw=1.2,
                    label=tolerance_label(shown[0]))
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
-        ax.yaxis.set_minor_formatter(NullFormatter())  # decades only: 4x10^-1 labels clutter
+        readable_log_ticks(ax.yaxis)
         ax.set_xlabel("iteration k")
         unit = " (rad)" if example == 2 else ""
         ax.set_ylabel(f"max over t of |e_k(t)|{unit}")
@@ -125,6 +125,26 @@ def _error_figure(results: list[ExampleResult], folder: Path, plt: Any) -> Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=LEGEND_SIZE)
     return _save(fig, folder / ERROR_FIGURE, plt)
+
+
+def readable_log_ticks(axis: Any) -> None:
+    """Label a logarithmic ``axis`` (``ax.yaxis``) so that a narrow range still reads: 1, 2, 5
+    in every decade when it spans a few, more steps within one decade, the decades alone when
+    it spans many; plain numbers (``0.05``, not ``5x10^-2``). Call it once the data is drawn:
+    the range decides."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    lo, hi = sorted(abs(float(v)) for v in axis.get_view_interval())
+    decades = math.log10(hi / lo) if lo > 0 and hi > 0 else 10.0
+    if decades > 4:
+        subs: tuple[float, ...] = (1.0,)
+    elif decades > 1.2:
+        subs = (1.0, 2.0, 5.0)
+    else:
+        subs = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.0)
+    axis.set_major_locator(LogLocator(base=10, subs=subs))
+    axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    axis.set_minor_formatter(NullFormatter())
 
 
 def _save(fig: Any, path: Path, plt: Any) -> Path:

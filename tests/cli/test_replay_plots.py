@@ -48,11 +48,22 @@ def figures(monkeypatch):
             "lines": [ax.get_lines() and [(ln.get_color(), ln.get_label(), ln.get_ydata())
                                           for ln in ax.get_lines()] for ax in axes],
             "colorbars": [ax.get_ylabel() for ax in bars],
+            "titles": [fig.get_suptitle()] + [ax.get_title() for ax in axes],
+            "log_labels": [visible_labels(ax.yaxis) for ax in axes
+                           if ax.get_yscale() == "log"],
         }
         return original(fig, path)
 
     monkeypatch.setattr(replay, "_save", keep)
     return saved
+
+
+def visible_labels(axis) -> list[str]:
+    """The tick labels an axis shows inside its view (drawn, so the locator has run)."""
+    axis.axes.figure.canvas.draw()
+    lo, hi = sorted(axis.get_view_interval())
+    return [tick.label1.get_text() for tick in axis.get_major_ticks()
+            if tick.label1.get_text() and lo <= tick.get_loc() <= hi]
 
 
 def luminance(color) -> float:
@@ -133,3 +144,32 @@ def test_a_folder_of_runs_replays_its_newest_run(run_dir, tmp_path):
     assert result.returncode == 0, result.stderr
     assert result.stderr == f"malc replay: {newer} (the newest run in {runs})\n"
     assert result.stdout.startswith(f"run {run_dir.name}: 4 trial(s) in {newer}")
+
+
+def test_every_title_names_the_run_and_log_axes_read(run_dir, tmp_path, figures):
+    run = read_run(run_dir)
+    replay.plots(run.trials, ["shoulder", "elbow"], tmp_path, tolerance=math.radians(0.01),
+                 realtime=True, run_id="20261215-005758-arm1")
+    for name, fig in figures.items():
+        assert any(t.startswith("run 20261215-005758-arm1: ") for t in fig["titles"]), name
+    # Four trials from 3.6 to 0.08 deg: under two decades, several labelled ticks, plain numbers.
+    (labels,) = figures["error_per_trial.png"]["log_labels"]
+    assert len(labels) >= 3, labels
+    assert all("^" not in label and "times" not in label for label in labels), labels
+    values = [float(label) for label in labels]
+    assert values == sorted(values)
+
+
+@pytest.mark.parametrize(("low", "high", "at_least"), [(0.4, 3.0, 3), (0.02, 4.0, 4),
+                                                       (1e-6, 10.0, 4)])
+def test_a_log_axis_of_any_span_has_several_labels(low, high, at_least):
+    import matplotlib.pyplot as plt
+
+    from runtime.paper.figures import readable_log_ticks
+
+    fig, ax = plt.subplots()
+    ax.semilogy([0, 1], [low, high])
+    readable_log_ticks(ax.yaxis)
+    labels = visible_labels(ax.yaxis)
+    plt.close(fig)
+    assert len(labels) >= at_least, labels
