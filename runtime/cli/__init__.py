@@ -14,6 +14,7 @@ import signal
 import sys
 import textwrap
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 from runtime import __version__
@@ -51,20 +52,32 @@ start here:
 """
 
 RUN_EPILOG = """\
-CONFIG is a TOML file or a packaged config: default, paper-example-2, waypoints,
-can-emulated. Progress goes to stderr: a header line (arm, joints, driver, clock,
-log folder), then a line per trial with the max tracking error per joint in degrees.
-With --json, stdout carries one JSON object per trial (the malc.TrialSummary fields:
-errors in rad, times in ns) and a last one for the run.
+CONFIG is a TOML file or a packaged config: {packaged}.
+Progress goes to stderr: a header line (arm, joints, driver, clock, log folder),
+then a line per trial with the max tracking error per joint in degrees. With --json,
+stdout carries one JSON object per trial (the malc.TrialSummary fields: errors in
+rad, times in ns) and a last one for the run.
 
 examples:
   malc run                               the default arm in real time at 1 kHz
   malc run --fast --no-status            lockstep (deterministic), no Zenoh status
-  malc run paper-example-2 --fast        the paper's own setting: 19 trials
+  malc run paper-example-2 --fast        the paper's own setting: 26 trials
   malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
   malc run --resume logs/<run_id>        continue a stopped or killed run
 
 """ + EXIT_CODES
+
+
+def run_epilog() -> str:
+    """``malc run --help``'s epilog, naming every packaged config that describes an arm (the
+    package's own list: ``paper-example-1`` is a linear plant, for ``malc check``)."""
+    # The folder itself, not runtime.config.packaged_configs: building the parser imports
+    # nothing heavy (``malc -V`` answers at once).
+    folder = Path(__file__).resolve().parent.parent / "config" / "packaged"
+    names = sorted(p.stem for p in folder.glob("*.toml") if p.stem != "paper-example-1")
+    listed = textwrap.fill(", ".join(names), width=80, break_on_hyphens=False,
+                           initial_indent=" " * len("CONFIG is a TOML file or a packaged config: "))
+    return RUN_EPILOG.format(packaged=listed.strip())
 
 
 def _wrap(text: str) -> str:
@@ -84,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Learn the task on an arm: reset, settle, play a trial, learn, repeat "
             "until the max tracking error is within learning.tolerance_deg on every joint."
         ),
-        epilog=RUN_EPILOG,
+        epilog=run_epilog(),
     )
     run.add_argument("config", nargs="?", metavar="CONFIG",
                      help="TOML file or packaged config name (default: default)")
