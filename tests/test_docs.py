@@ -19,7 +19,8 @@ DOCUMENT = re.compile(r"(?<![\w/.-])((?:\.\.?/)*(?:[\w-]+/)*[\w-]+\.md)\b")
 #: A markdown link's target.
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 DOCUMENTS = ["README.md", "runtime/DESIGN.md", "runtime/FACTS.md", "runtime/paper/PAPER.md",
-             "drivers/FACTS.md", "drivers/can/PROTOCOL.md", "drivers/can/localbus/LOCAL_BUS.md"]
+             "drivers/FACTS.md", "drivers/can/PROTOCOL.md", "drivers/can/localbus/LOCAL_BUS.md",
+             "CHANGELOG.md"]
 
 
 def tree_files() -> list[Path]:
@@ -103,3 +104,14 @@ def test_the_readme_names_the_paper():
     readme = " ".join((ROOT / "README.md").read_text().split())
     assert ("A model algorithmic learning method for continuous-path control of a robot "
             "manipulator") in readme
+
+
+def test_the_changelog_starts_at_the_packages_version():
+    from runtime import __version__
+
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert declared == __version__
+    versions = re.findall(r"^## (\S+)", (ROOT / "CHANGELOG.md").read_text(), re.M)
+    assert versions[0] == declared, "the changelog's newest entry is the package's version"
+    assert versions == sorted(versions, key=lambda v: tuple(map(int, v.split("."))),
+                              reverse=True)
