@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import shutil
-import socket
 import subprocess
 import sys
 import tomllib
@@ -29,6 +27,7 @@ from pathlib import Path
 import pytest
 
 from runtime.errors import EXIT_SAFETY
+from tests.helpers.guides import port_free, private_network
 from tests.helpers.malc import ROOT
 
 README = (ROOT / "README.md").read_text()
@@ -79,31 +78,6 @@ def test_the_tour_uses_the_template_and_a_venv_it_activates():
     assert any(c.startswith("malc monitor --once") for c in commands)
     # Nothing in the tour needs hardware, vcan or a value the reader must fill in.
     assert not any("<" in c or "vcan" in c or "socketcan" in c for c in commands)
-
-
-def private_network() -> list[str] | None:
-    """A command prefix that runs in a network namespace with its own loopback, or None.
-
-    ``unshare -n`` where the user may (root keeps its right to ask for SCHED_FIFO there), else
-    ``unshare -rn``, a user namespace too (the real-time loop then runs with normal scheduling).
-    """
-    if not (shutil.which("unshare") and shutil.which("ip")):
-        return None
-    for prefix in (["unshare", "-n"], ["unshare", "-rn"]):
-        probe = subprocess.run([*prefix, "ip", "link", "set", "lo", "up"], capture_output=True,
-                               timeout=30)
-        if probe.returncode == 0:
-            return prefix
-    return None
-
-
-def port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def test_the_tour_runs_as_printed(tmp_path):
