@@ -18,9 +18,6 @@ SKIP = {".git", ".venv", "logs", "__pycache__", ".pytest_cache", ".ruff_cache", 
 DOCUMENT = re.compile(r"(?<![\w/.-])((?:\.\.?/)*(?:[\w-]+/)*[\w-]+\.md)\b")
 #: A markdown link's target.
 LINK = re.compile(r"\]\(([^)\s]+)\)")
-DOCUMENTS = ["README.md", "runtime/DESIGN.md", "runtime/FACTS.md", "runtime/paper/PAPER.md",
-             "drivers/FACTS.md", "drivers/can/PROTOCOL.md", "drivers/can/localbus/LOCAL_BUS.md",
-             "CHANGELOG.md"]
 
 
 def tree_files() -> list[Path]:
@@ -37,6 +34,10 @@ def tree_files() -> list[Path]:
 
 
 FILES = tree_files()
+#: Every document of the repository: README.md first, then each markdown file of the tree.
+DOCUMENTS = ["README.md"] + sorted(
+    path.relative_to(ROOT).as_posix() for path, _ in FILES
+    if path.suffix == ".md" and path != ROOT / "README.md")
 
 
 def resolves(name: str, where: Path) -> bool:
@@ -115,3 +116,34 @@ def test_the_changelog_starts_at_the_packages_version():
     assert versions[0] == declared, "the changelog's newest entry is the package's version"
     assert versions == sorted(versions, key=lambda v: tuple(map(int, v.split("."))),
                               reverse=True)
+
+
+#: Words of how the project was made, not of what it is: no document says them.
+PROCESS_WORDS = re.compile(r"\b(this stop|an earlier stop|the last round|session)\b", re.I)
+
+
+@pytest.mark.parametrize("document", DOCUMENTS)
+def test_no_document_speaks_of_how_it_was_made(document):
+    # Code spans name code (`runtime/status/session.py`), not how the project was made.
+    text = re.sub(r"`[^`]*`", "", (ROOT / document).read_text())
+    found = [f"{document}:{text[: m.start()].count(chr(10)) + 1}: {m.group(0)}"
+             for m in PROCESS_WORDS.finditer(text)]
+    assert found == []
+
+
+def test_the_readme_guides_in_a_few_hundred_lines():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) < 400, len(lines)
+    headings = [line for line in lines if line.startswith("## ")]
+    assert headings[:3] == ["## Set-up", "## A short tour", "## Your own arm"]
+    assert headings[-1] == "## Where to go next"
+
+
+def test_the_readme_s_exit_codes_are_the_codes():
+    from runtime import errors
+
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
+    codes = [int(c) for c in re.findall(r"^\| (\d+) \|", table, re.M)]
+    assert codes == [errors.EXIT_OK, errors.EXIT_NOT_CONVERGED, errors.EXIT_BAD_INPUT,
+                     errors.EXIT_SAFETY, errors.EXIT_INTERRUPTED]

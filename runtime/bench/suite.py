@@ -22,7 +22,7 @@ Sections (each a function returning a dict of plain numbers):
   inverse dynamics, filter, checks) for a 10 s trial at 1 kHz on that arm, with the URDF model's
   share of it.
 
-``TARGETS`` are the figures malc promises (the README's Performance table) and ``verdicts``
+``TARGETS`` are the figures malc promises (runtime/bench/BENCH.md's table) and ``verdicts``
 judges a run's results against them. A real-time figure that misses its target is compared with
 the bare loop measured beside it: when the bare loop, which does nothing, misses it too, the
 host's stalls set the number, not malc, and the verdict says so.

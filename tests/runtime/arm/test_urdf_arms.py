@@ -239,11 +239,9 @@ def test_the_packaged_cartesian_arm_reports_its_tool_error_in_millimetres(malc, 
     assert "error mm" in table.stdout and f"{trials[1]['tool_error_mm']:.3f}" in table.stdout
 
 
-def test_the_readme_s_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
-
-    readme = (ROOT / "README.md").read_text()
-    section = readme.split("## Any URDF arm", 1)[1]
-    text = section.split("```toml\n", 1)[1].split("```", 1)[0]
+def test_the_documented_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
+    document = (ROOT / "runtime/arm/URDF.md").read_text()
+    text = document.split("```toml\n", 1)[1].split("```", 1)[0]
     lines = [line for line in text.splitlines() if line.strip() and not line.startswith("[")]
     assert len(lines) <= 12  # a dozen lines, the table headers aside
     path = tmp_path / "my-iiwa.toml"
