@@ -118,8 +118,11 @@ def test_the_changelog_starts_at_the_packages_version():
                               reverse=True)
 
 
-#: Words of how the project was made, not of what it is: no document says them.
-PROCESS_WORDS = re.compile(r"\b(this stop|an earlier stop|the last round|session)\b", re.I)
+#: Words of how the project was made, not of what it is: no document says them. ("session"
+#: alone is Zenoh's word for a connection, `zenoh.Session`: only a session of work is refused.)
+PROCESS_WORDS = re.compile(
+    r"\b(?:this|that|last|next|the last|an earlier|earlier|a previous|previous) "
+    r"(?:stop|round|session)\b", re.I)
 
 
 @pytest.mark.parametrize("document", DOCUMENTS)
