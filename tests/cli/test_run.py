@@ -197,9 +197,13 @@ def test_a_signal_stops_the_trial_safely_and_exits_130(tmp_path, signum):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        time.sleep(4.0)  # real time: the reset and part of the first trial
+        # After the header line (a loaded host takes seconds to get there): the first reset or
+        # trial, in real time.
+        header = process.stderr.readline()
+        assert header.startswith("malc run "), header
+        time.sleep(1.0)
         process.send_signal(signum)
-        stdout, stderr = process.communicate(timeout=30)
+        stdout, stderr = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()

@@ -196,9 +196,14 @@ def test_a_signal_stop_in_real_time_says_stopped_not_aborted(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        time.sleep(4.0)
+        # The header line says the run has begun (on a loaded host that takes seconds); the
+        # signal then falls in its first reset or trial, as a person's Ctrl-C would.
+        header = process.stderr.readline()
+        assert header.startswith("malc run "), header
+        time.sleep(1.0)
         process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=30)
+        _, rest = process.communicate(timeout=60)
+        stderr = header + rest
     finally:
         if process.poll() is None:
             process.kill()
