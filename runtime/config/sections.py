@@ -511,8 +511,9 @@ class StatusConfig:
         [], help="Zenoh endpoints to connect to (a router, a monitor); with listen = [] the "
         "daemon is a client of these routers (the first reachable, the next on failover)")
     zenoh_config: str = spec(
-        "", help="a Zenoh configuration file (JSON5) the session starts from: TLS, user and "
-        "password; malc's own keys (mode, endpoints, scouting, lease) override it")
+        "", path=True, help="a Zenoh configuration file (JSON5, a path relative to this file) "
+        "the session starts from: TLS, user and password; malc's own keys (mode, endpoints, "
+        "scouting, lease) override it")
     key_prefix: str = spec("malc", help="keys are <key_prefix>/<arm.name>/status, ...")
     lease_ms: int = spec(
         1000, min=100, max=600_000, unit="ms", help="a hung daemon shows as gone after this"
@@ -651,7 +652,8 @@ TEMPLATE_HEADER = """\
 # A file needs only the keys it changes; the others take malc's defaults. Units are SI (rad,
 # rad/s, N m, s) unless the comment says otherwise. "one per joint": one entry per arm.joints.
 # Only the driver section that driver.name picks is used. A relative file path (arm.urdf,
-# model.urdf, driver.sim.urdf) is relative to the folder of the file that names it.
+# model.urdf, driver.sim.urdf, status.zenoh_config, a drive's eds) is relative to the folder of
+# the file that names it.
 #
 #   malc check FILE    validate this file and its task against the limits; nothing moves
 #   malc run FILE      run it

@@ -165,12 +165,15 @@ def test_absolute_paths_and_pybullet_data_are_kept_as_written(tmp_path):
 
 
 def test_the_path_keys_are_declared_where_the_sections_are():
+    from drivers.can.cia402.config import Cia402Config
     from drivers.settings import path_keys
     from drivers.sim.config import SimConfig
     from runtime.config import RunConfig
 
     assert path_keys(SimConfig) == [("urdf",)]
-    assert path_keys(RunConfig) == [("arm", "urdf"), ("model", "urdf")]
+    assert ("eds",) in path_keys(Cia402Config)  # one drive file per joint
+    assert path_keys(RunConfig) == [("arm", "urdf"), ("model", "urdf"),
+                                    ("status", "zenoh_config")]
 
 
 # -- limits a unit mistake would produce ------------------------------------------------------
@@ -217,3 +220,31 @@ def test_a_continuous_joint_may_turn_further_and_limits_inside_the_urdfs_are_kep
                                 "position_max = [2, 0.3, 12]\n")
     limits = load_config(str(path)).arm.limits
     assert limits.position_min == [-2, 0.1, -12] and limits.position_max == [2, 0.3, 12]
+
+
+def test_a_drives_eds_files_are_relative_to_the_config_file_too(tmp_path, monkeypatch):
+    from importlib import resources
+
+    (tmp_path / "cell" / "drives").mkdir(parents=True)
+    generic = resources.files("drivers.can.cia402") / "generic-cst.eds"
+    (tmp_path / "cell" / "drives" / "joint1.eds").write_bytes(generic.read_bytes())
+    path = tmp_path / "cell" / "arm.toml"
+    path.write_text('[driver]\nname = "cia402-can"\n[driver.cia402_can]\n'
+                    'eds = ["drives/joint1.eds", ""]\n')
+    monkeypatch.chdir(tmp_path)
+    config = load_config("cell/arm.toml")
+    assert config.driver.settings.eds == [str(tmp_path / "cell" / "drives" / "joint1.eds"), ""]
+    path.write_text(path.read_text().replace("joint1.eds", "joint9.eds"))
+    with pytest.raises(ConfigError) as error:
+        load_config("cell/arm.toml")
+    assert str(error.value) == (
+        f"cell/arm.toml: driver.cia402_can.eds[0]: no such file: drives/joint9.eds (relative to "
+        f"the config file's folder, {tmp_path / 'cell'})")
+
+
+def test_a_zenoh_configuration_file_is_relative_to_the_config_file(tmp_path):
+    (tmp_path / "cell").mkdir()
+    (tmp_path / "cell" / "tls.json5").write_text("{}\n")
+    path = tmp_path / "cell" / "arm.toml"
+    path.write_text('[status]\nzenoh_config = "tls.json5"\n')
+    assert load_config(str(path)).status.zenoh_config == str(tmp_path / "cell" / "tls.json5")
