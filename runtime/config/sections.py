@@ -1073,7 +1073,9 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
             if not isinstance(inner, dict):
                 continue
             key = ".".join((where, *key_path))
-            value = inner.get(key_path[-1])
+            if key_path[-1] not in inner:
+                continue
+            value = inner[key_path[-1]]
             if isinstance(value, list):  # one file per joint (a drive's EDS)
                 inner[key_path[-1]] = [_resolved(v, base, f"{key}[{i}]")
                                        for i, v in enumerate(value)]

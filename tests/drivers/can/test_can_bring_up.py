@@ -49,30 +49,35 @@ def test_malc_config_of_a_driver_that_carries_the_gains_says_nothing_more(malc):
 
 def test_the_default_template_says_how_to_see_another_drivers_keys(malc):
     result = malc("config")
-    assert "# another driver's keys: `malc config --driver mit-can`" in result.stdout
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith("# another driver's keys: ")]
+    assert "`malc config --driver mit-can`" in line and "--driver sim`" not in line
     assert malc("config", "--driver", "warp-drive").returncode == 2
 
 
-@pytest.mark.parametrize("how", ["config", "flag"])
-def test_a_real_interface_with_the_emulator_on_is_refused(tmp_path, how):
-    if how == "config":
-        config = can_config(tmp_path, "").read_text().replace(
-            'interface = "virtual"', 'interface = "socketcan"')
-        path = tmp_path / "arm.toml"
-        path.write_text(config)
-        args = [str(path)]
-    else:
-        args = [str(can_config(tmp_path)), "--interface", "socketcan", "--channel", "can0"]
-    code, _, err = malc_run(tmp_path, *args, "--fast", json=False)
+def test_a_real_interface_with_the_emulator_on_is_refused(tmp_path):
+    config = can_config(tmp_path, "").read_text().replace(
+        'interface = "virtual"', 'interface = "socketcan"')
+    path = tmp_path / "arm.toml"
+    path.write_text(config)
+    code, _, err = malc_run(tmp_path, str(path), "--fast", json=False)
     assert code == 2
-    channel = "can0" if how == "flag" else "malc-can-emulated"
     assert err.strip().splitlines() == [
-        f"malc: error: driver.mit_can.interface: 'socketcan' names a real bus, but "
-        f"driver.mit_can.emulator = true answers with motors emulated in this process and "
-        f"sends nothing on socketcan:{channel}: set emulator = false to drive the motors "
-        f"there, or leave interface empty to emulate them"
+        "malc: error: driver.mit_can.interface: 'socketcan' names a real bus, but "
+        "driver.mit_can.emulator = true answers with motors emulated in this process and "
+        "sends nothing on socketcan:malc-can-emulated: set emulator = false to drive the motors "
+        "there, or leave interface empty to emulate them"
     ]
     assert not (tmp_path / "logs").exists()
+
+
+def test_an_interface_on_the_command_line_drives_that_bus_not_the_emulator(tmp_path):
+    # --interface names the bus to drive (the emulator goes off): here there is none to open.
+    code, lines, err = malc_run(tmp_path, str(can_config(tmp_path)), "--interface", "socketcan",
+                                "--channel", "malcnone1", "--fast")
+    assert code == 2, err
+    (line,) = err.strip().splitlines()
+    assert line.startswith("malc: error: mit-can: cannot open CAN bus socketcan:malcnone1: ")
+    assert lines == [] and not (tmp_path / "logs").exists()
 
 
 def test_a_real_channel_name_with_the_emulator_on_is_said_loudly(tmp_path):
