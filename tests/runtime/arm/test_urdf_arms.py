@@ -284,16 +284,17 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
     from runtime.bench.soak import cases_named, default_cases, soak_cases
 
     default = [case.name for case in default_cases()]
-    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "paper-example-2",
-                                      "masses+30%", "masses-30%", "friction", "payload",
-                                      "noise"])
+    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "cia402-emulated",
+                                      "paper-example-2", "masses+30%", "masses-30%", "friction",
+                                      "payload", "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
-    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-circle", "panda"]
+    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-cia402-emulated", "iiwa-circle",
+                             "panda"]
     assert [case.name for case in cases_named(["panda", "default", "panda"])] == ["panda",
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")
     assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert "--soak-case: no case 'no-such' (cases: can-emulated, default, iiwa" in result.stderr
+    assert "--soak-case: no case 'no-such' (cases: can-emulated, cia402-emulated, default, iiwa" in result.stderr
     result = malc("bench", "--soak", "--soak-case", "iiwa", "--soak-trials", "2", "--json")
     assert result.returncode == 0, result.stderr
     (case,) = json.loads(result.stdout)["soak"]
