@@ -94,9 +94,13 @@ def test_the_last_joint_is_refused_gains_the_first_could_carry_one_line_exit_two
         done = subprocess.run([sys.executable, "-m", "runtime", command[0], str(config),
                                *command[1:]], capture_output=True, text=True, timeout=300)
         assert done.returncode == 2, done.stderr
-        assert done.stderr.strip() == (
-            "malc: error: learning.kp[6]: 4000 exceeds the range of motor AK80-6 (0..500); "
-            "the protocol cannot send it")
+        line, = done.stderr.strip().splitlines()
+        # Every joint's own motor: only j7's gains (the learner's and the reset's) are refused.
+        assert line.startswith(
+            "malc: error: learning.kp[6]: 4000 exceeds the range of motor AK80-6 (0..500), "
+            "reset.kp[6]: 4000 exceeds the range of motor AK80-6 (0..500); the protocol cannot "
+            "send it"), line
+        assert "start from a config made for these motors: malc config can-emulated" in line
     assert not (tmp_path / "l").exists() or not any((tmp_path / "l").iterdir())
 
 
@@ -165,7 +169,8 @@ def test_each_refusal_names_its_key_value_motor_and_range(path, j, value, says):
     node[key] = [*node[key][:j], value, *node[key][j + 1:]]
     with pytest.raises(ConfigError) as refused:
         build_driver(config_from_dict(data))
-    assert str(refused.value) == says
+    assert str(refused.value).startswith(says)  # then the motor models' key and what to do
+    assert str(refused.value).count("exceeds") == 1
 
 
 def test_a_driver_that_drives_another_number_of_joints_is_refused(monkeypatch):
