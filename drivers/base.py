@@ -38,6 +38,7 @@ import enum
 import math
 import warnings
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
@@ -178,6 +179,12 @@ class Driver(ABC):
     #: (a ``drivers.can.framelog.FrameLog``) before ``open``. The CAN drivers can.
     records_frames: ClassVar[bool] = False
     frame_log: Any = None
+    #: A packaged config whose gains this driver's hardware carries, for the error that refuses
+    #: gains it cannot (``malc config <starting_config>``); "" for none.
+    starting_config: ClassVar[str] = ""
+    #: The driver whose table describes the arm behind this driver's emulated hardware (the CAN
+    #: drivers' emulated motors move a simulated arm of ``[driver.sim]``); "" for none.
+    emulated_arm: ClassVar[str] = ""
 
     @property
     def bus_name(self) -> str:
@@ -209,6 +216,28 @@ class Driver(ABC):
         """Build the driver from its own settings (an instance of ``settings_type``, or None)
         and the arm; no I/O yet. Settings the driver cannot use are a ``ConfigError`` naming the
         key (``driver.<table>.<key>: ...``)."""
+
+    @classmethod
+    def prepare(
+        cls,
+        settings: Any,
+        arm: ArmDescription,
+        *,
+        lockstep: bool,
+        make_plant: Callable[[list[float]], Any] | None,
+    ) -> Any:
+        """The settings to build the driver from, once before it opens: what they leave to the
+        host (python-can's own configuration) read, and the driver's emulated hardware served
+        in this process when they ask for it. ``make_plant(torque_limits)`` builds the arm of
+        the ``emulated_arm`` driver's table behind it (None when the driver has none);
+        ``lockstep``: the loop does not wait for a clock. Settings that cannot work together
+        are a ``ConfigError`` naming the key. Default: the settings as they are."""
+        return settings
+
+    def emulated_channels(self) -> list[str]:
+        """Channels named like a real bus (``can0``) on which this driver's hardware is
+        emulated in this process, which a run says loudly (default: none)."""
+        return []
 
     def capabilities(self) -> DriverCapabilities:
         """The gains and torques this driver can carry (default: no bounds of its own)."""

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import select
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -76,7 +77,7 @@ from drivers.can.mit import (
 from drivers.errors import BadInput, ConfigError, DriverFault
 
 if TYPE_CHECKING:
-    from drivers.can.emulator import MotorEmulator
+    from drivers.can.emulator import MotorEmulator, Plant
 
 POLL_S = 100e-6
 """Several buses without descriptors to select() on: the longest wait on one of them while
@@ -99,6 +100,29 @@ def python_can_config(given: dict[str, Any]) -> dict[str, Any]:
         found = dict(can.util.load_config(config={**given, "interface": "virtual"}))
         found["interface"] = ""
         return found
+
+
+EMULATOR_INTERFACE = "malc-emulator"
+
+
+def refuse_real_bus_for_emulator(mc: MitCanConfig) -> None:
+    """A real interface named (``socketcan``) while ``emulator = true`` is a mistake: the run
+    would answer with emulated motors and send nothing on that bus. Refused, naming the key
+    (``--interface`` sets the same key). python-can's in-process ``virtual`` bus is no real bus
+    (the emulator's bus mirrors onto it)."""
+    if not mc.emulator:
+        return
+    where = ["driver.mit_can"] if not mc.buses else [
+        f"driver.mit_can.buses[{i}]" for i in range(len(mc.buses))]
+    for key, bus in zip(where, mc.bus_list(), strict=True):
+        if bus.interface not in ("", EMULATOR_INTERFACE, "virtual"):
+            channel = f":{bus.channel}" if bus.channel else ""
+            raise ConfigError(
+                f"{key}.interface: {bus.interface!r} names a real bus, but "
+                f"driver.mit_can.emulator = true answers with motors emulated in this process "
+                f"and sends nothing on {bus.interface}{channel}: set emulator = false to drive "
+                f"the motors there, or leave interface empty to emulate them"
+            )
 
 
 def resolve_bus(mc: MitCanConfig) -> MitCanConfig:
@@ -261,6 +285,42 @@ class MitCanDriver(Driver):
     name = "mit-can"
     settings_type = MitCanConfig
     records_frames = True
+    starting_config = "can-emulated"
+    emulated_arm = "sim"  # the emulated motors move the arm of [driver.sim]
+
+    @classmethod
+    def prepare(
+        cls,
+        settings: MitCanConfig,
+        arm: ArmDescription,
+        *,
+        lockstep: bool,
+        make_plant: Callable[[list[float]], Plant] | None,
+    ) -> MitCanConfig:
+        """The buses resolved (``resolve_bus``) and, with ``emulator = true``, served by the
+        in-process motor emulator in front of ``make_plant``'s arm (``serve_motors``)."""
+        refuse_real_bus_for_emulator(settings)
+        settings = resolve_bus(settings)
+        if not settings.emulator:
+            return settings
+        if settings.emulator_mode == "realtime" and lockstep:
+            raise ConfigError(
+                "driver.mit_can.emulator_mode: 'realtime' needs loop.clock = 'realtime' "
+                "(a lockstep loop does not wait for the emulator's clock)"
+            )
+        if make_plant is None:
+            raise ConfigError("driver.mit_can.emulator: no simulated arm to emulate the motors of")
+        from drivers.can.emulator import serve_motors
+
+        return serve_motors(settings, make_plant)
+
+    def emulated_channels(self) -> list[str]:
+        """The emulated buses' channels not named as malc's own (``malc0``, ``malc1``, ...): a
+        real bus's name (``can0``, from the config or python-can's configuration)."""
+        if not self.settings.emulator:
+            return []
+        return [bus.channel for bus in self.settings.bus_list()
+                if not (bus.channel.startswith("malc") and bus.channel[4:].isdigit())]
 
     def __init__(
         self,

@@ -538,12 +538,10 @@ def open_driver(driver: Driver, progress: Progress) -> None:
         driver.open()
     except DriverFault as exc:
         raise BadInput(str(exc)) from exc
-    from runtime.control.hardware import emulated_channels
-
-    channels = emulated_channels(driver)
+    channels = driver.emulated_channels()
     if channels:
         progress.notice(
-            f"note: driver.mit_can.emulator = true: the motors on channel "
+            f"note: driver.{driver.table_name()}.emulator = true: the motors on channel "
             f"{', '.join(channels)} are EMULATED in this process (interface malc-emulator); "
             f"nothing is sent on a real CAN bus (emulator = false drives real motors)"
         )

@@ -993,8 +993,8 @@ def _driver_tables(driver: dict[str, Any]) -> list[tuple[str, type[Any]]]:
     except MalcError:
         return []  # parse_driver_section says what is wrong with it
     found = [selected]
-    if name in ("mit-can", "cia402-can"):
-        found.append(get_driver("sim"))
+    if selected.emulated_arm:
+        found.append(get_driver(selected.emulated_arm))
     return [(d.table_name(), d.settings_type) for d in found
             if isinstance(d.settings_type, type) and dataclasses.is_dataclass(d.settings_type)]
 

@@ -5,15 +5,18 @@ never the run configuration. This module is where the two meet:
 
 - ``arm_description(config)``: the arm, in the driver contract's terms (joints, limits, rate,
   plane, the damping of a lost motor);
-- ``build_driver(config)``: the registry lookup of ``driver.name``, the driver built from its
-  own table (``config.driver.settings``) and the arm, then ``check_capabilities``: the
-  learner's, the reset's and the stop's gains and the torque limit against what the driver
-  says it can carry. No I/O: ``malc check`` and ``malc run`` both call it before anything moves;
-- the in-process CAN motor emulator's plant: the simulated arm of ``[driver.sim]`` with the
-  motors' own torque ranges as its clamp (the command starts the emulator, not the driver);
-  for ``cia402-can`` the emulated drives (``drivers.can.cia402.drive.serve_drives``) in front
-  of the same arm; and the scheduling a process of emulated motors asks for
-  (``emulator_scheduling``).
+- ``build_driver(config)``: the registry lookup of ``driver.name``, the driver's settings
+  prepared by the driver itself (``Driver.prepare``: buses resolved, emulated hardware served
+  in front of ``sim_plant``'s arm when the driver's ``emulated_arm`` is the sim's), the driver
+  built from them and the arm, then ``check_capabilities``: the learner's, the reset's and the
+  stop's gains and the torque limit against what the driver says it can carry. No I/O on the
+  arm: ``malc check`` and ``malc run`` both call it before anything moves;
+- the arm behind emulated motors or drives (``sim_plant``, ``emulator_plant``: the simulated
+  arm of ``[driver.sim]`` with the motors' own torque ranges as its clamp) and the scheduling
+  a process of emulated motors asks for (``emulator_scheduling``).
+
+No driver is named here: what differs between drivers is what their classes say
+(``starting_config``, ``emulated_arm``, ``prepare``, ``capabilities``).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from runtime.errors import ConfigError
 
 if TYPE_CHECKING:
     from drivers.can.config import MitCanConfig
-    from drivers.can.emulator import MotorEmulator, Plant
+    from drivers.can.emulator import Plant
 
 
 def arm_description(config: RunConfig, start: Sequence[float] = ()) -> ArmDescription:
@@ -70,15 +73,10 @@ def check_capabilities(config: RunConfig, caps: DriverCapabilities) -> None:
     problems = capability_problems(config, caps)
     if not problems:
         return
-    start = STARTING_POINTS.get(config.driver.name)
-    where = (f"lower them, or start from a config made for these motors: {start}" if start
-             else "lower them")
+    start = get_driver(config.driver.name).starting_config
+    where = (f"lower them, or start from a config made for these motors: "
+             f"malc config {start} > my-{start.split('-')[0]}.toml" if start else "lower them")
     raise ConfigError(f"{', '.join(problems)}; {caps.reason}; {where}")
-
-
-STARTING_POINTS = {"mit-can": "malc config can-emulated > my-can.toml",
-                   "cia402-can": "malc config cia402-emulated > my-drives.toml"}
-"""Per driver, the command that prints a packaged config whose gains its motors carry."""
 
 
 def capability_problems(config: RunConfig, caps: DriverCapabilities) -> list[str]:
@@ -109,11 +107,10 @@ def emulator_plant(
     """What builds the CAN emulator's physics: the arm of ``[driver.sim]`` (its URDF, friction,
     payload) clamped, joint by joint, to its motor's torque range through its gear (``t_max``
     times ``gear_ratio``), not to the controller's limits."""
-    ranges = mc.motor_ranges()
-    gears = list(mc.gear_ratio) or [1.0] * len(ranges)
-    torque = [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
+    from drivers.can.emulator import plant_torque
+
     make = sim_plant(config, start)
-    return lambda: make(torque)
+    return lambda: make(plant_torque(mc))
 
 
 def sim_plant(config: RunConfig, start: Sequence[float] = ()) -> Callable[[Sequence[float]],
@@ -165,42 +162,6 @@ def emulator_scheduling(priority: int, loop_cpu: int = -1) -> str:
     return ", ".join(said) or "normal scheduling"
 
 
-def start_emulator(
-    config: RunConfig, mc: MitCanConfig, start: Sequence[float] = ()
-) -> MitCanConfig:
-    """Serve every bus of ``[driver.mit_can]`` with the in-process motor emulator, one arm
-    behind all of them (``drivers.can.emulator.SharedArm``: the arm of ``[driver.sim]``, built
-    afresh when the driver opens its buses again); the settings for the driver: the same, on
-    interface ``malc-emulator``."""
-    import dataclasses
-    import functools
-    import threading
-
-    from drivers.can.emulator import SharedArm, bus_emulator_for, shared_arm
-    from drivers.can.emulator.bus import serve
-
-    make_plant = emulator_plant(config, mc, start)
-    lock = threading.Lock()
-    current: list[SharedArm] = []
-    opened: set[int] = set()
-
-    def member(b: int) -> MotorEmulator:
-        with lock:
-            # A bus opened again (the driver reopened), or the arm closed: a fresh arm.
-            if not current or current[0].closed or b in opened:
-                current[:] = [shared_arm(mc, make_plant())]
-                opened.clear()
-            opened.add(b)
-            return bus_emulator_for(mc, current[0], b, None)
-
-    for b, bus in enumerate(mc.bus_list()):
-        serve(bus.channel, functools.partial(member, b))
-    if not mc.buses:
-        return dataclasses.replace(mc, interface="malc-emulator")
-    buses = [dataclasses.replace(bus, interface="malc-emulator") for bus in mc.buses]
-    return dataclasses.replace(mc, buses=buses)
-
-
 def check_lockstep_buses(config: RunConfig, driver: Driver) -> None:
     """A lockstep loop needs motors that step with it. On a ``malc-local`` bus with motors on
     it (another process's), one of them must be a lockstep node (``malc emulate`` in
@@ -221,40 +182,6 @@ def check_lockstep_buses(config: RunConfig, driver: Driver) -> None:
             )
 
 
-EMULATOR_INTERFACE = "malc-emulator"
-
-
-def refuse_real_bus_for_emulator(mc: MitCanConfig) -> None:
-    """A real interface named (``socketcan``) while ``emulator = true`` is a mistake: the run
-    would answer with emulated motors and send nothing on that bus. Refused, naming the key
-    (``--interface`` sets the same key). python-can's in-process ``virtual`` bus is no real bus
-    (the emulator's bus mirrors onto it)."""
-    if not mc.emulator:
-        return
-    where = ["driver.mit_can"] if not mc.buses else [
-        f"driver.mit_can.buses[{i}]" for i in range(len(mc.buses))]
-    for key, bus in zip(where, mc.bus_list(), strict=True):
-        if bus.interface not in ("", EMULATOR_INTERFACE, "virtual"):
-            channel = f":{bus.channel}" if bus.channel else ""
-            raise ConfigError(
-                f"{key}.interface: {bus.interface!r} names a real bus, but "
-                f"driver.mit_can.emulator = true answers with motors emulated in this process "
-                f"and sends nothing on {bus.interface}{channel}: set emulator = false to drive "
-                f"the motors there, or leave interface empty to emulate them"
-            )
-
-
-def emulated_channels(driver: Driver) -> list[str]:
-    """The channels of a mit-can driver's emulated buses whose names are not malc's own
-    (``malc0``, ``malc1``, ...): a real bus's name (``can0``, taken from the config or python-
-    can's configuration) on which the motors are emulated, which the run says loudly."""
-    settings = getattr(driver, "settings", None)
-    if driver.name != "mit-can" or settings is None or not getattr(settings, "emulator", False):
-        return []
-    return [bus.channel for bus in settings.bus_list()
-            if not (bus.channel.startswith("malc") and bus.channel[4:].isdigit())]
-
-
 def check_driver(config: RunConfig) -> None:
     """What ``build_driver`` checks of the driver's settings and capabilities, without serving
     an emulator or resolving a bus (``malc config --driver``: nothing is opened or started)."""
@@ -270,32 +197,9 @@ def build_driver(
     ``start`` is the task's first pose (``arm_description``)."""
     cls = get_driver(config.driver.name)
     arm = arm_description(config, start)
-    settings = config.driver.settings
-    if config.driver.name == "mit-can":
-        from drivers.can.driver import resolve_bus
-
-        refuse_real_bus_for_emulator(settings)
-
-        settings = resolve_bus(settings)  # what the config leaves unset, from python-can's
-    if config.driver.name == "mit-can" and settings.emulator:
-        if settings.emulator_mode == "realtime" and config.loop.clock == "lockstep":
-            raise ConfigError(
-                "driver.mit_can.emulator_mode: 'realtime' needs loop.clock = 'realtime' "
-                "(a lockstep loop does not wait for the emulator's clock)"
-            )
-        settings = start_emulator(config, settings, start)
-    if config.driver.name == "cia402-can":
-        from drivers.can.cia402.driver import resolve_buses
-
-        settings = resolve_buses(settings)
-        if settings.emulator:
-            if settings.emulator_mode == "realtime" and config.loop.clock == "lockstep":
-                raise ConfigError(
-                    "driver.cia402_can.emulator_mode: 'realtime' needs loop.clock = 'realtime'"
-                )
-            from drivers.can.cia402.drive import serve_drives
-
-            settings = serve_drives(settings, arm, sim_plant(config, start))
+    settings = cls.prepare(
+        config.driver.settings, arm, lockstep=config.loop.clock == "lockstep",
+        make_plant=sim_plant(config, start) if cls.emulated_arm == "sim" else None)
     driver: Driver = cls.from_settings(settings, arm, gui=gui)
     if driver.joints != config.joints:
         raise ConfigError(

@@ -52,7 +52,7 @@ import math
 import select
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -121,6 +121,7 @@ from drivers.errors import BadInput, ConfigError, DriverFault
 
 if TYPE_CHECKING:
     from drivers.can.cia402.drive import DriveBus
+    from drivers.can.emulator import Plant
 
 DEFAULT_CHANNEL = "malc0"
 DEFAULT_BITRATE = 1_000_000
@@ -268,6 +269,32 @@ class Cia402Driver(Driver):
     name = "cia402-can"
     settings_type = Cia402Config
     records_frames = True
+    starting_config = "cia402-emulated"
+    emulated_arm = "sim"  # the emulated drives move the arm of [driver.sim]
+
+    @classmethod
+    def prepare(
+        cls,
+        settings: Cia402Config,
+        arm: ArmDescription,
+        *,
+        lockstep: bool,
+        make_plant: Callable[[list[float]], Plant] | None,
+    ) -> Cia402Config:
+        """The buses resolved (``resolve_buses``) and, with ``emulator = true``, served by
+        emulated drives in front of ``make_plant``'s arm (``drive.serve_drives``)."""
+        settings = resolve_buses(settings)
+        if not settings.emulator:
+            return settings
+        if settings.emulator_mode == "realtime" and lockstep:
+            raise ConfigError(
+                "driver.cia402_can.emulator_mode: 'realtime' needs loop.clock = 'realtime'"
+            )
+        if make_plant is None:
+            raise ConfigError("driver.cia402_can.emulator: no simulated arm to emulate drives of")
+        from drivers.can.cia402.drive import serve_drives
+
+        return serve_drives(settings, arm, make_plant)
 
     def __init__(self, arm: ArmDescription, settings: Cia402Config) -> None:
         super().__init__(arm.joint_names, arm.limits, arm.period_s)

@@ -15,4 +15,6 @@ from drivers.can.emulator.motors import SharedArm as SharedArm
 from drivers.can.emulator.motors import bus_emulator_for as bus_emulator_for
 from drivers.can.emulator.motors import bus_faults as bus_faults
 from drivers.can.emulator.motors import emulator_for as emulator_for
+from drivers.can.emulator.motors import plant_torque as plant_torque
+from drivers.can.emulator.motors import serve_motors as serve_motors
 from drivers.can.emulator.motors import shared_arm as shared_arm

@@ -810,6 +810,48 @@ def shared_arm(
     return SharedArm(plant, mapping, joints_of, mode=mode or settings.emulator_mode, park=park)
 
 
+def plant_torque(settings: MitCanConfig) -> list[float]:
+    """Each joint's clamp in the emulated arm: its motor's torque range through its gear
+    (``t_max`` times ``gear_ratio``), not the controller's limits."""
+    ranges = settings.motor_ranges()
+    gears = list(settings.gear_ratio) or [1.0] * len(ranges)
+    return [r.t_max * (gears[j] if j < len(gears) else 1.0) for j, r in enumerate(ranges)]
+
+
+def serve_motors(
+    settings: MitCanConfig, make_plant: Callable[[list[float]], Plant]
+) -> MitCanConfig:
+    """Serve every bus of ``settings`` in process (``drivers.can.emulator.bus``) with emulated
+    motors, one arm behind all of them (``make_plant(plant_torque(settings))``, built afresh
+    when the driver opens its buses again); the settings for the driver: the same, on
+    interface ``malc-emulator``. Nothing runs until the driver opens a bus."""
+    import dataclasses
+    import functools
+
+    from drivers.can.emulator.bus import serve
+
+    torque = plant_torque(settings)
+    lock = threading.Lock()
+    current: list[SharedArm] = []
+    opened: set[int] = set()
+
+    def member(b: int) -> MotorEmulator:
+        with lock:
+            # A bus opened again (the driver reopened), or the arm closed: a fresh arm.
+            if not current or current[0].closed or b in opened:
+                current[:] = [shared_arm(settings, make_plant(torque))]
+                opened.clear()
+            opened.add(b)
+            return bus_emulator_for(settings, current[0], b, None)
+
+    for b, bus in enumerate(settings.bus_list()):
+        serve(bus.channel, functools.partial(member, b))
+    if not settings.buses:
+        return dataclasses.replace(settings, interface="malc-emulator")
+    return dataclasses.replace(settings, buses=[
+        dataclasses.replace(bus, interface="malc-emulator") for bus in settings.buses])
+
+
 def bus_emulator_for(
     settings: MitCanConfig,
     arm: SharedArm,

@@ -294,7 +294,8 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")
     assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert "--soak-case: no case 'no-such' (cases: can-emulated, cia402-emulated, default, iiwa" in result.stderr
+    assert ("--soak-case: no case 'no-such' (cases: can-emulated, cia402-emulated, default, "
+            "iiwa") in result.stderr
     result = malc("bench", "--soak", "--soak-case", "iiwa", "--soak-trials", "2", "--json")
     assert result.returncode == 0, result.stderr
     (case,) = json.loads(result.stdout)["soak"]
