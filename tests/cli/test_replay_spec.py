@@ -153,7 +153,10 @@ def test_the_json_lines_carry_every_trial_and_the_run(logs, capsys):
         assert line["recovered"] is False
     assert lines[2] == {"run": run_dir.name, "trials": 2, "path": str(run_dir),
                         "recovered": [], "unreadable": [], "verified": True,
-                        "verified_trials": [0, 1], "mismatch": None, "exit_code": 0}
+                        "verified_trials": [0, 1], "mismatch": None, "exit_code": 0,
+                        # Recomputed on the machine that logged it: bit for bit.
+                        "bit_for_bit": [0, 1], "within_tolerance": [], "tolerance": 1e-9,
+                        "largest_difference": None}
 
 
 def test_a_lone_trial_file_replays_from_its_own_metadata(logs, capsys, tmp_path):
