@@ -65,7 +65,7 @@ INSTALL = "python3 -m venv .venv && .venv/bin/pip install -e '.[test]'"
 def test_the_set_up_is_two_commands_and_ci_does_them():
     install_and_run, tests = setup_commands()
     assert install_and_run.startswith(INSTALL + " && ")
-    assert tests == ".venv/bin/python -m pytest -q"
+    assert tests == ".venv/bin/python -m pytest -q -n auto --dist loadfile"  # a worker per CPU
     ci = (ROOT / ".ci" / "run").read_text()
     assert "python3 -m venv .venv" in ci and ".venv/bin/pip install -q -e '.[test]'" in ci
     assert ci.rstrip().endswith(tests)  # the README's test command, which includes this test
