@@ -34,6 +34,41 @@ import orjson
 
 from runtime.bench import suite as bench
 
+DESCRIPTION = """\
+Measure each path side by side in one run, and judge every figure against its
+target.
+"""
+
+EPILOG = """\
+examples:
+  malc bench --quick    a few seconds per part
+  malc bench --json     every number, and the verdicts
+  malc bench --section can_process   only the CAN path with the motors in their
+                        own process, beside the same motors in the driver's
+  malc bench --soak     1000 lockstep trials on each two-link case (default, waypoints,
+                        can-emulated, paper-example-2, the perturbed plants)
+  malc bench --soak --soak-case panda --soak-trials 200
+                        a 7-joint arm, by name (not in the default set: 1000 of its
+                        trials take about an hour)
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc bench``'s arguments."""
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    parser.add_argument("--quick", action="store_true", help="short runs (seconds, not minutes)")
+    parser.add_argument("--section", action="append", metavar="NAME",
+                        help="run only this section (repeatable): a name as the output heads "
+                        "it, e.g. can_process")
+    parser.add_argument("--soak", action="store_true",
+                        help="the learning law's long runs instead: the packaged two-link arms "
+                        "and plants unlike their model, N trials each in lockstep")
+    parser.add_argument("--soak-trials", type=int, metavar="N",
+                        help="--soak: trials per case (default 1000)")
+    parser.add_argument("--soak-case", action="append", metavar="NAME",
+                        help="--soak: run this case instead of the default set (repeatable); "
+                        "the 7-joint iiwa, panda and iiwa-circle run only when named")
+
 
 def main(args: argparse.Namespace) -> int:
     if getattr(args, "soak", False):

@@ -32,6 +32,31 @@ import orjson
 from runtime.config import config_from_dict, document_folder, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
 
+DESCRIPTION = """\
+Validate a config, sample its task and check it against the arm's limits, as
+malc run does before anything moves; for a linear plant, estimate the paper's
+condition (14).
+"""
+
+EPILOG = """\
+examples:
+  malc check my-arm.toml
+  malc check my-arm.toml --limits   its limits only, no convergence estimate
+  malc check paper-example-1    rho = ||I - L PM S|| for the paper's Example 1
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc check``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    parser.add_argument("--compare", action="store_true",
+                        help="also the paper's law as published, on the same arm (slower)")
+    parser.add_argument("--limits", action="store_true",
+                        help="the config, task and first plan against the arm's limits only: "
+                        "no convergence estimate (seconds, not tens of seconds)")
+
 
 def main(args: argparse.Namespace) -> int:
     data, source = read_config_document(args.config)

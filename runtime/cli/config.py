@@ -28,6 +28,29 @@ import sys
 from runtime.config import load_config
 from runtime.errors import EXIT_OK, ConfigError
 
+DESCRIPTION = """\
+Print CONFIG complete: every key with its value, under one comment line saying
+what it does, its unit and range, and malc's default where the value differs.
+The output loads back to exactly CONFIG.
+"""
+
+EPILOG = """\
+examples:
+  malc config > my-arm.toml                 start your own arm from the default
+  malc config can-emulated > my-can.toml    start from MIT motors on CAN
+  malc config --driver mit-can              the default with [driver.mit_can]'s keys
+  malc config my-arm.toml                   your file, completed with every default
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc config``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--driver", metavar="NAME",
+                        help="switch to driver NAME (sim, mit-can, a plug-in's) and print its "
+                        "table; says on stderr which gains it cannot carry")
+
 
 def main(args: argparse.Namespace) -> int:
     config = load_config(args.config)

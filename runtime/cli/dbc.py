@@ -14,6 +14,27 @@ from runtime.cli.emulate import can_settings
 from runtime.config import load_config
 from runtime.errors import BadInput
 
+DESCRIPTION = """\
+Print a DBC database of CONFIG's mit-can motors (their ids, models and range
+overrides): each motor's command and the multiplexed reply, in SI units, so
+candump, cantools or SavvyCAN decode a bus trace or a trial's frame log.
+"""
+
+EPILOG = """\
+examples:
+  malc dbc can-emulated > arm.dbc
+  python -m cantools decode arm.dbc < candump.log
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc dbc``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--bus", type=int, metavar="N",
+                        help="with several buses: the DBC of bus N (1, 2, ...; the same ids may "
+                        "be on two buses, so one DBC per bus)")
+
 
 def main(args: argparse.Namespace) -> int:
     config = load_config(args.config)

@@ -61,6 +61,47 @@ IN_PROCESS = ("", "virtual", "malc-emulator")
 """Interfaces a config may name that no other process can reach."""
 
 
+DESCRIPTION = """\
+Answer on CAN buses as the arm's MIT-protocol motors would
+(drivers/can/PROTOCOL.md), the PyBullet arm behind them, until SIGINT or
+SIGTERM; a malc run of the same config with --interface then drives them from
+another process. The buses are malc-local (drivers/can/localbus/LOCAL_BUS.md:
+between the processes of this host) unless the config or --interface names
+another. A config with several buses is served on all of them, one arm behind
+every bus (--interface and --bitrate apply to each; --channel is refused).
+"""
+
+EPILOG = """\
+examples:
+  malc emulate can-emulated               # then: malc run can-emulated --interface malc-local
+  malc emulate iiwa-can-emulated          # its two buses, one arm behind them
+  malc emulate can-emulated --mode realtime   # for a run with loop.clock = "realtime"
+  malc emulate can-emulated --interface socketcan --channel vcan0   # Linux vcan
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc emulate``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--interface", metavar="NAME",
+                        help="python-can interface (default: the config's, python-can's "
+                        "configuration, else malc-local)")
+    parser.add_argument("--channel", metavar="NAME",
+                        help="python-can channel (default: the config's, python-can's, "
+                        "else malc0, or vcan0 for another interface; one bus only)")
+    parser.add_argument("--bitrate", type=int, metavar="BIT/S",
+                        help="bus bit rate (default: the config's, python-can's, else 1000000)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"),
+                        help="lockstep: the arm steps when every command is in (malc-local "
+                        "only; for a lockstep run, --fast); realtime: its own clock "
+                        "(default: the config's emulator_mode on malc-local, else realtime)")
+    parser.add_argument("--priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority of the emulator, on the CPUs the loop does "
+                        "not use (default: in real time the config's loop.realtime_priority, "
+                        "in lockstep 0: normal scheduling)")
+
+
 def can_settings(config: RunConfig) -> MitCanConfig:
     """The config's ``[driver.mit_can]`` (its driver's, or the table as written if another
     driver is selected)."""

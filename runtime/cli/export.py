@@ -2,7 +2,7 @@
 
 ``runtime.ros2.export`` writes it; ROS 2's ``ros2 bag play DIR``, rosbags and the mcap tools read
 it. RUN is a run folder or a folder of runs (its newest run); DIR must not exist yet. The
-command declares its own arguments (``add_parser``).
+command declares its own arguments (``add_arguments``).
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 DESCRIPTION = """\
 Write a logged run as a ROS 2 bag (rosbag2 directory: metadata.yaml and one MCAP
@@ -29,19 +28,14 @@ exit 0 when written, 2 for an unreadable run or a DIR that already exists
 """
 
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    """Declare ``malc export`` and its arguments on the CLI's subparsers."""
-    parser: argparse.ArgumentParser = sub.add_parser(
-        "export", help="write a logged run in another tool's format (a ROS 2 bag)",
-        description=DESCRIPTION, epilog=EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc export``'s arguments."""
     parser.add_argument("--ros2", action="store_true", required=True,
                         help="as a rosbag2 directory (MCAP storage, CDR): the only format yet")
     parser.add_argument("path", metavar="RUN", help="run folder, or a folder of runs")
     parser.add_argument("out", metavar="DIR", help="the bag directory to create")
     parser.add_argument("--json", action="store_true",
                         help="one JSON object on stdout: the bag, its topics and counts")
-    return parser
 
 
 def main(args: argparse.Namespace) -> int:

@@ -28,6 +28,31 @@ from runtime.paper.examples import ExampleResult, run_examples
 COLUMN = 22
 
 
+DESCRIPTION = """\
+Run the paper's Example 1 (a linear time-varying plant, MAC against Arimoto's
+law) and Example 2 (the two-link arm, MAC), printing the max absolute error per
+component and iteration beside the paper's claims (runtime/paper/PAPER.md).
+"""
+
+EPILOG = """\
+examples:
+  malc paper                    both examples, a table per example and law
+  malc paper --example 2 --json
+  malc paper --figures fig/     also the paper's Figs. 1, 2 and 4 as PNG
+
+exit 0 when every MAC run meets its tolerance, else 1
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc paper``'s arguments."""
+    parser.add_argument("--example", type=int, choices=(1, 2), help="only this example")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    parser.add_argument("--figures", metavar="DIR", help="write PNG figures into DIR")
+    parser.add_argument("--iterations", type=int, metavar="N",
+                        help="run Example 2 for N updates, on past its tolerance")
+
+
 def unit(result: ExampleResult) -> str:
     """The unit of the example's state components (Example 1's are plain numbers)."""
     return "rad" if result.example == 2 else ""

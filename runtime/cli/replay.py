@@ -41,6 +41,47 @@ if TYPE_CHECKING:
     from runtime.learning.guard import Decision
 
 
+DESCRIPTION = """\
+Read a logged run: a table of its trials (max and RMS tracking error per joint
+in degrees, loop lateness in us). PATH is a run folder, one trial file, or a
+folder of runs (its newest run is used, e.g. logs).
+"""
+
+EPILOG = """\
+examples:
+  malc replay logs                     the newest run in logs/
+  malc replay logs/<run_id> --verify   recompute every learning update, bit for bit
+  malc replay logs --plots fig/        tracking error, torque, paths per trial (PNG)
+  malc replay logs --drive sim         play the logged plans through a driver again
+  malc replay logs --foxglove          the run again in the Foxglove app, at its pace,
+                                       once a client has connected
+  malc replay logs --foxglove --loop   again and again, until Ctrl-C
+
+exit 0 when all is well, 1 when --verify finds a difference, 2 for unreadable files
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc replay``'s arguments."""
+    parser.add_argument("path", metavar="PATH", help="run folder, trial file or folder of runs")
+    parser.add_argument("--verify", action="store_true",
+                        help="recompute every learning update from the logs and compare")
+    parser.add_argument("--drive", metavar="DRIVER",
+                        help="play the logged plans through DRIVER in lockstep, report deviation")
+    parser.add_argument("--publish", action="store_true",
+                        help="republish the run's status over Zenoh at its real pace")
+    parser.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
+                        help="serve the run to the Foxglove app at its real pace "
+                        "(default 127.0.0.1:8765)")
+    parser.add_argument("--wait", type=float, metavar="S",
+                        help="--foxglove: wait at most S seconds for a client, then play anyway "
+                        "(default: until one connects)")
+    parser.add_argument("--loop", action="store_true",
+                        help="--foxglove: play the run again and again, until Ctrl-C")
+    parser.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    parser.add_argument("--json", action="store_true", help="JSON lines: one per trial, a last one")
+
+
 @dataclass
 class Mismatch:
     """The first place a logged plan differs from the recomputed one."""

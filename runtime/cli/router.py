@@ -2,13 +2,12 @@
 
 Run a Zenoh router for a cell of arms (``runtime.status.router``) until SIGINT or SIGTERM
 (exit 130). Loopback ``tcp/127.0.0.1:7447`` unless ``--listen`` says otherwise; a taken port or a
-bad endpoint is one line and exit 2. The command declares its own arguments (``add_parser``).
+bad endpoint is one line and exit 2. The command declares its own arguments (``add_arguments``).
 """
 
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from runtime.errors import EXIT_INTERRUPTED
 
@@ -30,12 +29,8 @@ examples:
 """
 
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    """Declare ``malc router`` and its arguments on the CLI's subparsers."""
-    parser: argparse.ArgumentParser = sub.add_parser(
-        "router", help="run a Zenoh router for a cell of arms",
-        description=DESCRIPTION, epilog=EPILOG,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc router``'s arguments."""
     parser.add_argument("--listen", metavar="ENDPOINT", action="append",
                         help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     parser.add_argument("--connect", metavar="ENDPOINT", action="append",
@@ -45,7 +40,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "user/password dictionary")
     parser.add_argument("--lease-ms", type=int, default=1000, metavar="MS",
                         help="link lease: a hung session is dropped after this (default 1000)")
-    return parser
 
 
 def main(args: argparse.Namespace) -> int:

@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -23,7 +24,8 @@ import orjson
 
 from drivers import get_driver
 from drivers.base import DriverState
-from runtime.config import RunConfig, load_config
+from runtime.cli import EXIT_CODES
+from runtime.config import RunConfig, load_config, packaged_configs
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import (
     ESCALATE_AT_SIGNALS,
@@ -50,6 +52,75 @@ if TYPE_CHECKING:
     from drivers.base import Driver
     from runtime.logs.reader import RunLog, TrialLog
     from runtime.trial import DesiredPath
+
+
+DESCRIPTION = """\
+Learn the task on an arm: reset, settle, play a trial, learn, repeat until the
+max tracking error is within learning.tolerance_deg on every joint.
+"""
+
+
+RUN_EPILOG = """\
+CONFIG is a TOML file or a packaged config: {packaged}.
+Progress goes to stderr: a header line (arm, joints, driver, clock, log folder),
+then a line per trial with the max tracking error per joint in degrees. With --json,
+stdout carries one JSON object per trial (the malc.TrialSummary fields: errors in
+rad, times in ns) and a last one for the run.
+
+examples:
+  malc run                               the default arm in real time at 1 kHz
+  malc run --fast --no-status            lockstep (deterministic), no Zenoh status
+  malc run paper-example-2 --fast        the paper's own setting: 26 trials
+  malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
+  malc run --resume logs/<run_id>        continue a stopped or killed run
+
+""" + EXIT_CODES
+
+
+def _epilog() -> str:
+    """``malc run --help``'s epilog, naming every packaged config that describes an arm (the
+    package's own list: ``paper-example-1`` is a linear plant, for ``malc check``)."""
+    names = [name for name in packaged_configs() if name != "paper-example-1"]
+    listed = textwrap.fill(", ".join(names), width=80, break_on_hyphens=False,
+                           initial_indent=" " * len("CONFIG is a TOML file or a packaged config: "))
+    return RUN_EPILOG.format(packaged=listed.strip())
+
+
+EPILOG = _epilog()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc run``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--driver",
+                        help="driver: sim, mit-can, or a plug-in's (overrides driver.name)")
+    parser.add_argument("--fast", action="store_true",
+                        help="lockstep clock: no waiting, deterministic (loop.clock = lockstep)")
+    parser.add_argument("--trials", type=int, metavar="N",
+                        help="stop after N trials, exit 0 (default: learning.max_trials, exit 1)")
+    parser.add_argument("--logs", metavar="DIR", help="folder for run logs (default: logs/)")
+    parser.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue a logged run from its last complete trial")
+    parser.add_argument("--forever", action="store_true",
+                        help="keep learning after convergence, until a signal or --trials")
+    parser.add_argument("--no-status", action="store_true",
+                        help="no Zenoh status (frees the status port, tcp/127.0.0.1:7447)")
+    parser.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
+                        help="live view for the Foxglove app (default 127.0.0.1:8765); write "
+                        "--foxglove=PORT, or put CONFIG first")
+    parser.add_argument("--gui", action="store_true", help="open the PyBullet window (sim driver)")
+    parser.add_argument("--interface", metavar="NAME",
+                        help="mit-can, cia402-can: python-can interface, e.g. socketcan, or "
+                        "malc-local for malc emulate's motors (overrides the driver's interface "
+                        "and sets emulator = false; unset: python-can's own configuration)")
+    parser.add_argument("--channel", metavar="NAME",
+                        help="mit-can: python-can channel, e.g. can0 (driver.mit_can.channel; "
+                        "one bus only)")
+    parser.add_argument("--bitrate", type=int, metavar="BIT/S",
+                        help="mit-can: bus bit rate (driver.mit_can.bitrate)")
+    parser.add_argument("--json", action="store_true",
+                        help="JSON lines on stdout: one per trial, a last one for the run")
 
 
 def configure(args: argparse.Namespace) -> RunConfig:
