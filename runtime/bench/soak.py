@@ -49,10 +49,17 @@ DEFAULT_TRIALS = 1000
 
 SOAK_NOISE_RAD = 2e-4
 """Standard deviation of every case's position-sensor noise, rad (an encoder of 15 bits or so)."""
-QUIET_CASES: dict[str, dict[str, Any]] = {"paper-example-2": {"driver.sim.noise_rad": 2e-5}}
-"""Cases with less noise than ``SOAK_NOISE_RAD``, and why: paper-example-2 is open loop, so its
-settle asks 0.002 degrees (3.5e-5 rad) of the start state, which the settle's mean of five
-readings cannot resolve through 2e-4 rad of noise (it would never start a trial)."""
+QUIET_CASES: dict[str, dict[str, Any]] = {
+    "paper-example-2": {"driver.sim.noise_rad": 2e-5, "driver.sim.disturbance": [0.0, 0.0]},
+}
+"""Cases with less noise than ``SOAK_NOISE_RAD`` and no slow load, and why: paper-example-2 is
+open loop. Its settle asks 0.002 degrees (3.5e-5 rad) of the start state, which the settle's
+mean of five readings cannot resolve through 2e-4 rad of noise (it would never start a trial).
+And nothing in it resists a load: 1 % of the elbow's limit (0.18 N m) moves the arm tens of
+degrees over a trial, and the load changes by about a degree's worth between trials, which a
+law that learns from the last trial can only follow (measured: 0.5 degrees at trial 35, then
+30 at trial 79 as the load rose, 13 rollbacks). What the soak asks of the law there is that
+it stays bounded, not that feedforward alone rejects a disturbance."""
 SOAK_DISTURBANCE = 0.01
 """Amplitude of every case's slow load on each joint, as a fraction of its torque limit."""
 SOAK_DISTURBANCE_PERIOD_S = 600.0
@@ -102,7 +109,8 @@ def soak_cases() -> list[SoakCase]:
         what = f"packaged config {name!r}" + ("" if small else f" ({joints} joints)")
         changes = QUIET_CASES.get(name, {})
         if changes:
-            what += f", sensor noise {changes['driver.sim.noise_rad']:g} rad (its settle)"
+            what += (f", sensor noise {changes['driver.sim.noise_rad']:g} rad (its settle), no "
+                     "slow load (open loop)")
         cases.append(SoakCase(name, what, config=name, changes=changes, default=small))
     cases += [
         SoakCase("masses+30%", "the arm's masses 30 % above Table I's (2.6 kg links)",

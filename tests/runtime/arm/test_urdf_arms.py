@@ -290,8 +290,9 @@ def test_every_soak_case_runs_with_noise_and_a_slow_load_its_model_does_not_know
         sim = config.driver.table_settings("sim", SimConfig)
         noise = {"noise": 1e-3, "paper-example-2": 2e-5}.get(case.name, 2e-4)
         assert sim.noise_rad == noise, case.name
+        load = 0.0 if case.name == "paper-example-2" else 0.01  # open loop: no load (soak.py)
         assert sim.disturbance == pytest.approx(
-            [0.01 * x for x in config.arm.limits.torque]), case.name
+            [load * x for x in config.arm.limits.torque]), case.name
         assert sim.disturbance_period_s == 600.0
         if case.name.endswith("+1kg"):
             assert config.joints == 7 and sim.payload_kg == 1.0
