@@ -22,9 +22,19 @@ entry and closes on exit. Subclasses fill the narrow hooks ``_open``, ``_enable`
 
 A fault (a silent motor, an error code) is raised by the ``write`` that found it, and the driver
 then keeps commanding what it still can, so the caller can brake the arm through it: ``fault``
-says why, ``lost_joints`` which joints it no longer controls (their readings may be stale; the
-driver damps them itself). Later writes do not raise the same fault again. Only a driver that
-can command nothing at all any more (its bus is gone) raises on every write.
+says why, ``lost_joints`` which joints it no longer controls (the driver damps them itself, or
+asks the drive to stop them), and ``unmeasured_joints`` which of those it no longer measures
+either. The two differ: a motor that stops answering is lost and unmeasured (its last reading is
+kept, stale), while a motor whose controller reports an error but still answers (an MIT reply
+with an error code carries its position, speed and torque; a CiA 402 drive in FAULT still sends
+its TPDOs) is lost but measured: ``read`` gives its true state, so the caller sees a lost joint
+still moving and can say how fast it was let go. Later writes do not raise the same fault again.
+Only a driver that can command nothing at all any more (its bus is gone) raises on every write.
+
+What a reading can resolve is a capability too: ``DriverCapabilities.velocity_resolution`` and
+``position_resolution`` (one count of the sensor's field at each joint, through its gear; 0 for
+an exact simulation), so that the caller never asks a reading for a speed finer than it carries
+(the stop's rest test, ``runtime.control.stop``).
 
 One path in, one path out, per tick: ``send`` (``write`` is the same for a ``JointCommand``)
 refuses a command unless the driver is enabled and clamps the feedforward to the torque limit
@@ -143,6 +153,14 @@ class DriverCapabilities:
     returns) is older than the start of the period its torque acts over: 0 for a law at the
     drive; 1 for ``cia402-can`` (the TPDOs of SYNC k carry the state at k, the torque computed
     from it goes out before SYNC k + 1 and acts from k + 1 to k + 2).
+
+    What the readings resolve, per joint at the joint (through its gear): ``velocity_resolution``
+    (rad/s) and ``position_resolution`` (rad), one count of the field that carries each; 0 where
+    the reading is exact (a simulation), and empty for a driver that does not say (taken as 0).
+    A speed below one velocity count cannot be told from zero by a reading: ``mit-can``'s AK
+    velocity field is 100 rad/s over 4095 counts (0.0244 rad/s a count) on an AK80-9, and the
+    firmware truncates, so true speeds from -0.0122 up to 0.0366 rad/s read as -0.0122 or
+    0.0122 (``drivers/can/PROTOCOL.md``).
     """
 
     kp_max: tuple[float, ...]
@@ -152,11 +170,21 @@ class DriverCapabilities:
     reason: str = "the driver cannot carry it"
     control_delay_periods: int = 0
     law_at_drive: bool = True
+    velocity_resolution: tuple[float, ...] = ()
+    position_resolution: tuple[float, ...] = ()
 
     @classmethod
     def unbounded(cls, joints: int, carrier: str = "the driver") -> DriverCapabilities:
         inf = (math.inf,) * joints
         return cls(inf, inf, inf, (carrier,) * joints)
+
+    def velocity_step(self, joint: int) -> float:
+        """One count of joint ``joint``'s velocity reading, rad/s (0: exact or not said)."""
+        return float(self.velocity_resolution[joint]) if self.velocity_resolution else 0.0
+
+    def position_step(self, joint: int) -> float:
+        """One count of joint ``joint``'s position reading, rad (0: exact or not said)."""
+        return float(self.position_resolution[joint]) if self.position_resolution else 0.0
 
 
 class DriverState(enum.Enum):
@@ -231,7 +259,15 @@ class Driver(ABC):
 
     @property
     def lost_joints(self) -> tuple[int, ...]:
-        """Joints the driver no longer controls after a fault (damped, readings maybe stale)."""
+        """Joints the driver no longer controls after a fault (damped or stopped by the driver;
+        still measured unless also in ``unmeasured_joints``)."""
+        return ()
+
+    @property
+    def unmeasured_joints(self) -> tuple[int, ...]:
+        """Lost joints the driver no longer measures either: their motor does not answer, so
+        ``read`` keeps their last state (stale). A lost joint not in here is measured: its
+        readings are fresh although the driver cannot command it."""
         return ()
 
     # -- lifecycle --------------------------------------------------------------------------

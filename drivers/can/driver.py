@@ -41,8 +41,10 @@ found the fault raises it (``fault`` keeps the reason), and later writes go on i
 mode. The healthy motors get the commands written (the sequencer's brake); the lost ones
 (``lost_joints``: the watchdog's silent motor, a motor reporting an error code) get a damping
 command every tick instead (``p = v = t = 0``, ``kp = 0``, ``kd = damping_kd``), which a motor
-that still hears commands obeys and turns into a viscous brake. Nothing in the degraded mode
-raises again, except a bus that cannot send at all.
+that still hears commands obeys and turns into a viscous brake. A motor reporting an error still
+answers, and its replies still carry its position, speed and torque: it stays measured (its
+state is read as before), and only a motor that stops answering is ``unmeasured_joints``. Nothing
+in the degraded mode raises again, except a bus that cannot send at all.
 
 Disable, after a fault as after a clean run: a damping command to every motor, exit motor mode,
 then a zero command (the firmware remembers the last command and would apply it on the next
@@ -323,6 +325,11 @@ class MitCanDriver(Driver):
                 for m, g in zip(self.settings.models, gear, strict=True)
             ),
             reason="the protocol cannot send it",
+            # A reply's fields at the joint: one motor count through the gear.
+            velocity_resolution=tuple(
+                float(r.velocity_step() / g) for r, g in zip(self.ranges, gear, strict=True)),
+            position_resolution=tuple(
+                float(r.position_step() / g) for r, g in zip(self.ranges, gear, strict=True)),
         )
 
     # -- what the driver counted --------------------------------------------------------------
@@ -353,6 +360,13 @@ class MitCanDriver(Driver):
     @property
     def lost_joints(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self._lost))
+
+    @property
+    def unmeasured_joints(self) -> tuple[int, ...]:
+        """Lost motors that no longer answer (more than ``max_missed`` replies missed in a
+        row); a motor reporting an error code still answers, its replies carrying its state."""
+        limit = self.settings.max_missed
+        return tuple(j for j in self.lost_joints if self._consecutive[j] > limit)
 
     @property
     def emulators(self) -> tuple[MotorEmulator | None, ...]:

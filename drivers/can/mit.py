@@ -115,6 +115,13 @@ class MotorRanges:
         """Position of one count, rad."""
         return (self.p_max - self.p_min) / _P_MAX_COUNT
 
+    def velocity_step(self) -> float:
+        """Velocity of one count, rad/s: what a reply's 12-bit velocity field resolves (0.0244
+        rad/s on the +-50 rad/s models). The firmware truncates, so a true speed reads as the
+        count below it: -half a count up to one and a half counts read as the two counts
+        either side of zero."""
+        return (self.v_max - self.v_min) / _F_MAX_COUNT
+
 
 def _model(v: float, t: float) -> MotorRanges:
     return MotorRanges(v_min=-v, v_max=v, t_min=-t, t_max=t)

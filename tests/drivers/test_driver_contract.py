@@ -167,3 +167,97 @@ def test_the_same_commands_give_the_same_readings_in_lockstep(backend):
             runs.append(play(driver, swing))
     assert np.array_equal(runs[0], runs[1])
     assert np.abs(runs[0]).max() > 0.01  # it moved
+
+
+def test_capabilities_say_what_a_reading_resolves(driver):
+    # One count per joint, or nothing said (exact); never negative.
+    caps = driver.capabilities()
+    for values in (caps.velocity_resolution, caps.position_resolution):
+        assert len(values) in (0, driver.joints) and all(v >= 0 for v in values)
+
+
+@pytest.mark.parametrize("backend", ["mit-can", "cia402-can"])
+def test_a_velocity_reading_is_within_one_count_of_the_plants_speed(backend):
+    # The emulated plant is put at known speeds (its state, read back as the drive's firmware
+    # encodes it): every reading lies within the count the capabilities say, and a count is
+    # what the protocol's field carries (mit-can: 100 rad/s over 4095 counts on both motors).
+    with make(backend) as driver:
+        driver.enable()
+        caps = driver.capabilities()
+        if backend == "mit-can":
+            np.testing.assert_allclose(caps.velocity_resolution, [100 / 4095] * 2, rtol=1e-12)
+            np.testing.assert_allclose(caps.position_resolution, [25 / 65535] * 2, rtol=1e-12)
+        state = JointState.zeros(2)
+        emulator = driver.emulator
+        step = np.asarray(caps.velocity_resolution)
+        for speed in (-0.5, -0.03, -0.013, 0.0, 0.011, 0.0366, 0.25, 1.7):
+            emulator.set_state([0.1, -0.1], [speed, -speed])
+            plant = emulator.arm if backend == "cia402-can" else emulator
+            before = (plant.joint_state() if backend == "cia402-can" else
+                      plant.plant_state())[1]
+            driver.write(JointCommand(*(np.zeros(2) for _ in range(5))))
+            after = (plant.joint_state() if backend == "cia402-can" else plant.plant_state())[1]
+            driver.read(state)
+            # The reading is of the state before or after this tick's step (mit-can: after;
+            # CiA 402: the TPDOs of this SYNC), within one count of it.
+            near = np.minimum(np.abs(state.qd - before), np.abs(state.qd - after))
+            assert np.all(near <= step * (1 + 1e-9)), (speed, state.qd, before, after)
+
+
+def test_a_motor_reporting_an_error_is_lost_but_still_measured():
+    # mit-can: the controller in error lets its motor go and ignores commands, but its replies
+    # carry its state: the joint is lost, not unmeasured, and its reading follows the plant.
+    driver = make("mit-can")
+    with driver:
+        driver.enable()
+        driver.emulator.set_state([0.2, 0.0], [1.5, 0.0])
+        driver.emulator.set_error(1, 2)
+        command = JointCommand(*(np.zeros(2) for _ in range(5)))
+        with pytest.raises(DriverFault, match="motor 1 on .*: over-current"):
+            driver.write(command)
+        assert driver.lost_joints == (0,) and driver.unmeasured_joints == ()
+        state = JointState.zeros(2)
+        for _ in range(20):
+            driver.write(command)  # the degraded mode: no fault raised again
+            driver.read(state)
+            plant = driver.emulator.plant_state()[1]
+            assert abs(state.qd[0] - plant[0]) <= driver.capabilities().velocity_resolution[0]
+        assert abs(state.qd[0]) > 1.0  # still spinning, and seen to
+
+
+def test_a_silent_motor_is_lost_and_no_longer_measured():
+    driver = make("mit-can")
+    with driver:
+        driver.enable()
+        driver.emulator.set_silent(2)
+        command = JointCommand(*(np.zeros(2) for _ in range(5)))
+        with pytest.raises(DriverFault, match="watchdog"):
+            for _ in range(10):
+                driver.write(command)
+        assert driver.lost_joints == (1,) and driver.unmeasured_joints == (1,)
+        driver.emulator.set_silent(2, silent=False)
+        driver.write(command)  # it answers again: measured again, still lost
+        assert driver.lost_joints == (1,) and driver.unmeasured_joints == ()
+
+
+def test_a_cia402_drive_in_fault_is_lost_but_still_measured_a_silent_one_is_not():
+    driver = make("cia402-can")
+    with driver:
+        driver.enable()
+        command = JointCommand(*(np.zeros(2) for _ in range(5)))
+        driver.emulator.set_fault(2, 0x2310)
+        with pytest.raises(DriverFault, match="EMCY 0x2310"):
+            for _ in range(10):
+                driver.write(command)
+        assert driver.lost_joints == (1,) and driver.unmeasured_joints == ()
+        driver.emulator.set_silent(1)
+        for _ in range(10):
+            driver.write(command)
+        assert driver.lost_joints == (0, 1) and driver.unmeasured_joints == (0,)
+
+
+def test_the_sim_measures_every_joint_exactly():
+    with make("sim") as driver:
+        caps = driver.capabilities()
+        assert caps.velocity_step(0) == caps.position_step(1) == 0.0
+        assert driver.unmeasured_joints == () == driver.lost_joints

@@ -28,7 +28,8 @@ without a drive's TPDOs (watchdog), a share of late TPDOs above ``max_late_fract
 mit-can, the write that finds the fault raises it and later writes go on in a degraded mode: the
 healthy drives get the law on the commands written (the sequencer's brake), the lost ones
 (``lost_joints``) a quick stop (controlword 0x0002, the drive's own stop), and nothing raises
-again but a bus that cannot send.
+again but a bus that cannot send. A drive in FAULT still sends its TPDOs on every SYNC, so its
+joint stays measured; only a drive whose TPDOs stopped is ``unmeasured_joints``.
 
 Enable, per drive, every step with a timeout and a one-line error naming the node and the
 object: NMT enter pre-operational; by SDO (canopen's client) device type 0x1000, identity
@@ -366,6 +367,11 @@ class Cia402Driver(Driver):
             reason="the drive cannot give it",
             control_delay_periods=1,
             law_at_drive=False,
+            # 0x606C and 0x6064 at the joint: one count of each through the gear.
+            velocity_resolution=tuple(float(abs(r * g)) for r, g in zip(
+                self._rad_s, self._per_gear, strict=True)),
+            position_resolution=tuple(float(abs(r * g)) for r, g in zip(
+                self._rad, self._per_gear, strict=True)),
         )
 
     # -- what the driver counted --------------------------------------------------------------
@@ -394,6 +400,13 @@ class Cia402Driver(Driver):
     @property
     def lost_joints(self) -> tuple[int, ...]:
         return tuple(int(j) for j in np.flatnonzero(self._lost))
+
+    @property
+    def unmeasured_joints(self) -> tuple[int, ...]:
+        """Lost drives whose TPDOs no longer come (more than ``max_missed`` SYNCs in a row); a
+        drive in FAULT, or one whose heartbeat stopped, still sends its state on every SYNC."""
+        limit = self.settings.max_missed
+        return tuple(j for j in self.lost_joints if self._consecutive[j] > limit)
 
     @property
     def statuswords(self) -> tuple[int, ...]:
