@@ -8,6 +8,7 @@ trial; the loop only fills rows. Joint arrays are ``(N+1, n)`` in the arm's join
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -413,15 +414,153 @@ class TrialSummary:
 _decode_summary: Callable[[dict[str, Any]], TrialSummary] = json_decoder(TrialSummary)
 
 
+REST_WINDOW_S = 0.05
+"""A stop's hold is played in chunks this long; at rest when a whole chunk is
+(``runtime.control.stop``)."""
+OVERSPEED = 2.0
+"""A stop record is sized (``StopRecord.ticks_for``) for a brake from this many times the speed
+limit."""
+
+
+def _brake_seconds(speed: float, acceleration: float, jerk: float) -> float:
+    """How long a jerk-limited stop from ``speed`` takes (from zero acceleration), s."""
+    if speed <= acceleration**2 / jerk:
+        return 2.0 * math.sqrt(speed / jerk)
+    return speed / acceleration + acceleration / jerk
+
+
+#: What a stop's tick was doing (``StopRecord.phase``; ``malc.Phase`` in a trial file): 0 the
+#: trial itself, then the stop's parts (``runtime.control.stop``).
+PHASES = ("trial", "brake", "hold", "damped")
+TRIAL, BRAKE, HOLD, DAMPED = range(len(PHASES))
+
+
+@dataclass
+class StopRecord:
+    """The ticks of the stops after a trial, played into arrays a log writer can read behind
+    the loop (``runtime.logs.writer``): the trial file records its stop tick by tick, on the
+    trial's own channels, through to the last tick before the motors are released.
+
+    A stop is played as several short plans (the brake, hold chunks, damped chunks:
+    ``runtime.control.stop``); each is played into a ``Record`` whose arrays are views of the
+    next free rows here (``part``), then ``commit``-ted. Per row: the measured state, the command
+    sent (set-point, gains, feedforward), the stop's desired path, the loop's timing, the part's
+    phase (``PHASES``) and which stop it belongs to (0 the trial's, 1 the end of the run's,
+    ``stop``). ``capacity`` rows in all: a part that no longer fits is played all the same (a
+    log never cuts a stop short) into arrays of its own, and ``overflowed`` says the record ends
+    there.
+
+    Readers in other processes read ``committed[0]`` first, then ``progress[0]`` (the rows of the
+    part being played): ``commit`` zeroes ``progress`` before it advances ``committed``, so
+    their sum never counts a row the loop has not filled.
+    """
+
+    capacity: int
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+    desired_q: np.ndarray
+    desired_qd: np.ndarray
+    scheduled_ns: np.ndarray
+    actual_ns: np.ndarray
+    lateness_ns: np.ndarray
+    overrun: np.ndarray
+    phase: np.ndarray
+    stop: np.ndarray
+    committed: np.ndarray
+    progress: np.ndarray
+    overflowed: bool = False
+
+    JOINT_ARRAYS: ClassVar[tuple[str, ...]] = (
+        "q", "qd", "tau", "q_ref", "qd_ref", "kp", "kd", "tau_ff", "desired_q", "desired_qd")
+    TICK_ARRAYS: ClassVar[tuple[tuple[str, type], ...]] = (
+        ("scheduled_ns", np.int64), ("actual_ns", np.int64), ("lateness_ns", np.int64),
+        ("overrun", np.bool_), ("phase", np.int8), ("stop", np.int8))
+
+    @classmethod
+    def allocate(cls, capacity: int, joints: int, allocator: Allocator = _zeros) -> StopRecord:
+        """The arrays of ``capacity`` stop ticks of ``joints`` joints, allocated once."""
+        capacity = max(1, int(capacity))
+        arrays: dict[str, Any] = {
+            name: allocator((capacity, joints), np.float64) for name in cls.JOINT_ARRAYS}
+        arrays.update({name: allocator((capacity,), dtype) for name, dtype in cls.TICK_ARRAYS})
+        return cls(capacity=capacity, committed=allocator((1,), np.int64),
+                   progress=allocator((1,), np.int64), **arrays)
+
+    @staticmethod
+    def ticks_for(
+        rate_hz: float, brake_timeout: float, speed_limit: list[float],
+        brake_acceleration: list[float], brake_jerk: list[float], stops: int = 1,
+    ) -> int:
+        """Ticks ``stops`` stops can take at most: each a brake from ``OVERSPEED`` times the
+        speed limit (rad/s, with the brake's rad/s^2 and rad/s^3), a hold and a damped stop of
+        ``brake_timeout`` (s) each, and a chunk to spare each way."""
+        brake = max(_brake_seconds(OVERSPEED * float(v), float(a), float(j)) for v, a, j in zip(
+            speed_limit, brake_acceleration, brake_jerk, strict=True))
+        chunk = max(2, round(REST_WINDOW_S * rate_hz))
+        hold = max(1, round(brake_timeout * rate_hz))
+        return stops * (math.ceil(brake * rate_hz) + 2 + 2 * (hold + 2 * chunk))
+
+    @property
+    def ticks(self) -> int:
+        """Rows committed so far (the parts played to their end)."""
+        return int(self.committed[0])
+
+    def part(self, plan: Plan, desired: DesiredPath, phase: int, stop: int) -> Record:
+        """A ``Record`` to play ``plan`` into, its arrays the next free rows (the plan's command
+        and ``desired`` copied there first, with ``phase`` and ``stop`` on every row); arrays of
+        its own if the rows left are too few (``overflowed``)."""
+        start, ticks = self.ticks, plan.ticks
+        if self.overflowed or start + ticks > self.capacity:
+            self.overflowed = True
+            return Record.allocate(plan, desired)
+        rows = slice(start, start + ticks)
+        self.q_ref[rows] = plan.q_ref
+        self.qd_ref[rows] = plan.qd_ref
+        self.kp[rows] = plan.kp
+        self.kd[rows] = plan.kd
+        self.tau_ff[rows] = plan.tau_ff
+        self.desired_q[rows] = desired.q
+        self.desired_qd[rows] = desired.qd
+        self.phase[rows] = phase
+        self.stop[rows] = stop
+        self.progress[0] = 0
+        return Record(
+            plan=plan, desired=desired, q=self.q[rows], qd=self.qd[rows], tau=self.tau[rows],
+            scheduled_ns=self.scheduled_ns[rows], actual_ns=self.actual_ns[rows],
+            lateness_ns=self.lateness_ns[rows], overrun=self.overrun[rows],
+            progress=self.progress,
+        )
+
+    def commit(self, record: Record) -> int:
+        """The rows ``record`` (from ``part``) played are the stop's; how many. A record of its
+        own (``overflowed``) adds none."""
+        done = record.ticks_done
+        if record.progress is not self.progress:
+            return done
+        self.progress[0] = 0  # first: a reader's committed + progress never runs ahead
+        self.committed[0] = self.ticks + done
+        return done
+
+
 @dataclass
 class Brake:
     """How one stop went (``runtime.control.stop``): what started it, and how the arm was
     released.
 
     Speeds are ``|qd|`` per joint (rad/s) and positions rad, as the driver measured them at
-    the first and last tick of the stop; None for a joint the driver lost (stale reading).
-    ``at_rest``: every joint the driver controls ended below ``safety.rest_velocity``;
-    otherwise the motors are released after ``safety.brake_timeout`` (``note`` says why).
+    the first and last tick of the stop, in the order of ``joints``; None for a joint the driver
+    no longer measures (``unmeasured_joints``: a motor that stopped answering, whose reading is
+    stale). A joint the driver lost to a fault but still measures (a motor reporting an error
+    still answers) has its speeds: it may be let go moving, and the record says how fast.
+    ``at_rest``: every joint measured, and each stayed within its ``rest_velocity`` (the
+    configured speed, raised to what the driver's velocity reading resolves) over the last rest
+    window; otherwise the motors are released after ``safety.brake_timeout`` (``note`` says why).
     """
 
     why: str
@@ -434,28 +573,64 @@ class Brake:
     damped: bool = False
     lost_joints: list[str] = field(default_factory=list)
     note: str | None = None
+    joints: list[str] = field(default_factory=list)
+    unmeasured_joints: list[str] = field(default_factory=list)
+    rest_velocity: list[float] = field(default_factory=list)
+    #: The driver's fault that ended the stop early (it refused the commands), or None.
+    fault: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "why": self.why,
             "ticks": self.ticks,
             "duration_s": self.duration_s,
+            "joints": self.joints,
             "speed_before": self.speed_before,
             "speed_released": self.speed_released,
             "position_released": self.position_released,
             "at_rest": self.at_rest,
+            "rest_velocity": self.rest_velocity,
             "damped": self.damped,
             "lost_joints": self.lost_joints,
+            "unmeasured_joints": self.unmeasured_joints,
             "note": self.note,
+            "fault": self.fault,
         }
 
+    def _name(self, j: int) -> str:
+        return self.joints[j] if j < len(self.joints) else f"joint {j}"
+
+    def fastest(self) -> str:
+        """The fastest measured joint at release, ``shoulder 6.64 rad/s`` (or ``unknown``)."""
+        known = [(v, j) for j, v in enumerate(self.speed_released) if v is not None]
+        if not known:
+            return "unknown"
+        speed, j = max(known)
+        name = self._name(j)
+        return f"{name} {speed:.3g} rad/s" if self.joints else f"{speed:.3g} rad/s"
+
+    def release_problem(self) -> str | None:
+        """None when released at rest; else one phrase for the run's reason: how the arm was
+        let go, naming the joints not at rest and how fast each was moving, and those whose
+        speed is unknown."""
+        if self.at_rest:
+            return None
+        moving = [f"{self._name(j)} {v:.3g} rad/s" for j, v in enumerate(self.speed_released)
+                  if v is not None and self.rest_velocity and j < len(self.rest_velocity)
+                  and v > self.rest_velocity[j]]
+        unknown = [f"{name} not measured" for name in self.unmeasured_joints]
+        detail = ", ".join(moving + unknown) or f"fastest joint {self.fastest()}"
+        return f"released NOT at rest after the {self.duration_s:.2f} s stop ({detail})"
+
     def describe(self) -> str:
-        known = [v for v in self.speed_released if v is not None]
-        fastest = f"{max(known):.3g} rad/s" if known else "unknown"
         how = "at rest" if self.at_rest else "NOT at rest"
         kind = "damped stop" if self.damped else "brake"
         text = f"{kind} ({self.why}): released {how} after {self.duration_s:.2f} s, " \
-               f"fastest joint {fastest}"
+               f"fastest joint {self.fastest()}"
         if self.lost_joints:
-            text += f"; lost: {', '.join(self.lost_joints)} (damped)"
+            unmeasured = set(self.unmeasured_joints)
+            parts = [f"{name} (not measured, damped)" if name in unmeasured else
+                     f"{name} (measured, damped)" for name in self.lost_joints]
+            text += f"; lost: {', '.join(parts)}" if self.unmeasured_joints or self.joints \
+                else f"; lost: {', '.join(self.lost_joints)} (damped)"
         return text + (f"; {self.note}" if self.note else "")

@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -37,7 +38,7 @@ from runtime.errors import (
 )
 from runtime.learning.guard import Decision
 from runtime.logs.folder import RunFolderLock
-from runtime.trial import ABSENT, TrialSummary
+from runtime.trial import ABSENT, Brake, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.base import Driver
@@ -140,6 +141,8 @@ class Progress:
         self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
         self.trials = 0  # trials reported so far
         self.fault_told = False
+        # The run's last stop once it has been played (the sequencer's), for the trial line.
+        self.last_stop: Callable[[], Brake | None] = lambda: None
         self._overruns_explained = False
 
     # -- output that survives its reader going away ---------------------------------------------
@@ -225,7 +228,9 @@ class Progress:
         elif summary.aborted and self.stop:
             tick = summary.abort_tick
             at = f" at tick {tick}" if tick not in (None, ABSENT) else ""
-            line += f"  {self.stop.reason}{at}: braked to rest, not learned from"
+            last = self.last_stop()
+            how = "braked to rest" if last is None or last.at_rest else "released NOT at rest"
+            line += f"  {self.stop.reason}{at}: {how}, not learned from"
         elif summary.aborted:
             line += f"  aborted: {summary.abort_reason}"
         self._say(line)
@@ -260,6 +265,7 @@ class Progress:
                 "log_dir": log_dir,
                 "exit_code": exit_code,
                 "reason": reason if exit_code else None,
+                "release": _release(result.release),
             }
             self._write(sys.stdout, orjson.dumps(line).decode() + "\n")
             if exit_code == EXIT_SAFETY:
@@ -282,6 +288,15 @@ class Progress:
         where = f"; logs in {log_dir}" if log_dir else ""
         self._say(f"malc: {verdict} after {_trials(result.trials)}{why}{where}")
         return exit_code
+
+
+def _release(last: Brake | None) -> dict[str, Any] | None:
+    """How the arm was let go, for the final line: at rest or not, and each joint's speed then
+    (rad/s; null for a joint no longer measured), the joints lost to a fault."""
+    if last is None:
+        return None
+    return {"at_rest": last.at_rest, "joints": last.joints, "speed": last.speed_released,
+            "lost_joints": last.lost_joints, "unmeasured_joints": last.unmeasured_joints}
 
 
 def _trials(n: int) -> str:
@@ -424,6 +439,7 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         on_notice=progress.notice,
         guard=guard,
     )
+    progress.last_stop = lambda: sequencer.last_stop
     if resume is not None:
         check_resume(resume[0], sequencer, desired)
         # The next plan is decided as the run would have decided it (the guard's watch replayed

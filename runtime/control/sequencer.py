@@ -12,7 +12,12 @@ One trial::
 A safety abort ends the run: the arm is braked to rest (``runtime.control.stop``), held, the
 trial is logged with its reason and the run exits 3. A signal stops the trial in progress the
 same way and exits 130. Every run ends through the stop, converged or not, so ``disable()``
-always finds the arm at rest.
+always finds the arm at rest; a run whose last stop could not bring it to rest (a joint lost to
+a fault still moving, or not measured, at the time bound) says so in its reason and exits 3.
+
+A trial that ends early ends the run: its stop, and then the run's last stop, are played while
+the trial's file is still open, so the file records both tick by tick through to the last tick
+before the motors are released (``runtime.trial.StopRecord``).
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from runtime.errors import (
 from runtime.learning import Learner
 from runtime.learning.guard import Decision, LearningGuard, PlanSource, make_guard, saturated_ticks
 from runtime.logs.writer import LogWriterError
-from runtime.trial import DesiredPath, Plan, Record, TrialSummary
+from runtime.trial import REST_WINDOW_S, DesiredPath, Plan, Record, StopRecord, TrialSummary
 
 if TYPE_CHECKING:
     from runtime.logs.writer import RunLogger
@@ -63,6 +68,7 @@ class RunResult:
     converged: bool
     summaries: Sequence[TrialSummary] = field(default_factory=list)  # the last ones, as a list
     reason: str | None = None
+    release: Brake | None = None  # the run's last stop, before the motors were let go
 
     def __post_init__(self) -> None:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
@@ -118,6 +124,7 @@ class Sequencer:
         self.settle = Settle(config, self.player, desired.start, self.reset_safety)
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
+        self._last_stop: Brake | None = None  # the run's last stop, once it has been played
         # The learner behind its guards; a resumed run passes the one that decided its plan.
         self.guard = guard or make_guard(config, learner, desired, driver.joint_names)
         # Where the plan being played came from (its trial summary says so).
@@ -135,6 +142,11 @@ class Sequencer:
     @property
     def stop(self) -> StopFlag:
         return self.loop.stop
+
+    @property
+    def last_stop(self) -> Brake | None:
+        """The run's last stop, once played: how the arm was when the motors were let go."""
+        return self._last_stop
 
     @property
     def state(self) -> JointState:
@@ -164,9 +176,12 @@ class Sequencer:
         why it failed."""
         return self.settle.reset()
 
-    def brake_and_hold(self, why: str = "stop") -> Brake:
-        """Bring the arm to rest and hold it there (``Stop.brake_and_hold``); its record."""
-        return self.stopper.brake_and_hold(why)
+    def brake_and_hold(
+        self, why: str = "stop", *, record: StopRecord | None = None, kind: int = 0
+    ) -> Brake:
+        """Bring the arm to rest and hold it there (``Stop.brake_and_hold``: its ticks into
+        ``record``, as stop ``kind``); its account."""
+        return self.stopper.brake_and_hold(why, record=record, kind=kind)
 
     def _log_stop(self, phase: str, brake: Brake) -> None:
         """The stop goes to ``run.json``; a release that was not at rest is said at once."""
@@ -239,10 +254,15 @@ class Sequencer:
         finally:
             if self.status is not None:
                 self.status.stop_telemetry()
-        brake = None
+        brake = release = None
+        tape = self.logger.stop_record if self.logger is not None else None
         if not record.complete:
             # Brake before anything else (the log can be finished once the arm is at rest).
-            brake = self.brake_and_hold(record.abort_reason or "stopped")
+            brake = self.brake_and_hold(record.abort_reason or "stopped", record=tape)
+            self._log_stop("trial", brake)
+            # The trial ends the run: the run's last stop follows, into the same file. The time
+            # bound is the incident's: after a stop that used it up, one window more.
+            release = self._end_of_run(tape, None if brake.at_rest else REST_WINDOW_S)
         typed = TrialSummary.of(
             record,
             run_id=self.run_id,
@@ -253,15 +273,13 @@ class Sequencer:
         )
         if record.interrupted:
             typed.aborted = True
-        if brake is not None:
-            self._log_stop("trial", brake)
         if self.config.task.kind == "cartesian":
             typed.tool_error_mm = self._tool_error(record.q[: record.ticks_done])
         self.guard.observe(trial, record)
         summary = dataclasses.replace(typed, **self._learning_fields(record))
         if self.logger is not None:
             try:
-                self.logger.end_trial(record, summary, brake=brake)
+                self.logger.end_trial(record, summary, brake=brake, release=release)
             except LogWriterError as exc:
                 # The trial's file is lost or incomplete: the run stops here, through the brake.
                 self.stop.set(str(exc), fault=True)
@@ -287,10 +305,37 @@ class Sequencer:
         it, so the caller disables motors that are at rest.
         """
         self.plan_source, self.plan_from_trial = plan_source, plan_from_trial
+        self._last_stop = None
+        for text in self.stopper.notices():
+            self.on_notice(text)
         try:
-            return self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
-        finally:
+            result = self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
+        except BaseException:
             self._end_of_run()
+            raise
+        return self._released(result, self._end_of_run())
+
+    def _released(self, result: RunResult, last: Brake | None) -> RunResult:
+        """``result`` with how the arm was let go: a release not at rest, or a driver fault
+        during the last stop, is a fault (exit 3) whatever ended the run, its reason saying
+        which fault, which joints moved how fast, or were not measured (also in ``run.json``'s
+        faults)."""
+        result.release = last
+        problems = [] if last is None else [last.release_problem()]
+        if last is not None and last.fault and last.fault not in (result.reason or ""):
+            # A driver fault in the last stop (a motor gone silent while it held the arm) is
+            # the run's fault, whether or not the arm was at rest when it came.
+            problems.insert(0, f"end of run: {last.fault}")
+        problem = "; ".join(p for p in problems if p)
+        if not problem:
+            return result
+        reason = f"{result.reason}; {problem}" if result.reason else problem
+        self._record_fault("end", problem)
+        if result.exit_code != EXIT_SAFETY:
+            self._publish("aborted", result.summaries[-1] if result.summaries else None,
+                          aborted=True, abort_reason=reason)
+        return RunResult(EXIT_SAFETY, result.trials, result.converged, result.summaries, reason,
+                         release=last)
 
     def _run_trials(
         self,
@@ -392,12 +437,20 @@ class Sequencer:
             if problem:
                 self.on_notice(problem)
 
-    def _end_of_run(self) -> None:
-        """The last stop of every run: at rest before the caller disables the motors."""
+    def _end_of_run(
+        self, record: StopRecord | None = None, hold_s: float | None = None
+    ) -> Brake | None:
+        """The last stop of every run, once: at rest before the caller disables the motors (its
+        ticks into ``record``, a trial file's, when the trial ended the run; its hold bounded
+        by ``hold_s``); its account, or None if it failed."""
+        if self._last_stop is not None:
+            return self._last_stop
         why = f"end of run: {self.stop.reason}" if self.stop else "end of run"
         try:
-            brake = self.brake_and_hold(why)
+            brake = self.stopper.brake_and_hold(why, record=record, kind=1, hold_s=hold_s)
         except Exception as exc:  # noqa: BLE001 - must not hide how the run itself ended
             self.on_notice(f"the end-of-run brake failed: {type(exc).__name__}: {exc}")
-            return
+            return None
         self._log_stop("end", brake)
+        self._last_stop = brake
+        return brake

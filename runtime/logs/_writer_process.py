@@ -8,11 +8,13 @@ compressing happen here, in another process, so they never take the loop's GIL.
 Per trial: ``begin`` maps the trial's shared-memory record and opens ``trial-NNNN.mcap.part``;
 every ``POLL_S`` the process reads the loop's progress counter and writes each new tick's
 messages (``runtime.logs.messages``; log time = the tick's ``actual_ns``), closing a small zstd
-chunk and flushing the file at least every ``FLUSH_S``; ``end`` writes the rest and the
-``/malc/trial`` summary, finishes the file with its summary index, fsyncs it and renames it
-into place. When the parent dies (pipe EOF or a new parent pid) the process writes every row
-the loop completed, flushes, and exits, so the ``.part`` holds everything up to the parent's
-last tick.
+chunk and flushing the file at least every ``FLUSH_S``; once the stop after a trial that ended
+early has rows (its ``StopRecord``, in the same segment), the trial's rows are final and the
+stop's follow them, numbered on from the trial's ticks; ``end`` writes the rest, the
+``/malc/trial`` summary and the stops' accounts, finishes the file with its summary index,
+fsyncs it and renames it into place. When the parent dies (pipe EOF or a new parent pid) the
+process writes every row the loop completed, flushes, and exits, so the ``.part`` holds
+everything up to the parent's last tick.
 
 Failing to write while streaming (a full disk, the file or its folder deleted, the folder made
 read-only so the finished file could not be put in place) is reported at once on the health
@@ -96,7 +98,8 @@ class TrialFileSpec:
     builds it; it crosses the pipe pickled).
 
     ``layout`` maps each of the Record's arrays to ``(offset, shape, dtype)`` in the shared
-    memory segment ``shm_name`` of ``shm_size`` bytes; ``plan`` and ``desired`` are the plan's
+    memory segment ``shm_name`` of ``shm_size`` bytes, and ``stop_layout`` the trial's
+    ``StopRecord``'s (empty: none); ``plan`` and ``desired`` are the plan's
     and desired path's arrays (rad, rad/s, N m, s); ``tau_limit`` the torque limit per joint
     (N m); ``robot`` the arm's URDF source (``urdf``, ``joints``, ``plane``) or None; and the
     two metadata records are the file's ``malc.trial`` and ``malc.layout`` (strings).
@@ -108,6 +111,7 @@ class TrialFileSpec:
     shm_name: str
     shm_size: int
     layout: dict[str, tuple[int, tuple[int, ...], str]]
+    stop_layout: dict[str, tuple[int, tuple[int, ...], str]]
     ticks: int
     joint_names: list[str]
     tau_limit: list[float]
@@ -130,6 +134,10 @@ class TrialFile:
             name: np.ndarray(shape, dtype=np.dtype(dtype), buffer=self._mm, offset=offset)
             for name, (offset, shape, dtype) in spec.layout.items()
         }
+        self.stop = {
+            name: np.ndarray(shape, dtype=np.dtype(dtype), buffer=self._mm, offset=offset)
+            for name, (offset, shape, dtype) in spec.stop_layout.items()
+        }
         self.ticks = spec.ticks
         self.names = list(spec.joint_names)
         # Plan and desired path never change during a trial; converted to lists per batch of
@@ -141,6 +149,20 @@ class TrialFile:
             self.names, self.plan["kp"].tolist(), self.plan["kd"].tolist(),
             spec.tau_limit, self.ticks, robot)
         self.written = 0
+        self.stop_written = 0
+        self.trial_done: int | None = None  # the trial's ticks, final once its stop began
+        if self.stop:
+            # The stop's rows as the builder reads them: measured, command (gains per tick),
+            # desired, and a plan time running on from the trial's.
+            period = float(self.plan["t"][1] - self.plan["t"][0]) if self.ticks > 1 else 0.0
+            self.stop_measured = {k: self.stop[k] for k in (
+                "q", "qd", "tau", "scheduled_ns", "actual_ns", "lateness_ns", "overrun")}
+            self.stop_plan = {k: self.stop[k] for k in ("q_ref", "qd_ref", "tau_ff", "kp", "kd")}
+            self.stop_t = np.zeros(self.stop["phase"].shape[0])
+            self.stop_plan["t"] = self.stop_t
+            self.stop_desired = {"q": self.stop["desired_q"], "qd": self.stop["desired_qd"],
+                                 "t": self.stop_t}
+            self.stop_period = period
         self.last_time_ns = 0
         self.unflushed = False
         self.last_flush = time.monotonic()
@@ -176,21 +198,52 @@ class TrialFile:
         self._writer.flush()
 
     def write_rows(self, upto: int | None = None) -> int:
-        """Write the messages of every tick completed since the last call; returns ticks written."""
-        done = int(self.rows["progress"][0]) if upto is None else upto
+        """Write the messages of every tick completed since the last call, the trial's then its
+        stop's; returns ticks written. ``upto``: the trial's final tick count (at its end)."""
+        stop_done = self._stop_done()
+        if stop_done and self.trial_done is None:
+            # The stop began, so the trial's loop has ended: its progress is final.
+            self.trial_done = int(self.rows["progress"][0])
+        if upto is not None:
+            done = upto
+        elif self.trial_done is not None:
+            done = self.trial_done
+        else:
+            done = int(self.rows["progress"][0])
         a, b = self.written, min(done, self.ticks)
-        if b <= a:
+        written = 0
+        if b > a:
+            self._add(self.messages.rows(a, b, self.rows, self.plan, self.desired))
+            self.written = b
+            written += b - a
+        c, d = self.stop_written, stop_done
+        if d > c:
+            first = self.written
+            self.stop_t[c:d] = (first + np.arange(c, d)) * self.stop_period
+            self._add(self.messages.rows(c, d, self.stop_measured, self.stop_plan,
+                                         self.stop_desired,
+                                         first_tick=first,
+                                         phases=(self.stop["phase"], self.stop["stop"])))
+            self.stop_written = d
+            written += d - c
+        return written
+
+    def _stop_done(self) -> int:
+        """The stop's rows filled so far (``StopRecord``: committed first, then progress)."""
+        if not self.stop:
             return 0
+        committed = int(self.stop["committed"][0])
+        progress = int(self.stop["progress"][0])
+        return min(committed + progress, int(self.stop["phase"].shape[0]))
+
+    def _add(self, messages: Any) -> None:
         add, channel = self._writer.add_message, self.channel
-        last = 0
-        for topic, t_ns, data, sequence in self.messages.rows(a, b, self.rows, self.plan,
-                                                               self.desired):
+        last = self.last_time_ns
+        for topic, t_ns, data, sequence in messages:
             add(channel[topic], t_ns, data, t_ns, sequence)
             last = t_ns
-        self.written = b
         self.last_time_ns = last
         self.unflushed = True
-        return b - a
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
@@ -213,18 +266,19 @@ class TrialFile:
             raise OSError(errno.EACCES, "the run folder is no longer writable", str(folder))
 
     def finish(
-        self, summary: dict[str, Any] | None, ticks_done: int, brake: dict[str, Any] | None = None
+        self, summary: dict[str, Any] | None, ticks_done: int,
+        stops: dict[str, dict[str, Any]] | None = None,
     ) -> Path:
-        """Write the rest, the summary and the brake, finish the file, rename it from ``.part``."""
+        """Write the rest, the summary and the stops' accounts (metadata name -> ``Brake``
+        fields: ``malc.brake``, ``malc.release``), finish the file, rename it from ``.part``."""
+        self.trial_done = ticks_done
         self.write_rows(ticks_done)
         if summary is not None:
             t_ns = self.last_time_ns if self.written else time.time_ns()
             self._writer.add_message(self.channel[ch.TRIAL], t_ns, _dumps(summary), t_ns, 0)
-        if brake is not None:
+        for name, account in (stops or {}).items():
             # Metadata values are strings: each field as JSON text.
-            self._writer.add_metadata(
-                ch.METADATA_BRAKE, {k: _dumps(v).decode() for k, v in brake.items()}
-            )
+            self._writer.add_metadata(name, {k: _dumps(v).decode() for k, v in account.items()})
         self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -246,6 +300,9 @@ class TrialFile:
 
     def _release(self) -> None:
         self.rows.clear()
+        self.stop.clear()
+        for name in ("stop_measured", "stop_plan", "stop_desired"):
+            getattr(self, name, {}).clear()
         self._mm.close()
 
 

@@ -23,6 +23,7 @@ DESIRED = "/malc/desired"
 TIMING = "/malc/timing"
 TRIAL = "/malc/trial"
 TRACKING = "/malc/tracking"
+PHASE = "/malc/phase"
 TF = "/tf"
 ROBOT_DESCRIPTION = "/robot_description"
 
@@ -34,6 +35,7 @@ SCHEMA_NAMES: dict[str, str] = {
     TIMING: "malc.LoopTiming",
     TRIAL: "malc.TrialSummary",
     TRACKING: "malc.Tracking",
+    PHASE: "malc.Phase",
     TF: "foxglove.FrameTransforms",
     ROBOT_DESCRIPTION: "std_msgs/String",
 }
@@ -65,8 +67,11 @@ METADATA_LAYOUT = "malc.layout"
 #: Name of the metadata record naming the URDF the file carries (path, SHA-256, frames).
 METADATA_ROBOT = "malc.robot"
 #: Name of the metadata record of the stop after an aborted or interrupted trial: how the arm
-#: was braked and released after the last logged tick (values are JSON text).
+#: was braked and released after the trial's last tick (values are JSON text).
 METADATA_BRAKE = "malc.brake"
+#: Name of the metadata record of the run's last stop, when it follows the trial's stop in the
+#: same file (the trial ended the run): how the arm was when the motors were released.
+METADATA_RELEASE = "malc.release"
 
 #: Largest decompressed chunk a trial file may have: ``runtime.logs.reader`` refuses a larger one
 #: (malc writes 256 KiB chunks; a message larger than that gets a chunk of its own size).

@@ -15,6 +15,10 @@ same messages. Per tick, in this order:
 - ``/tf`` (``foxglove.FrameTransforms``), on every ``tf_every``-th tick and the trial's last
   tick: the links' transforms for the measured angles; the first one also carries the static
   transforms (``runtime.arm.robot``).
+- ``/malc/phase`` (``malc.Phase``), before the other messages of a tick where the phase changes:
+  ``trial`` at tick 0, then, for a trial that ended early, the parts of the stop that follows
+  it, whose ticks come after the trial's on every channel above, numbered on from them, with
+  the stop's own set-points, gains and desired path (``StopRows``).
 
 malc's own messages are encoded by their record types (``runtime.logs.records``: exactly the
 type's fields, in order, at the cost of a dict literal); Foxglove's are built here in
@@ -34,7 +38,8 @@ import numpy as np
 import orjson
 
 from runtime.logs import channels as ch
-from runtime.logs.records import DesiredState, JointCommand, LoopTiming, Tracking
+from runtime.logs.records import DesiredState, JointCommand, LoopTiming, Phase, Tracking
+from runtime.trial import PHASES, TRIAL
 
 if TYPE_CHECKING:
     from runtime.arm.robot import RobotModel
@@ -121,6 +126,7 @@ class TrialMessages:
         self.tf_every = max(1, int(tf_every))
         self.description_sent = False
         self.static_sent = False
+        self.phase: tuple[int, int] | None = None  # the last (phase, stop) sent on /malc/phase
 
     # -- once per file ------------------------------------------------------------------------
 
@@ -146,13 +152,19 @@ class TrialMessages:
         plan: Mapping[str, np.ndarray],
         desired: Mapping[str, np.ndarray],
         only: Sequence[int] | None = None,
+        *,
+        first_tick: int = 0,
+        phases: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Iterator[Message]:
         """The messages of ticks ``a`` to ``b - 1`` (or of the ticks in ``only``, which lie in
         that range), in tick order and, within a tick, in the module docstring's order.
 
         ``measured`` holds the Record's ``q``, ``qd``, ``tau``, ``scheduled_ns``,
         ``actual_ns``, ``lateness_ns``, ``overrun``; ``plan`` its ``t``, ``q_ref``, ``qd_ref``,
-        ``tau_ff``; ``desired`` its ``t``, ``q``, ``qd``, ``qdd``.
+        ``tau_ff`` (and ``kp``, ``kd`` per tick, where the gains change: a stop's); ``desired``
+        its ``t``, ``q``, ``qd``, ``qdd`` (``qdd`` may be left out). Row ``i`` of the arrays is
+        tick ``first_tick + i``; ``phases`` the rows' phase and stop (``StopRecord.phase`` and
+        ``stop``), None for the trial's own rows.
         """
         if b <= a:
             return
@@ -170,9 +182,15 @@ class TrialMessages:
         qd_ref, tau_ff = plan["qd_ref"][sel].tolist(), plan["tau_ff"][sel].tolist()
         desired_q_rows = desired["q"][sel]
         desired_t, desired_q = desired["t"][sel].tolist(), desired_q_rows.tolist()
-        desired_qd, desired_qdd = desired["qd"][sel].tolist(), desired["qdd"][sel].tolist()
+        desired_qd = desired["qd"][sel].tolist()
+        desired_qdd = desired["qdd"][sel].tolist() if "qdd" in desired else [None] * len(actual)
         error = (desired_q_rows - q_rows).tolist()
-        ticks = index.tolist()
+        ticks = (index + first_tick).tolist()
+        per_tick_gains = plan["kp"].ndim == 2 if "kp" in plan else False
+        if per_tick_gains:
+            kp_rows, kd_rows = plan["kp"][sel].tolist(), plan["kd"][sel].tolist()
+        if phases is not None:
+            phase_rows, stop_rows = phases[0][sel].tolist(), phases[1][sel].tolist()
 
         tf_rows: dict[int, list[dict[str, Any]]] = {}
         if self.robot is not None:
@@ -186,6 +204,7 @@ class TrialMessages:
         names, kp, kd, limit = self.names, self.kp, self.kd, self.tau_limit
         encode_command, encode_desired = JointCommand.encode, DesiredState.encode
         encode_timing, encode_tracking = LoopTiming.encode, Tracking.encode
+        encode_phase = Phase.encode
         for k, i in enumerate(ticks):
             t_ns = actual[k]
             if not self.description_sent:
@@ -193,6 +212,14 @@ class TrialMessages:
                 description = self.robot_description()
                 if description is not None:
                     yield ch.ROBOT_DESCRIPTION, t_ns, description, 0
+            now = (TRIAL, 0) if phases is None else (phase_rows[k], stop_rows[k])
+            if now != self.phase:
+                self.phase = now
+                stop = None if now[0] == TRIAL else ("trial", "end")[now[1]]
+                yield ch.PHASE, t_ns, encode_phase(
+                    tick=i, time_ns=t_ns, phase=PHASES[now[0]], stop=stop), i
+            if per_tick_gains:
+                kp, kd = kp_rows[k], kd_rows[k]
             sec, nsec = divmod(t_ns, 1_000_000_000)
             yield ch.JOINT_STATES, t_ns, _dumps({
                 "timestamp": {"sec": sec, "nsec": nsec},

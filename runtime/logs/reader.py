@@ -6,6 +6,11 @@ malc's channels decoded as their record types (``runtime.logs.records``) and rea
 JSON floats are written in shortest round-trip form and read back to the same bits. Non-finite
 floats are written as JSON ``null`` and read back as NaN.
 
+A trial that ended early is followed in its file by its stop (``runtime.trial.StopRecord``),
+tick by tick on the same channels after a ``/malc/phase`` message that is not ``trial``: those
+ticks are read into ``TrialLog.stop`` (a ``StopLog``), never into the trial's record, so what is
+learned from and verified is the trial alone.
+
 A finished ``.mcap`` must be whole: a truncated or corrupt file, or one that is not a malc trial
 log, is a ``LogFileError`` with a one-line reason. A ``.part`` file (a trial still being written,
 or left by a killed run) is read sequentially up to its last complete chunk, and the result says
@@ -30,6 +35,7 @@ the rest of the run reads on.
 from __future__ import annotations
 
 import io
+import math
 import os
 import re
 from collections.abc import Callable, Iterator
@@ -56,9 +62,9 @@ from runtime.logs.folder import (
     read_regular,
     unique_temporary,
 )
-from runtime.logs.records import DesiredState, JointCommand, LoopTiming
+from runtime.logs.records import DesiredState, JointCommand, LoopTiming, Phase
 from runtime.logs.writer import RUN_JSON, RUN_JSON_LIMIT
-from runtime.trial import DesiredPath, Plan, Record, TrialSummary
+from runtime.trial import PHASES, TRIAL, DesiredPath, Plan, Record, TrialSummary
 
 _TRIAL_FILE = re.compile(
     r"^trial-(\d{4,})(\.mcap|\.mcap\.part|\.interrupted(?:-\d+)?\.mcap)$"
@@ -71,6 +77,9 @@ MAX_RECORD_BYTES = 64 * 1024 * 1024
 MAX_TICKS = 600 * 20_000 + 1
 """The longest trial a configuration allows (600 s at 20 kHz), ticks."""
 MAX_JOINTS = 64
+MAX_STOP_TICKS = 2 * (2 * 20_000 + 2 * 20_000 * 60 + 8 * 1_000)
+"""The longest stops a configuration allows (two of a brake and two 60 s holds at 20 kHz),
+ticks."""
 SPARE_MESSAGES = 16
 """Messages a channel may carry beyond the layout's ticks (the trial summary and the like)."""
 _CHUNK_RECORDS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)
@@ -103,6 +112,38 @@ class TrialLog:
     recovered: bool
     layout: dict[str, str] = field(default_factory=dict)
     brake: dict | None = None  # the stop after the trial (``malc.brake``), if there was one
+    stop: StopLog | None = None  # the stop's ticks after the trial's, if the file has them
+    release: dict | None = None  # the run's last stop, when it is in this file (``malc.release``)
+
+
+@dataclass
+class StopLog:
+    """The ticks of the stops after a trial, as its file records them (``malc.Phase``): the
+    trial's stop and the run's last, through to the release. Arrays per tick (``ticks`` rows,
+    joints in the layout's order; SI units): measured ``q``, ``qd``, ``tau``, the command sent
+    (``q_ref``, ``qd_ref``, ``kp``, ``kd``, ``tau_ff``), the stop's desired path (``desired_q``,
+    ``desired_qd``), the loop's ``actual_ns``; ``first_tick`` is the number of its first tick
+    (the trial's ticks come before); ``phases`` the ``/malc/phase`` messages, ``(tick, phase,
+    stop)``, the trial's first."""
+
+    first_tick: int
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+    desired_q: np.ndarray
+    desired_qd: np.ndarray
+    actual_ns: np.ndarray
+    phases: list[tuple[int, str, str | None]]
+
+    @property
+    def ticks(self) -> int:
+        return int(min(a.shape[0] for a in (self.q, self.q_ref, self.desired_q,
+                                            self.actual_ns)))
 
 
 @dataclass
@@ -223,6 +264,7 @@ class _Layout:
     trial: int
     plan_trial: int
     joint_names: list[str]
+    stop_ticks: int = 0  # the most ticks its stops may add (files before malc 0.2: none)
 
 
 def _layout(metadata: dict[str, str], path: Path) -> _Layout:
@@ -230,6 +272,7 @@ def _layout(metadata: dict[str, str], path: Path) -> _Layout:
         ticks = int(metadata["ticks"])
         trial = int(metadata["trial"])
         plan_trial = int(metadata.get("plan_trial", trial))
+        stop_ticks = int(metadata.get("stop_ticks", 0))
         joint_names = orjson.loads(metadata["joint_names"])
         if not (isinstance(joint_names, list) and all(isinstance(j, str) for j in joint_names)):
             raise ValueError("joint_names must be a list of names")
@@ -240,7 +283,11 @@ def _layout(metadata: dict[str, str], path: Path) -> _Layout:
             f"{path}: {ch.METADATA_LAYOUT} says {ticks} ticks of {len(joint_names)} joints, "
             f"beyond what malc writes ({MAX_TICKS} ticks, {MAX_JOINTS} joints)"
         )
-    return _Layout(ticks, trial, plan_trial, joint_names)
+    if not 0 <= stop_ticks <= MAX_STOP_TICKS:
+        raise LogFileError(
+            f"{path}: {ch.METADATA_LAYOUT} says its stops take {stop_ticks} ticks, beyond what "
+            f"malc writes ({MAX_STOP_TICKS})")
+    return _Layout(ticks, trial, plan_trial, joint_names, stop_ticks)
 
 
 #: ``/joint_states``: the record's array and the message's field for each measured quantity.
@@ -366,6 +413,72 @@ class _TrialRows:
         return record
 
 
+class _StopRows:
+    """The stop's ticks after the trial's (``StopLog``), collected message by message."""
+
+    def __init__(self, layout: _Layout) -> None:
+        self.n = len(layout.joint_names)
+        self.joint_index = {name: k for k, name in enumerate(layout.joint_names)}
+        self.rows: dict[str, list[Any]] = {name: [] for name in (
+            "q", "qd", "tau", "q_ref", "qd_ref", "kp", "kd", "tau_ff", "desired_q",
+            "desired_qd", "actual_ns")}
+        self.first_tick: int | None = None
+
+    def put(self, topic: str, data: bytes) -> None:
+        msg = orjson.loads(data)
+        rows = self.rows
+        if topic == ch.JOINT_STATES:
+            entries = msg.get("joints") or []
+            values = {key: [math.nan] * self.n for key in ("q", "qd", "tau")}
+            for entry in entries:
+                k = self.joint_index[entry["name"]]
+                for name, key in _MEASURED:
+                    value = entry.get(key)
+                    values[name][k] = math.nan if value is None else float(value)
+            for name in ("q", "qd", "tau"):
+                rows[name].append(values[name])
+        elif topic == ch.COMMAND:
+            command = JointCommand.decode(msg)
+            self._tick(command.tick, "q_ref")
+            for name in ("q_ref", "qd_ref", "kp", "kd", "tau_ff"):
+                rows[name].append(self._row(getattr(command, name), name))
+        elif topic == ch.DESIRED:
+            desired = DesiredState.decode(msg)
+            self._tick(desired.tick, "desired_q")
+            rows["desired_q"].append(self._row(desired.q, "desired q"))
+            rows["desired_qd"].append(self._row(desired.qd, "desired qd"))
+        elif topic == ch.TIMING:
+            timing = LoopTiming.decode(msg)
+            self._tick(timing.tick, "actual_ns")
+            rows["actual_ns"].append(int(timing.actual_ns))
+
+    def _tick(self, tick: int, rows: str) -> None:
+        if self.first_tick is None:
+            self.first_tick = int(tick)
+        expected = self.first_tick + len(self.rows[rows])
+        if tick != expected:
+            raise ValueError(f"a stop's message for tick {tick} where tick {expected} was due")
+
+    def _row(self, values: Any, name: str) -> list[float]:
+        row = [math.nan if v is None else float(v) for v in values]
+        if len(row) != self.n:
+            raise ValueError(f"a stop's {name}: expected {self.n} values per tick")
+        return row
+
+    def log(self, first_tick: int, phases: list[tuple[int, str, str | None]]) -> StopLog:
+        n = self.n
+
+        def joint(name: str) -> np.ndarray:
+            return np.array(self.rows[name], dtype=np.float64).reshape(-1, n)
+
+        return StopLog(
+            first_tick=first_tick if self.first_tick is None else self.first_tick,
+            q=joint("q"), qd=joint("qd"), tau=joint("tau"), q_ref=joint("q_ref"),
+            qd_ref=joint("qd_ref"), kp=joint("kp"), kd=joint("kd"), tau_ff=joint("tau_ff"),
+            desired_q=joint("desired_q"), desired_qd=joint("desired_qd"),
+            actual_ns=np.array(self.rows["actual_ns"], dtype=np.int64), phases=phases)
+
+
 class _TrialScan:
     """One pass over a trial file (module docstring): records in order, messages decoded."""
 
@@ -381,6 +494,8 @@ class _TrialScan:
         self.channel_counts: dict[int, int] = {}
         self.finished = False
         self.stopped_by: str | None = None  # why a lenient read stopped early
+        self.stop: _StopRows | None = None  # from the first /malc/phase of a stop on
+        self.phases: list[tuple[int, str, str | None]] = []
 
     def run(self) -> _TrialScan:
         path = self.path
@@ -449,16 +564,32 @@ class _TrialScan:
                 "not a malc trial log")
         count = self.channel_counts.get(message.channel_id, 0) + 1
         self.channel_counts[message.channel_id] = count
-        if count > rows.ticks + SPARE_MESSAGES:
-            raise _Bound(f"more messages on one channel than the layout's {rows.ticks} ticks")
+        stop_ticks = self.layout.stop_ticks if self.layout is not None else 0
+        if count > rows.ticks + stop_ticks + SPARE_MESSAGES:
+            raise _Bound(f"more messages on one channel than the layout's {rows.ticks} ticks"
+                         + (f" and {stop_ticks} of its stops" if stop_ticks else ""))
         topic = self.topics.get(message.channel_id)
-        if topic in rows.counts:
+        if topic == ch.PHASE:
+            self._phase(message.data)
+        elif self.stop is not None and topic in rows.counts:
+            self.stop.put(topic, message.data)
+        elif topic in rows.counts:
             rows.put(topic, message.data)
         elif topic == ch.TRIAL:
             try:
                 self.summary = TrialSummary.from_dict(orjson.loads(message.data))
             except ValueError as exc:
                 raise LogFileError(f"{self.path}: bad /malc/trial message ({exc})") from None
+
+
+    def _phase(self, data: bytes) -> None:
+        phase = Phase.decode(orjson.loads(data))
+        if phase.phase not in PHASES:
+            raise ValueError(f"/malc/phase: unknown phase {phase.phase!r}")
+        self.phases.append((int(phase.tick), phase.phase, phase.stop))
+        if phase.phase != PHASES[TRIAL] and self.stop is None:
+            assert self.layout is not None
+            self.stop = _StopRows(self.layout)
 
 
 def read_trial(path: Path | str) -> TrialLog:
@@ -508,6 +639,8 @@ def _read_trial(path: Path, lenient: bool) -> TrialLog:
         recovered=lenient,
         layout=scan.metadata.get(ch.METADATA_LAYOUT, {}),
         brake=_brake_metadata(scan.metadata.get(ch.METADATA_BRAKE)),
+        stop=None if scan.stop is None else scan.stop.log(done, scan.phases),
+        release=_brake_metadata(scan.metadata.get(ch.METADATA_RELEASE)),
     )
 
 

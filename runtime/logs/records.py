@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from runtime.schema import json_decoder, json_encoder, schema_field, schema_text
-from runtime.trial import TrialSummary
+from runtime.trial import PHASES, TrialSummary
 
 _TICK: dict[str, Any] = {"type": "integer", "minimum": 0}
 _NS: dict[str, Any] = {"type": "integer"}
@@ -128,10 +128,39 @@ class Tracking:
     decode: ClassVar[Callable[[Any], Tracking]]
 
 
-#: Every record whose schema ships in runtime/logs/schemas, generated from the type.
-RECORDS: tuple[type, ...] = (JointCommand, DesiredState, LoopTiming, Tracking, TrialSummary)
+@dataclasses.dataclass(slots=True, kw_only=True)
+class Phase:
+    """What the arm is doing from this tick on: the trial, or a part of the stop after it.
 
-for _record in (JointCommand, DesiredState, LoopTiming, Tracking):
+    ``/malc/phase``: one message where the phase changes, before that tick's messages on the
+    other channels (the first at tick 0, the trial). A trial that ends early is followed in its
+    file by its stop (``runtime.control.stop``), tick by tick on the same channels, the ticks
+    numbered on from the trial's: ``brake`` (the jerk-limited stop), ``hold`` (held until at
+    rest), ``damped`` (the damped stop after a third signal, or a state not finite); ``stop``
+    says whose stop it is: the trial's, or the run's last (``end``), after which the motors are
+    released. Readers take every tick after a ``phase`` other than ``trial`` as the stop's.
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "malc.Phase"
+
+    tick: int = schema_field(_TICK, "the first tick of the phase, numbered on from the trial's")
+    time_ns: int = schema_field(_NS, "actual time of that tick", unit="ns")
+    phase: str = schema_field({"type": "string", "enum": list(PHASES)},
+                              "trial, or the stop's brake, hold or damped part")
+    stop: str | None = schema_field(
+        {"type": ["string", "null"], "enum": ["trial", "end", None]},
+        "whose stop: the trial's (trial), the run's last before the release (end); null in "
+        "the trial")
+
+    encode: ClassVar[Callable[..., bytes]]
+    decode: ClassVar[Callable[[Any], Phase]]
+
+
+#: Every record whose schema ships in runtime/logs/schemas, generated from the type.
+RECORDS: tuple[type, ...] = (JointCommand, DesiredState, LoopTiming, Tracking, Phase,
+                             TrialSummary)
+
+for _record in (JointCommand, DesiredState, LoopTiming, Tracking, Phase):
     _record.encode = staticmethod(json_encoder(_record))
     _record.decode = staticmethod(json_decoder(_record))
 del _record

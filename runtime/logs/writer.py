@@ -11,6 +11,13 @@ beyond writing its arrays.
 Files (DESIGN.md, Logs): ``<root>/<run_id>/run.json`` (configuration and version) and
 ``trial-NNNN.mcap``, streamed as ``trial-NNNN.mcap.part`` and renamed when the trial ends.
 
+A trial that ends early is followed by its stop (``runtime.control.stop``), and the file records
+that too: ``begin_trial`` also allocates the trial's ``StopRecord`` in the same segment
+(``stop_record``), which the stop plays into, and the writer streams its rows after the
+trial's, on the same channels, marked on ``/malc/phase`` (``runtime.logs.messages``), through to
+the last tick before the motors are released. Its pages are not touched in advance (a stop is
+rare, and a page fault costs microseconds, not a tick).
+
 The writer's health is watched while a trial runs, not only at its end: the writer reports a
 failure to write (a full disk, a folder deleted or made read-only) on a pipe of its own the
 moment it happens, and its death closes that pipe. A watcher thread turns either into
@@ -52,7 +59,7 @@ from runtime.logs.folder import (
     read_regular,
     write_atomically,
 )
-from runtime.trial import ABSENT, Brake, DesiredPath, Plan, Record, TrialSummary
+from runtime.trial import ABSENT, Brake, DesiredPath, Plan, Record, StopRecord, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.can.framelog import FrameLog
@@ -62,6 +69,8 @@ RUN_JSON = "run.json"
 _ALIGN = 64  # cache-line alignment of every shared array
 _RECORD_ARRAYS = ("q", "qd", "tau", "scheduled_ns", "actual_ns", "lateness_ns", "overrun",
                   "progress")
+_STOP_ARRAYS = (*StopRecord.JOINT_ARRAYS, *(name for name, _ in StopRecord.TICK_ARRAYS),
+                "committed", "progress")
 _STARTUP_TIMEOUT_S = 30.0
 _REPLY_TIMEOUT_S = 120.0
 RUN_JSON_LIMIT = 64 * 1024 * 1024  # bytes: a run.json larger than this is not malc's
@@ -159,13 +168,18 @@ class SharedArena:
         self.offsets: dict[int, tuple[int, tuple[int, ...], str]] = {}
 
     def __call__(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        array = self.carve(shape, dtype)
+        array.fill(0)  # touch every page now, not on the loop's first write to it
+        return array
+
+    def carve(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """The next aligned array, its pages left untouched (a new segment reads as zeros)."""
         dt = np.dtype(dtype)
         offset = -(-self._used // _ALIGN) * _ALIGN
         count = int(np.prod(shape, dtype=np.int64))
         if offset + count * dt.itemsize > self.size:
             raise MemoryError("shared arena too small for the record")
         array = np.ndarray(shape, dtype=dt, buffer=self._mm, offset=offset)
-        array.fill(0)  # touch every page now, not on the loop's first write to it
         self._used = offset + count * dt.itemsize
         self.offsets[id(array)] = (offset, tuple(shape), dt.str)
         return array
@@ -178,8 +192,9 @@ class SharedArena:
             pass
 
     @staticmethod
-    def size_for(plan: Plan, desired: DesiredPath) -> int:
-        """Bytes the record of ``plan`` needs, alignment included."""
+    def size_for(plan: Plan, desired: DesiredPath, stop_ticks: int = 0) -> int:
+        """Bytes the record of ``plan`` needs, alignment included, and with ``stop_ticks`` a
+        ``StopRecord`` of that many ticks after it."""
         sizes: list[int] = []
 
         def measure(shape: tuple[int, ...], dtype: type) -> np.ndarray:
@@ -187,6 +202,8 @@ class SharedArena:
             return np.empty(shape, dtype=dtype)
 
         Record.allocate(plan, desired, allocator=measure)
+        if stop_ticks:
+            StopRecord.allocate(stop_ticks, plan.joints, allocator=measure)
         return sum(-(-s // _ALIGN) * _ALIGN for s in sizes) + _ALIGN
 
 
@@ -234,6 +251,13 @@ class RunLogger:
         self._watcher: threading.Thread | None = None
         self._closing = False
         self._active: tuple[int, Record, SharedArena] | None = None
+        #: The open trial's stop record (``begin_trial``), for the stop that may follow it.
+        self.stop_record: StopRecord | None = None
+        # The trial's stop and the run's last, which follows it in the same file.
+        safety = config.safety
+        self._stop_ticks = StopRecord.ticks_for(
+            config.loop.rate_hz, safety.brake_timeout, list(config.arm.limits.velocity),
+            list(safety.brake_acceleration), list(safety.brake_jerk), stops=2)
         self._closed = False
         self._lock = lock
         # The raw CAN frame log (logs.can_frames): the log, its file suffix, the trial on file.
@@ -473,9 +497,11 @@ class RunLogger:
         final = self.run_dir / ch.trial_filename(trial)
         if os.path.lexists(final):
             raise LogFileError(f"{final}: exists already; a finished trial is never overwritten")
-        arena = SharedArena(SharedArena.size_for(plan, desired))
+        arena = SharedArena(SharedArena.size_for(plan, desired, self._stop_ticks))
         record = Record.allocate(plan, desired, allocator=arena)
         layout = {name: arena.offsets[id(getattr(record, name))] for name in _RECORD_ARRAYS}
+        stop = StopRecord.allocate(self._stop_ticks, plan.joints, allocator=arena.carve)
+        stop_layout = {name: arena.offsets[id(getattr(stop, name))] for name in _STOP_ARRAYS}
         spec = TrialFileSpec(
             trial=trial,
             part_path=str(self.run_dir / ch.trial_filename(trial, ch.PART_SUFFIX)),
@@ -483,6 +509,7 @@ class RunLogger:
             shm_name=arena.name,
             shm_size=arena.size,
             layout=layout,
+            stop_layout=stop_layout,
             ticks=plan.ticks,
             joint_names=self.joint_names,
             tau_limit=self.tau_limit,
@@ -501,6 +528,7 @@ class RunLogger:
                 "trial": str(trial),
                 "plan_trial": str(plan.trial),
                 "ticks": str(plan.ticks),
+                "stop_ticks": str(self._stop_ticks),
                 "joint_names": orjson.dumps(self.joint_names).decode(),
                 "malc_version": __version__,
             },
@@ -512,27 +540,34 @@ class RunLogger:
             # unlinking now means a killed run leaves nothing behind in /dev/shm.
             arena.unlink()
         self._active = (trial, record, arena)
+        self.stop_record = stop
         return record
 
     def end_trial(
-        self, record: Record, summary: TrialSummary, *, brake: Brake | None = None
+        self, record: Record, summary: TrialSummary, *, brake: Brake | None = None,
+        release: Brake | None = None,
     ) -> Path:
-        """Finish the open trial: remaining rows, the ``/malc/trial`` summary, the summary index,
-        rename from ``.part``. Blocks until the file is in place; returns its path.
+        """Finish the open trial: remaining rows (the trial's, then its stop's), the
+        ``/malc/trial`` summary, the summary index, rename from ``.part``. Blocks until the file
+        is in place; returns its path.
 
         ``brake`` (how the stop after an aborted or interrupted trial went) becomes the file's
-        ``malc.brake`` metadata record, so the file shows where the arm stopped after its last
-        logged tick. Both are serialised here, where they leave for the writer process."""
+        ``malc.brake`` metadata record and ``release`` (the run's last stop, which followed it)
+        its ``malc.release``, so the file says how the stops it records ended. They are
+        serialised here, where they leave for the writer process."""
         if self._active is None or self._active[1] is not record:
             raise LogWriterError("end_trial() for a record that is not the open trial")
         trial = self._active[0]
         if summary.interrupted is ABSENT:
             summary = dataclasses.replace(summary, interrupted=bool(record.interrupted))
         message = summary.to_dict()
-        stop = None if brake is None else brake.to_dict()
+        stops = {ch.METADATA_BRAKE: brake, ch.METADATA_RELEASE: release}
+        accounts = {name: stop.to_dict() for name, stop in stops.items() if stop is not None}
         self._active = None
+        self.stop_record = None
         path = self._request(
-            f"end_trial({trial})", ("end", message, record.ticks_done, stop), _REPLY_TIMEOUT_S
+            f"end_trial({trial})", ("end", message, record.ticks_done, accounts),
+            _REPLY_TIMEOUT_S,
         )
         return Path(path)
 
@@ -564,6 +599,7 @@ class RunLogger:
         finally:
             self._closed = True
             self._active = None
+            self.stop_record = None
             if self._frames is not None:
                 self._frames[0].close()  # what is queued is written, the last file closed
             for conn in (self._send, self._recv):

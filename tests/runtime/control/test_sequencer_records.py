@@ -14,6 +14,7 @@ see the same through a subprocess; these see it where a mutation test can.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -111,12 +112,44 @@ def test_a_stop_with_no_joint_known_says_its_speed_is_unknown():
 def test_a_stops_record_has_every_field_under_its_name():
     brake = Brake(why="stop", ticks=7, duration_s=0.007, speed_before=[1.0, 2.0],
                   speed_released=[0.01, None], position_released=[0.3, None], at_rest=False,
-                  damped=True, lost_joints=["elbow"], note="why not")
+                  damped=True, lost_joints=["elbow"], note="why not",
+                  joints=["shoulder", "elbow"], unmeasured_joints=["elbow"],
+                  rest_velocity=[0.02, 0.0244])
     assert brake.to_dict() == {
-        "why": "stop", "ticks": 7, "duration_s": 0.007, "speed_before": [1.0, 2.0],
-        "speed_released": [0.01, None], "position_released": [0.3, None], "at_rest": False,
-        "damped": True, "lost_joints": ["elbow"], "note": "why not",
+        "why": "stop", "ticks": 7, "duration_s": 0.007, "joints": ["shoulder", "elbow"],
+        "speed_before": [1.0, 2.0], "speed_released": [0.01, None],
+        "position_released": [0.3, None], "at_rest": False, "rest_velocity": [0.02, 0.0244],
+        "damped": True, "lost_joints": ["elbow"], "unmeasured_joints": ["elbow"],
+        "note": "why not",
     }
+
+
+def test_a_lost_joint_still_measured_is_named_with_its_speed_at_release():
+    # The over-current case of issue 26: the shoulder's controller let it go, its replies still
+    # carry its speed; the record names it and says how fast it was let go.
+    brake = Brake(why="tick 500: motor 1: over-current", ticks=3050, duration_s=3.05,
+                  speed_before=[1.99, 0.4], speed_released=[6.64, 0.01],
+                  position_released=[-1.2, 0.3], at_rest=False, lost_joints=["shoulder"],
+                  joints=["shoulder", "elbow"], rest_velocity=[0.0244, 0.0244])
+    assert brake.describe() == (
+        "brake (tick 500: motor 1: over-current): released NOT at rest after 3.05 s, fastest "
+        "joint shoulder 6.64 rad/s; lost: shoulder (measured, damped)")
+    assert brake.release_problem() == (
+        "released NOT at rest after the 3.05 s stop (shoulder 6.64 rad/s)")
+
+
+def test_a_joint_no_longer_measured_is_released_with_its_speed_unknown():
+    brake = Brake(why="watchdog", ticks=3000, duration_s=3.0, speed_before=[1.0, None],
+                  speed_released=[0.001, None], position_released=[0.2, None], at_rest=False,
+                  lost_joints=["elbow"], joints=["shoulder", "elbow"],
+                  unmeasured_joints=["elbow"], rest_velocity=[0.02, 0.02])
+    assert brake.describe().endswith("fastest joint shoulder 0.001 rad/s; lost: elbow (not "
+                                     "measured, damped)")
+    assert brake.release_problem() == (
+        "released NOT at rest after the 3.00 s stop (elbow not measured)")
+    at_rest = dataclasses.replace(brake, at_rest=True, lost_joints=[], unmeasured_joints=[],
+                                  speed_released=[0.001, 0.002])
+    assert at_rest.release_problem() is None
 
 
 # -- learning events ----------------------------------------------------------------------------
@@ -403,14 +436,52 @@ def three_signals(seq: Sequencer) -> None:
 
 
 def test_an_escalated_stop_request_damps_at_once_without_the_brake():
-    # Three signals: no ruckig brake, no hold stiffness; damping only, from the first command.
+    # Three signals: no ruckig brake, no stiffness; damping, from the first command, until the
+    # arm is slower than HOLD_BELOW; then it is held where the damping left it.
+    from runtime.control.stop import HOLD_BELOW
+
     cfg = load_config("default").replace(**{"arm.plane": "horizontal"})
     sent, brake = recorded_brake(cfg, [0.3, -0.2], [0.8, -0.6], setup=three_signals)
     assert brake.damped and sent
-    assert all(np.array_equal(c[2], np.zeros(2)) for c in sent)  # kp = 0 throughout
-    # No gravity to sink under: let go at the first 50 ms window at rest, before the bound
+    soft = [k for k, c in enumerate(sent) if np.array_equal(c[2], np.zeros(2))]
+    assert soft == list(range(len(soft))) and len(soft) % 50 == 0 and soft  # kp = 0 first
+    kd = np.asarray(cfg.safety.damping_kd)
+    assert all(np.array_equal(sent[k][3], kd) for k in soft)
+    # No gravity in the horizontal plane: nothing to feed forward in the first chunk; later
+    # ones add what the drift shows missing (against the motion).
+    assert all(np.allclose(sent[k][4], 0.0, atol=1e-9) for k in range(50))
+    held = sent[len(soft):]
+    assert held and all(np.array_equal(c[2], cfg.reset.kp) for c in held)
+    assert all(np.array_equal(c[0], held[0][0]) for c in held)  # where the damping left it
+    # let go at the first 50 ms window at rest, before the bound
     assert brake.at_rest and len(sent) % 50 == 0
     assert len(sent) < cfg.safety.brake_timeout * cfg.loop.rate_hz / 2
+    assert max(brake.speed_released) < HOLD_BELOW
+
+
+def test_a_third_signal_holds_the_vertical_arms_weight_as_it_damps():
+    # The vertical default arm, moving at the top of the path: the damped stop feeds forward
+    # the torque that holds it where it is (the model's gravity there), so the arm slows under
+    # the damping and never speeds up (a damped stop without it fell at 2.7 rad/s).
+    cfg = load_config("default")
+    q0, qd0 = np.array([0.37, 0.39]), np.array([1.26, 1.31])
+    speeds: list[float] = []
+
+    def watch(seq: Sequencer) -> None:
+        three_signals(seq)
+        step = seq.driver.arm.step
+
+        def stepped(*cmd) -> None:
+            step(*cmd)
+            speeds.append(float(np.abs(seq.driver.arm._qd).max()))
+
+        seq.driver.arm.step = stepped
+
+    sent, brake = recorded_brake(cfg, q0, qd0, setup=watch)
+    assert brake.damped and brake.at_rest
+    assert max(speeds) <= float(np.abs(qd0).max()) + 1e-9
+    damped = [c for c in sent if np.array_equal(c[2], np.zeros(2))]
+    assert damped and all(np.all(np.abs(c[4]) > 0) for c in damped)  # the weight fed forward
 
 
 def test_a_driver_that_refuses_the_damped_stop_ends_it_not_at_rest():
@@ -452,8 +523,11 @@ def test_escalation_during_the_stop_cuts_it_short_and_damps(during):
 
     sent, brake = recorded_brake(cfg, q0, qd0, setup=one_signal, escalate_at=at)
     assert brake.damped
-    stiff = [k for k, c in enumerate(sent) if np.any(c[2] != 0.0)]
-    assert stiff == list(range(at + 1)) and len(sent) > at + 1
+    # The stiff brake or hold up to the tick that stopped it, then damping (kp = 0) for at least
+    # a chunk, until the arm is slow enough to be held where it is.
+    assert all(np.any(c[2] != 0.0) for c in sent[:at + 1])
+    assert all(np.array_equal(c[2], np.zeros(2)) for c in sent[at + 1:at + 51])
+    assert len(sent) > at + 51
     assert np.array_equal(sent[at][1], np.zeros(2))  # the loop's hold: no velocity to follow
 
 
@@ -823,9 +897,12 @@ def test_a_stop_with_joints_lost_to_a_motor_fault_names_them_and_holds_the_whole
         assert driver.lost_joints == lost
         brake = sequencer(cfg, driver, on_notice=lambda text: None).brake_and_hold("fault")
     names = [cfg.arm.joints[j] for j in lost]
-    assert brake.lost_joints == names and brake.at_rest and brake.ticks >= 100
+    # Silent motors are not measured: the arm cannot be seen at rest, the hold lasts the bound.
+    assert brake.lost_joints == brake.unmeasured_joints == names
+    assert not brake.at_rest and brake.ticks >= 100
     assert brake.note == (
-        f"{', '.join(names)} lost to the fault: damped for the whole 0.1 s bound, then released")
+        f"{', '.join(names)} not measured (its motor does not answer): damped for the whole 0.1 s "
+        "bound, then released; its speed then is unknown")
     for j in range(2):
         known = j not in lost
         assert (brake.speed_released[j] is not None) == known
