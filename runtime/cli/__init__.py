@@ -345,7 +345,21 @@ def interrupted_early() -> bool:
     return bool(_interrupts)
 
 
+#: Kept blocked while a command's modules are imported (``runtime.__main__`` says why).
+STARTUP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+def take_signals() -> None:
+    """Unblock SIGINT and SIGTERM: the command's handlers are in. A signal pending since start-up
+    is handled now, by them."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STARTUP_SIGNALS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    # Blocked while the command's modules are imported, then unblocked: by ``_main`` for most
+    # commands, by the command itself for one that takes signals over (``TAKES_SIGNALS``: its
+    # own handlers, after its imports), so a Ctrl-C never raises inside an import.
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, STARTUP_SIGNALS)
     try:
         # Ctrl-C is a KeyboardInterrupt from here on (commands that move an arm install their
         # own handlers); before, ``runtime.__main__`` ends the process quietly.
@@ -361,6 +375,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # An import that Ctrl-C cut fails with another error (ImportError, RuntimeError).
         print("malc: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        # As the caller had them (blocked under ``runtime.__main__``, which ends the process).
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -370,8 +387,8 @@ def _main(argv: Sequence[str] | None) -> int:
         if getattr(args, name, None) == "":
             parser.error(f"{name.replace('_', '-')}: must not be empty")
     module = importlib.import_module(f"runtime.cli.{args.command.replace('-', '_')}")
-    if _interrupts:
-        raise KeyboardInterrupt
+    if not getattr(module, "TAKES_SIGNALS", False):
+        take_signals()
     try:
         code = int(module.main(args))
         sys.stdout.flush()  # here, where a closed stdout is caught, not at the interpreter's exit

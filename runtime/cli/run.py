@@ -23,6 +23,7 @@ import numpy as np
 import orjson
 
 from drivers import get_driver
+from runtime.cli import take_signals
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
@@ -303,12 +304,19 @@ def _trials(n: int) -> str:
     return f"{n} trial" if n == 1 else f"{n} trials"
 
 
+#: ``runtime.cli`` leaves SIGINT and SIGTERM blocked for this command until its own handlers
+#: are in (``install_signal_handlers``): the driver's and the status's modules are imported
+#: before that, and a Ctrl-C must not raise inside an import (``runtime.__main__``).
+TAKES_SIGNALS = True
+
+
 def install_signal_handlers(stop: StopFlag) -> None:
     def handler(signum: int, frame: object) -> None:
         stop.set(f"stopped by {signal.Signals(signum).name}", signum)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    take_signals()  # a signal pending since start-up stops the run now, through the stop
 
 
 def main(args: argparse.Namespace) -> int:

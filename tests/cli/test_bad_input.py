@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,17 +73,34 @@ def test_monitor_refuses_a_timeout_it_would_wait_forever_for(malc, value):
     assert result.returncode == 2 and "--timeout: must be a number of seconds" in result.stderr
 
 
-@pytest.mark.parametrize("delay", [0.15, 0.25, 0.35, 0.5])
-def test_ctrl_c_while_malc_starts_exits_130_without_a_traceback(tmp_path, delay):
-    # Past Python's own start-up (a few tens of ms), malc handles SIGINT from its first line.
+def _sigint_blocked(pid: int) -> bool:
+    """Whether process ``pid`` blocks SIGINT (``/proc/PID/status``, ``SigBlk``)."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    blocked = next(line for line in text.splitlines() if line.startswith("SigBlk:"))
+    return bool(int(blocked.split()[1], 16) & 1 << (signal.SIGINT - 1))
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.1, 0.25, 0.5])
+def test_ctrl_c_while_malc_imports_exits_130_without_a_traceback_or_a_crash(tmp_path, delay):
+    # ``python -m runtime``: Python's own start-up is the launcher's business (test_launcher);
+    # from malc's first line, which blocks SIGINT, a Ctrl-C during its imports (numpy, orjson,
+    # PyBullet, ...) waits for its handler: a KeyboardInterrupt raised inside orjson's module
+    # initialisation once killed malc with SIGSEGV. Sent ``delay`` s after that first line.
     process = subprocess.Popen(
         [sys.executable, "-m", "runtime", "run", "--fast", "--no-status", "--trials", "1",
          "--logs", str(tmp_path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not _sigint_blocked(process.pid):
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.001)
     time.sleep(delay)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
-    assert "Traceback" not in stderr, stderr
-    assert process.returncode in (130, 0), stderr  # 0: it had finished already
+    assert "Traceback" not in stderr and "Fatal Python error" not in stderr, stderr
+    assert process.returncode in (130, 0), (process.returncode, stderr)  # 0: finished already
 
 
 @pytest.mark.parametrize("late", [signal.SIGINT, signal.SIGTERM])
