@@ -68,7 +68,9 @@ HOLD_BELOW = 0.1
 joint is slower than this."""
 DRIFT_MARGIN = 2.0
 """The damped stop's drift integrator runs at ``kd T / (DRIFT_MARGIN I)`` per chunk
-(``Stop._weight_missed``): critically damped with the modelled inertia."""
+(``Stop._weight_missed``): 4 would be critically damped for the modelled inertia; 2 takes up
+what the weight estimate missed twice as fast, ringing a little (damping ratio 0.7 on the
+model, less on an arm heavier than it)."""
 WEIGHT_FROM_TORQUE_BELOW = 1.0
 """rad/s: a damped stop that begins with every joint slower than this takes the arm's weight
 from the torque the motors were applying (``Stop._weight_measured``), not from the model."""
@@ -363,14 +365,17 @@ class Stop:
         (``q``, ``qd``, ``tau``: ticks x joints) just before a damped stop, or from the driver's
         latest reading (None): the measured torque less what the model says moved the arm (its
         inverse dynamics for the measured motion, less its holding torque), less the holding
-        torque the stop uses. Only when every joint is measured,
-        finite and slower than ``WEIGHT_FROM_TORQUE_BELOW``; else what the last damped stop
-        found (zero at first)."""
+        torque the stop uses. Only when every joint is measured, finite and slower than
+        ``WEIGHT_FROM_TORQUE_BELOW`` (than ``HOLD_BELOW`` for a single reading, which shows no
+        acceleration); else what the last damped stop found (zero at first)."""
         if self.player.driver.unmeasured_joints:
             return self._missed
-        if recent is None or recent[0].shape[0] == 0:
+        if recent is None or recent[0].shape[0] < 2:
+            # One reading cannot tell the weight from what accelerates the arm: only when still.
             state = self.player.current_state()
             q, qd, tau = state.q[None, :], state.qd[None, :], state.tau[None, :]
+            if not np.all(np.abs(qd) <= HOLD_BELOW):
+                return self._missed
         else:
             window = max(1, round(WEIGHT_WINDOW_S * self.config.loop.rate_hz))
             q, qd, tau = (a[-window:] for a in recent)
@@ -397,8 +402,8 @@ class Stop:
         Under damping ``kd`` alone a steady drift ``v`` is a torque ``kd v`` the feedforward
         lacks. Adding ``g kd v`` per chunk of ``T`` seconds is a stiffness ``g kd / T`` on the
         drift; a joint of inertia ``I`` with damping ``kd`` and that stiffness is critically
-        damped at ``g = kd T / (4 I)``, with the modelled inertia (which Table I's model
-        underestimates: the true arm is then overdamped, never ringing), capped at 1."""
+        damped at ``g = kd T / (4 I)``. The gain is ``kd T / (DRIFT_MARGIN I)`` with the
+        modelled inertia, capped at 1."""
         if qd.shape[0] == 0 or not (np.all(np.isfinite(qd)) and np.all(np.isfinite(q))):
             return missed
         kd = np.asarray(self.config.safety.damping_kd, float)

@@ -9,6 +9,7 @@ line tests see the same through a subprocess; these see it where a mutation test
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import orjson
@@ -237,12 +238,18 @@ def test_a_failed_reset_exits_3_before_any_trial_and_is_listed_in_run_json(tmp_p
     away = [q for q in sent if np.abs(q - seq.desired.start).max() > math.radians(4)]
     assert len(away) > 500
     assert result.reason.startswith("trial 4 reset: ")
+    # The shoulder cannot hold the vertical arm with 10 N m: it is let go falling, and the run
+    # says so after the reset's fault.
+    fell = result.reason.split("; ")[-1]
+    assert re.fullmatch(r"released NOT at rest after the [\d.]+ s stop \(shoulder [\d.]+ rad/s\)",
+                        fell), result.reason
+    reset_fault = result.reason.removesuffix(f"; {fell}")
     assert [(f["trial"], f["phase"], f["reason"]) for f in run_json["faults"]] == [
-        (4, "reset", result.reason)
+        (4, "reset", reset_fault), (4, "end", fell)
     ]
     assert status.names == ["idle", "resetting", "aborted"]
     assert status.states[-1][1] is None
-    assert status.fields[-1] == {"aborted": True, "abort_reason": result.reason}
+    assert status.fields[-1] == {"aborted": True, "abort_reason": reset_fault}
     assert not list(tmp_path.glob("run/trial-*"))  # no trial file for a trial never played
 
 

@@ -114,13 +114,13 @@ def test_a_stops_record_has_every_field_under_its_name():
                   speed_released=[0.01, None], position_released=[0.3, None], at_rest=False,
                   damped=True, lost_joints=["elbow"], note="why not",
                   joints=["shoulder", "elbow"], unmeasured_joints=["elbow"],
-                  rest_velocity=[0.02, 0.0244])
+                  rest_velocity=[0.02, 0.0244], fault="motor 2 does not answer")
     assert brake.to_dict() == {
         "why": "stop", "ticks": 7, "duration_s": 0.007, "joints": ["shoulder", "elbow"],
         "speed_before": [1.0, 2.0], "speed_released": [0.01, None],
         "position_released": [0.3, None], "at_rest": False, "rest_velocity": [0.02, 0.0244],
         "damped": True, "lost_joints": ["elbow"], "unmeasured_joints": ["elbow"],
-        "note": "why not",
+        "note": "why not", "fault": "motor 2 does not answer",
     }
 
 
