@@ -30,6 +30,14 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"malc: error: {message}\n")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # argparse drops a "--" value as the end of options, so ``--resume=--`` would give an
+        # empty list to an option that takes one value, and be ignored: refused instead.
+        if action.option_strings and action.nargs is None and arg_strings in (["--"], []):
+            self.error(f"{'/'.join(action.option_strings)}: expected one value, got "
+                       f"{' '.join(arg_strings) or 'none'}")
+        return super()._get_values(action, arg_strings)
+
 
 EXIT_CODES = """\
 exit codes:

@@ -171,3 +171,36 @@ def test_a_daemon_keeps_a_bounded_number_of_summaries():
     assert len(result.summaries) == KEPT_SUMMARIES
     assert [s.trial for s in result.summaries] == list(range(30, trials))
     assert np.all(np.isfinite(result.summaries[-1].max_error))
+
+
+def _single_valued_options() -> list[tuple[str, str]]:
+    """Every (command, option) of the CLI that takes exactly one value."""
+    import argparse
+
+    from runtime.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return [(name, option.option_strings[-1])
+            for name, command in sub.choices.items() for option in command._actions
+            if option.option_strings and option.nargs is None]
+
+
+@pytest.mark.parametrize(("command", "option"), _single_valued_options())
+def test_every_single_valued_option_refuses_a_list_value(command, option, capsys):
+    # argparse reads ``--opt=--`` as an empty list; an option that takes one value refuses it.
+    from runtime.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args([command, f"{option}=--"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == f"malc: error: {option}: expected one value, got --\n"
+
+
+def test_run_resume_with_an_empty_list_starts_nothing(tmp_path):
+    # It used to start a new real-time run of the default arm.
+    done = subprocess.run([sys.executable, "-m", "runtime", "run", "--resume=--"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 2 and done.stderr == (
+        "malc: error: --resume: expected one value, got --\n")
+    assert list(tmp_path.iterdir()) == []
