@@ -735,6 +735,9 @@ _URDF_CACHE: dict[tuple[str, float], UrdfInfo] = {}
 
 def urdf_info(name: str, where: str) -> UrdfInfo:
     """The joints and links of the URDF a config names (read once per file and version)."""
+    if "\x00" in name:
+        # Read before the sections' own checks (the URDF fills them in): the same refusal.
+        raise ConfigError(f"{where}: must not contain a NUL byte")
     try:
         path = resolve_urdf_path(name, where)
         key = (str(path.resolve()), path.stat().st_mtime)

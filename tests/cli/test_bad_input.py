@@ -32,6 +32,8 @@ def write(tmp_path, text: str, name: str = "bad.toml") -> str:
     ("[model]\nl = 1e308\n", "model.l: must be <= 100.0"),
     ('[logs]\ndir = "a\\u0000b"\n', "logs.dir: must not contain a NUL byte"),
     ('[arm]\nname = "arm\\u0000"\n', "arm.name: must not contain a NUL byte"),
+    ('[arm]\nurdf = "a\\u0000b"\n', "arm.urdf: must not contain a NUL byte"),
+    ('[model]\nkind = "urdf"\nurdf = "a\\u0000b"\n', "model.urdf: must not contain a NUL byte"),
     ("[reset]\nsettle_timeout = 1e308\n", "reset.settle_timeout: must be <= 3600.0"),
     ("[safety]\ndamping_kd = [5.0]\n", "safety.damping_kd: needs one entry per joint (2)"),
     ("[safety]\nbrake_timeout = 0\n", "safety.brake_timeout: must be > 0.0"),
