@@ -317,16 +317,19 @@ class RunLogger:
         Never raises: a full disk or a read-only folder must not turn a fault into another one.
         Returns None, or why ``run.json`` could not be updated (one line).
         """
-        return self._append_run_json("faults", {"trial": trial, "phase": phase, "reason": reason})
+        return self._append_run_json("faults", {"trial": trial, "phase": phase, "reason": reason},
+                                     reason)
 
     def record_stop(self, trial: int, phase: str, brake: Brake) -> str | None:
         """Add a stop (how the arm was braked and released) to ``run.json``'s ``stops`` list.
 
         Like ``record_fault``, never raises; returns None or why it could not be written."""
         return self._append_run_json("stops", {"trial": trial, "phase": phase,
-                                               **brake.to_dict()})
+                                               **brake.to_dict()}, brake.describe())
 
-    def _append_run_json(self, key: str, entry: dict[str, Any]) -> str | None:
+    def _append_run_json(self, key: str, entry: dict[str, Any], what: str) -> str | None:
+        """Append ``entry`` to ``run.json``'s ``key`` list; None, or why not, naming ``what``
+        could not be recorded."""
         path = self.run_dir / RUN_JSON
         stamped = {"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **entry}
         try:
@@ -335,7 +338,7 @@ class RunLogger:
             self._replace_run_json(document)
         except (OSError, orjson.JSONDecodeError, AttributeError, LogFileError) as exc:
             why = getattr(exc, "strerror", None) or exc
-            return f"{path}: cannot record the {key[:-1]} ({why}): {entry.get('reason') or ''}"
+            return f"{path}: cannot record the {key[:-1]} ({why}): {what}"
         return None
 
     def record_learning_event(self, event: dict[str, Any]) -> None:

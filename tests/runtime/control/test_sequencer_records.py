@@ -358,8 +358,11 @@ def test_a_fault_or_stop_that_run_json_cannot_take_is_said_instead(tmp_path):
     said = [text for text in notices if "cannot record the fault" in text]
     assert len(said) == 1 and said[0].endswith(": " + result.reason)
     assert said[0].startswith(str(logger.run_dir / "run.json"))
-    # And the stops after it (the reset's, the end of run's), each said once.
-    assert len([text for text in notices if "cannot record the stop" in text]) == 2
+    # And the stops after it (the reset's, the end of run's), each said once, with what was not
+    # recorded (how the arm was released), never an empty detail.
+    stops = [text for text in notices if "cannot record the stop" in text]
+    assert len(stops) == 2
+    assert all(": brake (" in text and "released" in text for text in stops), stops
 
 
 # -- the stop: where it holds, what it feeds forward, what it says -----------------------------
