@@ -34,6 +34,13 @@ from runtime.bench import suite as bench
 def main(args: argparse.Namespace) -> int:
     if getattr(args, "soak", False):
         return _soak(args)
+    given = [flag for flag, name in (("--soak-case", "soak_case"), ("--soak-trials", "soak_trials"))
+             if getattr(args, name, None) is not None]
+    if given:
+        from runtime.errors import BadInput
+
+        # Without --soak they would be ignored, and the whole bench run instead.
+        raise BadInput(f"{', '.join(given)}: only with --soak")
     config = bench.bench_config()
     seven = bench.seven_joint_config()
     if args.quick:

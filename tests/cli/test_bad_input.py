@@ -206,3 +206,11 @@ def test_run_resume_with_an_empty_list_starts_nothing(tmp_path):
     assert done.returncode == 2 and done.stderr == (
         "malc: error: --resume: expected one value, got --\n")
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("option", [["--soak-case", "planar"], ["--soak-trials", "3"]])
+def test_bench_soak_options_without_soak_are_refused(malc, option):
+    # They were ignored, and the whole bench (minutes of it) run instead.
+    result = malc("bench", *option, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr == f"malc: error: {option[0]}: only with --soak\n"
