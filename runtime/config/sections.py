@@ -645,6 +645,10 @@ def validate(config: RunConfig) -> RunConfig:
         raise ConfigError("arm.joints: at least one joint is needed")
     if len(set(config.arm.joints)) != n:
         raise ConfigError("arm.joints: joint names must be unique")
+    for i, joint in enumerate(config.arm.joints):
+        # A name is what the logs, the status and Foxglove show a joint by.
+        if not joint.strip():
+            raise ConfigError(f"arm.joints[{i}]: a joint name must not be empty")
     for section, keys in PER_JOINT.items():
         if not _selected(config, section):
             continue  # a section the run does not use is not validated (it may be for later)

@@ -33,6 +33,7 @@ def write(tmp_path, text: str, name: str = "bad.toml") -> str:
     ('[logs]\ndir = "a\\u0000b"\n', "logs.dir: must not contain a NUL byte"),
     ('[arm]\nname = "arm\\u0000"\n', "arm.name: must not contain a NUL byte"),
     ('[arm]\nurdf = "a\\u0000b"\n', "arm.urdf: must not contain a NUL byte"),
+    ('[arm]\njoints = ["", "elbow"]\n', "arm.joints[0]: a joint name must not be empty"),
     ('[model]\nkind = "urdf"\nurdf = "a\\u0000b"\n', "model.urdf: must not contain a NUL byte"),
     ("[reset]\nsettle_timeout = 1e308\n", "reset.settle_timeout: must be <= 3600.0"),
     ("[safety]\ndamping_kd = [5.0]\n", "safety.damping_kd: needs one entry per joint (2)"),
@@ -44,6 +45,7 @@ def test_values_that_gave_tracebacks_are_one_line(malc, tmp_path, text, message)
         assert result.returncode == 2, result.stderr
         assert message in result.stderr and "Traceback" not in result.stderr
         assert len(result.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "l").exists()  # no run folder left behind
 
 
 def test_damping_beyond_what_the_protocol_carries_is_refused(malc, tmp_path):
