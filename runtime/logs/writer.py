@@ -251,6 +251,7 @@ class RunLogger:
         self._watcher: threading.Thread | None = None
         self._closing = False
         self._active: tuple[int, Record, SharedArena] | None = None
+        self._ending: int | None = None  # the trial end_trial is finishing
         #: The open trial's stop record (``begin_trial``), for the stop that may follow it.
         self.stop_record: StopRecord | None = None
         # The trial's stop and the run's last, which follows it in the same file.
@@ -449,7 +450,19 @@ class RunLogger:
             except subprocess.TimeoutExpired:
                 pass
         how = "is gone" if code is None else f"died (exit status {code})"
-        return f"log writer process {how} during {what}; the trial's log is incomplete"
+        return f"log writer process {how} during {what}; {self._log_lost()}"
+
+    def _log_lost(self) -> str:
+        """What a writer that died cost the trial files: the open trial's, unless none was
+        open, or the one being finished was already in place (fsynced, then renamed)."""
+        if self._active is not None:
+            return "the trial's log is incomplete"
+        if self._ending is not None:
+            final = self.run_dir / ch.trial_filename(self._ending)
+            if final.is_file():
+                return f"{final.name} was finished before it"
+            return "the trial's log is incomplete"
+        return "no trial file was open"
 
     # -- the raw CAN frame log ----------------------------------------------------------------
 
@@ -568,10 +581,14 @@ class RunLogger:
         accounts = {name: stop.to_dict() for name, stop in stops.items() if stop is not None}
         self._active = None
         self.stop_record = None
-        path = self._request(
-            f"end_trial({trial})", ("end", message, record.ticks_done, accounts),
-            _REPLY_TIMEOUT_S,
-        )
+        self._ending = trial
+        try:
+            path = self._request(
+                f"end_trial({trial})", ("end", message, record.ticks_done, accounts),
+                _REPLY_TIMEOUT_S,
+            )
+        finally:
+            self._ending = None
         return Path(path)
 
     def close(self) -> None:

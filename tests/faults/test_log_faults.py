@@ -72,6 +72,22 @@ def test_a_killed_writer_is_reported_at_once(tmp_path):
     assert len(faults.reasons) == 1
 
 
+def test_a_writer_killed_after_its_trial_was_finished_does_not_call_it_incomplete(tmp_path):
+    # A lockstep trial is finished (fsynced, renamed) before the next begins: a writer killed
+    # between the two costs no trial file, and the fault says so.
+    faults = Faults()
+    with RunLogger(tmp_path, "run", load_config(), JOINTS, on_fault=faults) as logger:
+        plan, desired = make_path(201)
+        record = logger.begin_trial(0, plan, desired, {})
+        fill_rows(record, 0, plan.ticks)
+        logger.end_trial(record, summary_of(record, 0))
+        os.kill(logger.writer_pid, signal.SIGKILL)
+        assert faults.event.wait(5.0)
+        assert faults.reasons[0].endswith("; no trial file was open"), faults.reasons
+        assert "incomplete" not in faults.reasons[0]
+    assert read_trial(logger.run_dir / "trial-0000.mcap").record.ticks_done == plan.ticks
+
+
 def test_a_closed_logger_reports_no_fault(tmp_path):
     faults = Faults()
     with RunLogger(tmp_path, "run", load_config(), JOINTS, on_fault=faults) as logger:
