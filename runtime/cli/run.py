@@ -548,18 +548,21 @@ def drive(
                 reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \
                     else f"{exc.filename}: {exc.strerror}"
                 progress.fault(reason)
-                result = RunResult(EXIT_SAFETY, progress.trials, False, [], reason)
+                result = RunResult(EXIT_SAFETY, progress.trials, False, [], reason,
+                                   release=sequencer.last_stop)
             if result.exit_code == EXIT_SAFETY:
                 progress.fault(result.reason)
             driver.disable()
     except DriverFault as exc:
         progress.fault(str(exc))
         if result is None:
-            result = RunResult(EXIT_SAFETY, progress.trials, False, [], str(exc))
+            result = RunResult(EXIT_SAFETY, progress.trials, False, [], str(exc),
+                               release=sequencer.last_stop)
         elif result.exit_code != EXIT_SAFETY:
             # The run itself ended well and its trials stand (converged or not); the fault in
-            # letting the motors go is the run's exit code and reason.
+            # letting the motors go is the run's exit code and reason. How the last stop let
+            # the arm go stays in the final line.
             result = RunResult(EXIT_SAFETY, result.trials, result.converged, result.summaries,
-                               str(exc))
+                               str(exc), release=result.release)
         # else: the run had already stopped for a fault; its first reason is kept.
     return result

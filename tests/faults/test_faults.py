@@ -447,10 +447,11 @@ def test_a_motor_fault_stops_the_arm_and_says_how_it_was_let_go(matrix, case):
     reason = out.final["reason"]
     if case.endswith("-replies") and out.final["release"] is None:
         # Replies lost or corrupted from the first frame: the enable's handshake already fails,
-        # before any motor is driven; said so, nothing to release.
+        # before any motor is commanded; said so. The motors that had entered motor mode are
+        # let go within the enable's milliseconds, the arm only beginning to sag.
         assert "does not answer" in reason and out.final["trials"] == 0, reason
         assert f"malc: aborted: {reason}" in out.stderr and "Traceback" not in out.stderr
-        assert not out.released_speeds()
+        assert max(out.released_speeds(), default=0.0) < 2 * REST
         return
     last = assert_release_observed(out, codes=(3,))
     assert f"malc: aborted: {reason}" in out.stderr
