@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import functools
 import json
 import types
@@ -43,16 +44,20 @@ def spec(
     unit: str = "",
     help: str = "",  # noqa: A002
     per_joint: bool = False,
+    path: bool = False,
 ) -> Any:
     """A dataclass field with validation metadata and its documentation.
 
     ``unit`` is the SI unit of the value (``"rad/s"``; empty for a count, a name or a ratio) and
     ``help`` one line saying what the key does. ``per_joint`` marks a list with one entry per
     joint (its length is the user of the section's to check; ``to_toml`` says so in the key's
-    comment). List and dict defaults are copied per instance.
+    comment). ``path`` marks a file the config names: a relative one is relative to the config
+    file's folder (the runtime resolves it when it loads the file; ``path_keys``). List and dict
+    defaults are copied per instance.
     """
     meta = {
         "per_joint": per_joint,
+        "path": path,
         "min": min,
         "max": max,
         "exclusive_min": exclusive_min,
@@ -67,6 +72,20 @@ def spec(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def path_keys(cls: type[Any]) -> list[tuple[str, ...]]:
+    """The keys of section ``cls`` (its subsections' included) declared ``spec(path=True)``,
+    each as its path of field names: ``[("urdf",)]``."""
+    found: list[tuple[str, ...]] = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        inner = hints.get(f.name)
+        if isinstance(inner, type) and dataclasses.is_dataclass(inner):
+            found += [(f.name, *rest) for rest in path_keys(inner)]
+        elif f.metadata.get("path"):
+            found.append((f.name,))
+    return found
+
+
 def parse_section(cls: type[T], data: Any, where: str) -> T:
     """Validate ``data`` (a TOML table) against the dataclass ``cls``."""
     if not isinstance(data, dict):
@@ -75,8 +94,7 @@ def parse_section(cls: type[T], data: Any, where: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(k for k in data if k not in fields)
     if unknown:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(f"{_join(where, unknown[0])}: unknown key (known: {known})")
+        raise ConfigError(unknown_key(where, unknown[0], fields))
     values: dict[str, Any] = {}
     for key, raw in data.items():
         values[key] = _convert(hints[key], raw, _join(where, key), fields[key].metadata)
@@ -86,6 +104,17 @@ def parse_section(cls: type[T], data: Any, where: str) -> T:
         ):
             raise ConfigError(f"{_join(where, name)}: missing")
     return cls(**values)
+
+
+def unknown_key(where: str, key: str, known: Collection[str]) -> str:
+    """The one-line error for ``key``, not one of ``known`` in section ``where``: the nearest
+    known key first when there is one close enough to be a typo (``difflib``), then them all."""
+    near = difflib.get_close_matches(key, list(known), n=1, cutoff=0.6)
+    if not near:
+        # A key in another case, or a dash for an underscore, is a typo too.
+        near = [k for k in known if k.lower().replace("-", "_") == key.lower().replace("-", "_")]
+    hint = f"; did you mean {_join(where, near[0])}?" if near else ""
+    return f"{_join(where, key)}: unknown key{hint} (known: {', '.join(sorted(known))})"
 
 
 def _join(where: str, key: str) -> str:

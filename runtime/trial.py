@@ -622,6 +622,14 @@ class Brake:
         detail = ", ".join(moving + unknown) or f"fastest joint {self.fastest()}"
         return f"released NOT at rest after the {self.duration_s:.2f} s stop ({detail})"
 
+    def outcome(self) -> str:
+        """How the arm ended, in a few words for a trial's or a run's last line: ``braked to
+        rest``, ``damped to rest``, or ``released NOT at rest after 3.00 s``."""
+        kind = "damped" if self.damped else "braked"
+        if self.at_rest:
+            return f"{kind} to rest"
+        return f"{kind}, released NOT at rest after {self.duration_s:.2f} s"
+
     def describe(self) -> str:
         how = "at rest" if self.at_rest else "NOT at rest"
         kind = "damped stop" if self.damped else "brake"

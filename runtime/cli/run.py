@@ -15,7 +15,6 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -23,12 +22,19 @@ import numpy as np
 import orjson
 
 from drivers import get_driver
+from drivers.base import DriverState
 from runtime.cli import take_signals
 from runtime.config import RunConfig, load_config
 from runtime.control.hardware import check_lockstep_buses
-from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
+from runtime.control.loop import (
+    ESCALATE_AT_SIGNALS,
+    LockstepClock,
+    Loop,
+    RealTimeClock,
+    StopFlag,
+)
 from runtime.control.preflight import TaskRefused, preflight
-from runtime.control.sequencer import RunResult, Sequencer
+from runtime.control.sequencer import RunResult, Sequencer, trial_metadata
 from runtime.errors import (
     EXIT_INTERRUPTED,
     EXIT_SAFETY,
@@ -141,9 +147,8 @@ class Progress:
         self.stop: StopFlag | None = None
         self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
         self.trials = 0  # trials reported so far
+        self.stops: list[Brake] = []  # the sequencer's account of each stop (Sequencer.stops)
         self.fault_told = False
-        # The run's last stop once it has been played (the sequencer's), for the trial line.
-        self.last_stop: Callable[[], Brake | None] = lambda: None
         self._overruns_explained = False
 
     # -- output that survives its reader going away ---------------------------------------------
@@ -229,8 +234,8 @@ class Progress:
         elif summary.aborted and self.stop:
             tick = summary.abort_tick
             at = f" at tick {tick}" if tick not in (None, ABSENT) else ""
-            last = self.last_stop()
-            how = "braked to rest" if last is None or last.at_rest else "released NOT at rest"
+            # The trial's own stop (logged before its summary): how the arm really ended.
+            how = self.stops[-1].outcome() if self.stops else "stopped"
             line += f"  {self.stop.reason}{at}: {how}, not learned from"
         elif summary.aborted:
             line += f"  aborted: {summary.abort_reason}"
@@ -277,8 +282,9 @@ class Progress:
                           f"logs in {log_dir}")
             return exit_code
         if exit_code == EXIT_INTERRUPTED:
-            verdict = f"{reason or 'stopped'}: the arm was braked to rest"
-            why = ""
+            # The run's last stop is the one before the motors were let go.
+            verdict = reason or "stopped"
+            why = f": the arm was {self.stops[-1].outcome()}" if self.stops else ""
         else:
             verdict = {
                 0: "converged" if result.converged else "done",
@@ -313,10 +319,32 @@ TAKES_SIGNALS = True
 def install_signal_handlers(stop: StopFlag) -> None:
     def handler(signum: int, frame: object) -> None:
         stop.set(f"stopped by {signal.Signals(signum).name}", signum)
+        acknowledge(signal.Signals(signum).name, stop.signals)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     take_signals()  # a signal pending since start-up stops the run now, through the stop
+
+
+def acknowledge(name: str, count: int) -> None:
+    """Say at once that signal number ``count`` of the run was heard, and what it does.
+
+    Written with ``os.write``: a handler runs between two bytecodes of the main thread, maybe
+    inside a ``print`` of its own, which a buffered write would enter again."""
+    if count == 1:
+        text = ("stopping: the trial ends at the next tick and the arm is braked to rest "
+                f"({ESCALATE_AT_SIGNALS - 1} more signals: a damped stop instead)")
+    elif count < ESCALATE_AT_SIGNALS:
+        text = f"counted ({count}): the brake goes on to rest"
+    elif count == ESCALATE_AT_SIGNALS:
+        text = (f"counted ({count}): immediate damped stop, holding the arm's weight without "
+                "stiffness")
+    else:
+        text = f"counted ({count}): the damped stop goes on, to rest or its time bound"
+    try:
+        os.write(2, f"malc: {name}: {text}\n".encode())
+    except OSError:
+        pass  # stderr's reader has gone: the stop goes on regardless
 
 
 def main(args: argparse.Namespace) -> int:
@@ -343,14 +371,13 @@ def lock_and_resume(
     return run_log, next_trial, last
 
 
-def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) -> None:
+def check_resume(run_log: RunLog, config: RunConfig, run_id: str, desired: DesiredPath) -> None:
     """``run.json`` must describe the trials already logged: same learning parameters, joints
     and ticks, so a resumed run learns on as the run did (not under defaults or an edited
     configuration)."""
-    config = sequencer.config
     source = f"{run_log.run_dir}/run.json"
     for log in [*run_log.trials, *run_log.interrupted]:
-        expected = sequencer._metadata(log.trial)
+        expected = trial_metadata(config, run_id, log.trial)
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
             if key in ("trial", "run_id", "plan_source", "plan_from_trial") or (
@@ -403,9 +430,9 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     desired, learner, guard, driver = (checked.desired, checked.learner, checked.guard,
                                        checked.driver)
     if config.logs.can_frames != "off":
-        if not hasattr(driver, "frame_log"):
+        if not driver.records_frames:
             raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
-                           "to record (the mit-can driver has)")
+                           "to record (the CAN drivers have)")
         if not config.logs.enabled:
             raise BadInput("logs.can_frames: needs logs.enabled (the frame logs go beside the "
                            "trial files)")
@@ -436,20 +463,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         stop=stop,
         hold_gains=hold_gains,
     )
-    sequencer = Sequencer(
-        config,
-        driver,
-        learner,
-        desired,
-        loop=loop,
-        run_id=run_id,
-        on_trial=progress.trial,
-        on_notice=progress.notice,
-        guard=guard,
-    )
-    progress.last_stop = lambda: sequencer.last_stop
     if resume is not None:
-        check_resume(resume[0], sequencer, desired)
+        check_resume(resume[0], config, run_id, desired)
         # The next plan is decided as the run would have decided it (the guard's watch replayed
         # over the logged trials). It keeps the learner's own trial number (the first plan is
         # trial 0, which the mac law's first update depends on); the file index goes on from
@@ -461,9 +476,11 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
         raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
 
+    install_signal_handlers(stop)  # a signal from here on stops the run cleanly (exit 130)
+    open_driver(driver, progress)
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
+    live: Any = None
     logger = None
-    install_signal_handlers(stop)
     try:
         if config.status.enabled:
             from runtime.status.publisher import open_status
@@ -477,7 +494,10 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
             from runtime.foxglove.live import StatusFanout, open_live_view
 
             live = open_live_view(config, args.foxglove or None)
-            progress.notice(f"foxglove: live view at {live.url} (open it in the Foxglove app)")
+            live.on_client = lambda client: progress.notice(f"foxglove: client {client} "
+                                                            f"connected")
+            progress.notice(f"foxglove: live view at {live.url} (in the Foxglove app: Open "
+                            f"connection, Foxglove WebSocket, that URL)")
             status = StatusFanout(status, live)
         if config.logs.enabled:
             from runtime.logs import RunLogger
@@ -496,13 +516,21 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
 
                 frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
                                   on_fault=lambda why: stop.set(why, fault=True))
-                driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
+                driver.frame_log = frames  # records_frames: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
-        sequencer.logger = logger
-        sequencer.status = status
+        sequencer = Sequencer(
+            config, driver, learner, desired, loop=loop, run_id=run_id, logger=logger,
+            status=status, on_trial=progress.trial, on_notice=progress.notice, guard=guard,
+            model=checked.model,
+        )
+        progress.stops = sequencer.stops
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
-                       bus=getattr(driver, "bus_name", ""))
+                       bus=driver.bus_name)
         result = drive(driver, sequencer, decision, first_trial, args, progress)
+        if live is not None:
+            progress.notice(f"foxglove: watched by {live.watchers()}" if live.clients else
+                            f"foxglove: no client connected during the run (connect the app to "
+                            f"{live.url} while it runs; --forever keeps it running)")
     finally:
         for part in (logger, status):
             if part is not None:
@@ -510,12 +538,31 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                     part.close()
                 except Exception as exc:  # noqa: BLE001 - the run's own result comes first
                     progress.notice(f"closing {type(part).__name__}: {exc}")
+        if driver.state is not DriverState.CLOSED:
+            driver.close()  # opened, then something else refused the run before it moved
         # The arm is at rest and the logs are closed: the result is decided, and a signal from
         # now on (a Ctrl-C a moment too late) must not turn it into a death by signal.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     log_dir = str(logger.run_dir) if logger is not None else None
     return progress.done(result, run_id, log_dir)
+
+
+def open_driver(driver: Driver, progress: Progress) -> None:
+    """Open the driver's hardware (a CAN bus, the simulation) before anything else is set up:
+    a bus that cannot open is a setup error (exit 2, the checks to try in its one line), said
+    before a log folder is made or a header printed. Nothing has been sent to the arm yet."""
+    try:
+        driver.open()
+    except DriverFault as exc:
+        raise BadInput(str(exc)) from exc
+    channels = driver.emulated_channels()
+    if channels:
+        progress.notice(
+            f"note: driver.{driver.table_name()}.emulator = true: the motors on channel "
+            f"{', '.join(channels)} are EMULATED in this process (interface malc-emulator); "
+            f"nothing is sent on a real CAN bus (emulator = false drives real motors)"
+        )
 
 
 def drive(

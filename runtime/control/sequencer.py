@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.base import Driver, JointState
+from runtime.arm.models import ArmModel, full_model
 from runtime.config import RunConfig
 from runtime.control.loop import Loop, StopFlag
 from runtime.control.player import Player
@@ -74,6 +75,34 @@ class RunResult:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
 
 
+def trial_metadata(
+    config: RunConfig, run_id: str, trial: int, plan_source: str = "first",
+    plan_from_trial: int | None = None,
+) -> dict[str, str]:
+    """A trial file's ``malc.trial`` metadata: the learning parameters the trial was played
+    under, and where its plan came from (``--resume`` checks a logged run against them)."""
+    lc = config.learning
+    return {
+        "trial": str(trial),
+        "law": lc.law,
+        "s": repr(lc.s),
+        "kp": repr(lc.kp),
+        "kd": repr(lc.kd),
+        "gamma_p": repr(lc.gamma_p),
+        "gamma_d": repr(lc.gamma_d),
+        "filter_hz": repr(lc.filter_hz),
+        "tolerance_rad": repr(lc.tolerance),
+        "model": config.model.kind,
+        "model_parameters": repr(
+            {"m1": config.model.m1, "m2": config.model.m2, "l": config.model.l}
+        ),
+        "rate_hz": repr(config.loop.rate_hz),
+        "run_id": run_id,
+        "plan_source": plan_source,
+        "plan_from_trial": repr(plan_from_trial),
+    }
+
+
 class Sequencer:
     """Runs trials of one task on one driver with one learner.
 
@@ -96,6 +125,7 @@ class Sequencer:
         on_trial: Callable[[TrialSummary], None] | None = None,
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
+        model: ArmModel | None = None,
     ) -> None:
         self.config = config
         self.driver = driver
@@ -106,6 +136,7 @@ class Sequencer:
         self.status = status
         self.on_trial = on_trial or (lambda summary: None)
         self.on_notice = on_notice or (lambda text: print(f"malc: {text}", file=sys.stderr))
+        self.stops: list[Brake] = []  # every stop of this run so far, in order (how it went)
         limits = driver.limits
         self.safety = SafetyMonitor(
             limits,
@@ -121,7 +152,9 @@ class Sequencer:
             joint_names=driver.joint_names,
         )
         self.player = Player(config, driver, loop, self._notice)
-        self.settle = Settle(config, self.player, desired.start, self.reset_safety)
+        # The arm with every term, built once (a URDF model is a PyBullet client of its own).
+        self.model = model if model is not None else full_model(config)
+        self.settle = Settle(config, self.player, desired.start, self.reset_safety, self.model)
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
         self._last_stop: Brake | None = None  # the run's last stop, once it has been played
@@ -185,6 +218,7 @@ class Sequencer:
 
     def _log_stop(self, phase: str, brake: Brake) -> None:
         """The stop goes to ``run.json``; a release that was not at rest is said at once."""
+        self.stops.append(brake)
         if not brake.at_rest or brake.damped:
             self.on_notice(brake.describe())
         if self.logger is not None:
@@ -193,28 +227,6 @@ class Sequencer:
                 self.on_notice(problem)
 
     # -- trials ----------------------------------------------------------------------------
-
-    def _metadata(self, trial: int) -> dict[str, str]:
-        lc = self.config.learning
-        return {
-            "trial": str(trial),
-            "law": lc.law,
-            "s": repr(lc.s),
-            "kp": repr(lc.kp),
-            "kd": repr(lc.kd),
-            "gamma_p": repr(lc.gamma_p),
-            "gamma_d": repr(lc.gamma_d),
-            "filter_hz": repr(lc.filter_hz),
-            "tolerance_rad": repr(lc.tolerance),
-            "model": self.config.model.kind,
-            "model_parameters": repr(
-                {"m1": self.config.model.m1, "m2": self.config.model.m2, "l": self.config.model.l}
-            ),
-            "rate_hz": repr(self.config.loop.rate_hz),
-            "run_id": self.run_id,
-            "plan_source": self.plan_source,
-            "plan_from_trial": repr(self.plan_from_trial),
-        }
 
     def _learning_fields(self, record: Record) -> dict:
         """The trial summary's account of the plan and of the learning trend
@@ -243,7 +255,9 @@ class Sequencer:
         # the log's /malc/command shows (a plan within the limit is unchanged).
         plan.clamp_feedforward(self.driver.limits.torque)
         if self.logger is not None:
-            record = self.logger.begin_trial(trial, plan, self.desired, self._metadata(trial))
+            metadata = trial_metadata(self.config, self.run_id, trial, self.plan_source,
+                                      self.plan_from_trial)
+            record = self.logger.begin_trial(trial, plan, self.desired, metadata)
         else:
             record = Record.allocate(plan, self.desired)
         self._publish("running")

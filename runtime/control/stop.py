@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.arm.models import full_model, holding_torque, joint_inertia
+from runtime.arm.models import holding_torque, joint_inertia
 from runtime.config import RunConfig
 from runtime.control.loop import Escalation, NeverStop
 from runtime.control.player import Player
@@ -387,9 +387,9 @@ class Stop:
         acceleration = (qd[-1] - qd[0]) / seconds if seconds > 0 else np.zeros(qd.shape[1])
         here, speed = q.mean(axis=0), qd.mean(axis=0)
         # What moved the arm: the model's torque for that motion less its holding torque.
-        model = full_model(self.config)
+        model = self.settle.model
         moving = (model.inverse_dynamics(here[None, :], speed[None, :], acceleration[None, :])[0]
-                  - holding_torque(self.config, here))
+                  - holding_torque(model, here))
         weight = tau.mean(axis=0) - moving
         if not np.all(np.isfinite(weight)):
             return self._missed
@@ -408,7 +408,7 @@ class Stop:
             return missed
         kd = np.asarray(self.config.safety.damping_kd, float)
         seconds = qd.shape[0] / self.config.loop.rate_hz
-        inertia = joint_inertia(self.config, q[-1])
+        inertia = joint_inertia(self.settle.model, q[-1])
         if not np.all(np.isfinite(inertia)) or not np.all(inertia > 0):
             return missed
         gain = np.minimum(1.0, kd * seconds / (DRIFT_MARGIN * inertia))

@@ -127,14 +127,16 @@ def _outcome(code: int, stdout: str, stderr: str, report: Path, logs: Path,
 
 def run_probe(tmp_path: Path, config: Path, *args: str, probe: dict | None = None,
               wrapper: tuple[str, ...] = (), logs: Path | None = None, fast: bool = True,
-              timeout: float = 600) -> Outcome:
-    """One case in a process of its own (for the cases that need one: a wrapper, real time)."""
+              timeout: float = 600, json: bool = True) -> Outcome:
+    """One case in a process of its own (for the cases that need one: a wrapper, real time;
+    ``json``: with ``--json``)."""
     logs = logs or tmp_path / "logs"
     report = tmp_path / f"report-{uuid.uuid4().hex[:6]}.json"
     env = {**os.environ, "MALC_PROBE": orjson.dumps(probe or {}).decode()}
     done = subprocess.run(
         [*wrapper, sys.executable, str(PROBE), str(report), "run", str(config), "--no-status",
-         "--json", "--logs", str(logs), *(["--fast"] if fast else []), *args],
+         *(["--json"] if json else []), "--logs", str(logs), *(["--fast"] if fast else []),
+         *args],
         capture_output=True, text=True, timeout=timeout, env=env,
     )
     return _outcome(done.returncode, done.stdout, done.stderr, report, logs, config)
@@ -396,6 +398,45 @@ def test_signals_in_every_phase_stop_the_arm_at_rest(matrix, case):
         assert not any(s["damped"] for s in stops)
 
 
+@pytest.mark.parametrize("signals", [1, 2, 3, 4])
+def test_each_signal_is_acknowledged_and_the_stop_lines_agree(tmp_path, signals):
+    """What a person pressing Ctrl-C reads: each signal acknowledged at once, and the trial's
+    line and the run's last line saying how the arm really ended (never "braked to rest" for a
+    stop that let the arm go moving)."""
+    spec = {"phase": "trial", "after": 500, "count": signals, "gap": 20}
+    out = run_probe(tmp_path, config_file(tmp_path, "sim"), probe={"signals": spec}, json=False)
+    assert out.code == 130, out.stderr
+    lines = out.stderr.splitlines()
+    heard = [line for line in lines if line.startswith("malc: SIGINT: ")]
+    expected = [
+        "malc: SIGINT: stopping: the trial ends at the next tick and the arm is braked to rest "
+        "(2 more signals: a damped stop instead)",
+        "malc: SIGINT: counted (2): the brake goes on to rest",
+        "malc: SIGINT: counted (3): immediate damped stop, holding the arm's weight without "
+        "stiffness",
+        "malc: SIGINT: counted (4): the damped stop goes on, to rest or its time bound",
+    ]
+    assert heard == expected[:signals]
+    stops = out.run_json()["stops"]
+    trial_stop, last_stop = stops[0], stops[-1]
+    (trial_line,) = [line for line in lines if line.startswith("trial   0")]
+    (last_line,) = [line for line in lines if line.startswith("malc: stopped by SIGINT")]
+
+    def outcome(stop: dict) -> str:
+        kind = "damped" if stop["damped"] else "braked"
+        if stop["at_rest"]:
+            return f"{kind} to rest"
+        return f"{kind}, released NOT at rest after {stop['duration_s']:.2f} s"
+
+    assert trial_line.endswith(f": {outcome(trial_stop)}, not learned from"), trial_line
+    assert re.fullmatch(rf"malc: stopped by SIGINT after 1 trial: the arm was "
+                        rf"{re.escape(outcome(last_stop))}; logs in \S+", last_line), last_line
+    assert trial_stop["damped"] == (signals >= 3)
+    for stop in stops:
+        if not stop["at_rest"]:
+            assert "braked to rest" not in out.stderr.replace("is braked to rest (", "")
+
+
 @pytest.mark.parametrize("case", [c.name for c in ONE_SIGNAL])
 def test_a_stopped_trials_file_holds_its_stop_through_to_the_release(matrix, case):
     """Read with the mcap library's own reader, not malc's: after the trial's ticks, the stop's
@@ -604,6 +645,18 @@ def new_parts(logs: Path, seen: set[int]) -> set[int]:
     return found - seen
 
 
+def part_size(logs: Path, inodes: set[int]) -> int:
+    """The size of trial 0's ``.part`` among ``inodes`` (0 once it is gone)."""
+    for part in logs.glob("*/trial-0000.mcap.part"):
+        try:
+            info = part.stat()
+        except FileNotFoundError:
+            continue
+        if info.st_ino in inodes:
+            return info.st_size
+    return 0
+
+
 def test_a_trial_killed_twice_keeps_both_kills_and_resumes(tmp_path):
     """SIGKILL mid-trial, resume, SIGKILL in the same trial again, resume: both kills kept."""
     config = config_file(tmp_path, "sim", REALTIME_SIM)
@@ -621,7 +674,11 @@ def test_a_trial_killed_twice_keeps_both_kills_and_resumes(tmp_path):
                 assert time.monotonic() < deadline and process.poll() is None
                 time.sleep(0.05)
             seen.update(parts)
-            time.sleep(0.5)  # inside trial 0
+            # Killed as soon as trial 0 has rows on disk: inside it however slow the host is
+            # (a real-time trial only gets longer on a loaded host).
+            while part_size(logs, parts) < 20_000:
+                assert time.monotonic() < deadline and process.poll() is None
+                time.sleep(0.01)
             process.send_signal(signal.SIGKILL)
             process.wait(timeout=30)
         finally:

@@ -18,7 +18,7 @@ from mcap.records import Chunk, DataEnd, Footer, Header, Metadata
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from runtime.logs import channels as ch
-from runtime.logs.reader import read_run
+from runtime.logs.reader import MAX_TICKS, read_run, read_trial
 
 MALC = Path(sys.executable).with_name("malc")  # the console script: sys.path[0] is not the cwd
 
@@ -124,8 +124,10 @@ def test_a_resume_of_a_live_run_is_refused_and_the_live_run_goes_on(tmp_path):
         assert "in use by another malc process" in second.stderr
         assert live.poll() is None  # untouched: still learning
         before = len(list(run_dir.glob("trial-*.mcap")))
-        time.sleep(1.0)
-        assert len(list(run_dir.glob("trial-*.mcap"))) > before
+        deadline = time.monotonic() + 120  # the live run's next trial, however slow the host
+        while len(list(run_dir.glob("trial-*.mcap"))) <= before:
+            assert time.monotonic() < deadline and live.poll() is None, "the live run stalled"
+            time.sleep(0.05)
         live.send_signal(signal.SIGTERM)
         stdout, stderr = live.communicate(timeout=60)
     finally:
@@ -154,7 +156,8 @@ _CAPPED_LAUNCHER = """
 import json, os, resource, subprocess, sys
 cap = int(sys.argv[1])
 def limit():
-    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+    if cap > 0:
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 child = subprocess.Popen(sys.argv[2:], stdout=subprocess.DEVNULL, preexec_fn=limit)
 _, status, usage = os.wait4(child.pid, 0)
 print(json.dumps([os.waitstatus_to_exitcode(status), usage.ru_maxrss,
@@ -162,11 +165,11 @@ print(json.dumps([os.waitstatus_to_exitcode(status), usage.ru_maxrss,
 """
 
 
-def replay_capped(path: Path) -> tuple[int, str, float, float]:
-    """``malc replay PATH`` under a 1 GiB address-space cap: exit code, stderr, peak RSS (MiB)
-    and CPU seconds of that process alone."""
+def replay_capped(path: Path, cap: int = CAP_BYTES) -> tuple[int, str, float, float]:
+    """``malc replay PATH`` under an address-space cap (default 1 GiB; 0: none): exit code,
+    stderr, peak RSS (MiB) and CPU seconds of that process alone."""
     launched = subprocess.run(
-        [sys.executable, "-I", "-c", _CAPPED_LAUNCHER, str(CAP_BYTES),
+        [sys.executable, "-I", "-c", _CAPPED_LAUNCHER, str(cap),
          sys.executable, "-m", "runtime", "replay", str(path)],
         capture_output=True, text=True, timeout=300,
     )
@@ -272,3 +275,56 @@ def test_a_large_valid_trial_reads_in_memory_that_follows_its_record(tmp_path):
     # (kept, they cost 1 GB for twice as many).
     assert rss_mib < 250, rss_mib
     assert np.isfinite(cpu_s)
+
+
+# A layout that claims more than the file holds: without an address-space cap (under one, an
+# allocation that fails is its own one-line error, which would hide one that succeeds), so the
+# peak RSS shows what the claim cost.
+
+@pytest.mark.parametrize(("ticks", "why"), [
+    (MAX_TICKS + 1, f"beyond what malc writes ({MAX_TICKS} ticks"),
+    (MAX_TICKS, f"holds 10 of the {MAX_TICKS} ticks its malc.layout metadata says"),
+])
+def test_a_huge_layout_is_a_one_line_error_in_bounded_memory(tmp_path, ticks, why):
+    huge = tmp_path / "trial-0000.mcap"
+    write_trial_file(huge, ticks=ticks, messages=10)
+    code, stderr, rss_mib, cpu_s = replay_capped(huge, cap=0)
+    assert code == 2, stderr
+    assert len(stderr.strip().splitlines()) == 1 and why in stderr, stderr
+    # Padding 12 million ticks of 2 joints to NaN would take 2 GiB.
+    assert rss_mib < 300 and cpu_s < 20, (rss_mib, cpu_s)
+
+
+def test_a_cut_trial_is_padded_to_its_layout_with_nothing_invented(tmp_path):
+    part = tmp_path / "trial-0000.mcap.part"
+    write_trial_file(part, ticks=100_000, messages=10)
+    log = read_trial(part)
+    assert log.record.plan.ticks == 100_000 and log.record.ticks_done == 10
+    assert np.isnan(log.record.q[10:]).all() and np.isnan(log.record.plan.t[10:]).all()
+    assert not log.record.actual_ns[10:].any() and not log.record.complete
+
+
+# -- a trial file that is a symlink -------------------------------------------------------------
+
+def test_a_symlinked_trial_file_is_refused_and_one_in_a_run_folder_is_named(finished_run,
+                                                                            tmp_path):
+    outside = tmp_path / "outside.mcap"
+    outside.write_bytes((finished_run / "trial-0000.mcap").read_bytes())
+    link = tmp_path / "trial-0000.mcap"
+    link.symlink_to(outside)
+    result = malc("replay", str(link))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == (f"malc: error: {link}: is a symlink; malc does not follow "
+                                     "links in a run folder")
+    # In a run folder, the rest of the run replays and the link is named, not silently left out.
+    run_dir = copy_run(finished_run, tmp_path / "run")
+    (run_dir / "trial-0001.mcap").symlink_to(outside)
+    result = malc("replay", str(run_dir))
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip() == ("malc: trial-0001.mcap: unreadable, left out "
+                                     f"({run_dir / 'trial-0001.mcap'}: is a symlink; malc does "
+                                     "not follow links in a run folder)")
+    assert "1 trial(s)" in result.stdout
+    run = read_run(run_dir)
+    assert [t.trial for t in run.trials] == [0]
+    assert [p.name for p, _ in run.unreadable] == ["trial-0001.mcap"]
