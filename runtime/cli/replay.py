@@ -207,8 +207,15 @@ def verify(trials: list[TrialLog], config: RunConfig,
     # The plan the next trial must have (the sequencer and ``--resume`` never learn from an
     # aborted or incomplete trial).
     decision = None
+    previous: int | None = None
     for log in trials:
         k = log.trial
+        if decision is not None and previous is not None and k > previous + 1:
+            # The plan of trial k was learned from the one missing before it: not a mismatch.
+            raise BadInput(f"--verify: trial {previous + 1} missing (no readable trial file of "
+                           f"it in {log.path.parent}): the trials from {k} on cannot be "
+                           "recomputed")
+        previous = k
         if decision is None and all(i in present for i in range(k)):
             decision = guard.first()
         if decision is None:

@@ -173,6 +173,24 @@ def test_plots_are_png_files_and_a_lockstep_run_has_no_lateness_plot(run_dir, tm
         assert (tmp_path / "figs" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_verify_says_a_missing_middle_trial_instead_of_a_plan_that_differs(tmp_path):
+    # Trial 2's plan was learned from trial 1: without trial 1 it cannot be recomputed, which
+    # is not a mismatch of the logged plan. Three trials (a tolerance no run meets).
+    config = tmp_path / "strict.toml"
+    config.write_text("[learning]\ntolerance_deg = 1e-6\n")
+    logs = tmp_path / "logs"
+    done = run_malc("run", str(config), "--fast", "--trials", "3", "--logs", str(logs),
+                    "--no-status", timeout=120)
+    assert done.returncode == 0 and "done after 3 trials" in done.stderr, done.stderr
+    (copy,) = logs.iterdir()
+    (copy / "trial-0001.mcap").unlink()
+    result = run_malc("replay", str(copy), "--verify")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr == (f"malc: error: --verify: trial 1 missing (no readable trial file of "
+                             f"it in {copy}): the trials from 2 on cannot be recomputed\n")
+    assert "differs" not in result.stdout + result.stderr
+
+
 def test_a_part_file_is_recovered_and_said_so(run_dir, tmp_path):
     data = (run_dir / "trial-0001.mcap").read_bytes()
     part = tmp_path / "trial-0001.mcap.part"
