@@ -7,6 +7,7 @@ failures reads.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ import pytest
 
 from runtime import __version__
 from runtime.config import load_config
+from runtime.control.stop import stop_capacity
 from runtime.errors import LogFileError
 from runtime.logs import writer
 from runtime.logs.reader import read_trial
@@ -28,7 +30,7 @@ from runtime.logs.writer import (
     config_document,
     isolated_python,
 )
-from runtime.trial import Record
+from runtime.trial import Brake, Record
 from tests.helpers.log_records import JOINTS, fill_rows, make_path, summary_of
 
 
@@ -53,9 +55,16 @@ def test_run_json_holds_the_run_its_version_joints_and_configuration(logger):
     assert logger.tau_limit == [float(x) for x in config.arm.limits.torque]
 
 
+def _brake(why: str, duration_s: float) -> Brake:
+    """A stop's account as the stop gives it to the writer."""
+    return Brake(why=why, ticks=round(duration_s * 1000), duration_s=duration_s,
+                 speed_before=[0.5, 0.4], speed_released=[0.001, 0.002],
+                 position_released=[0.1, 0.2], at_rest=True, joints=["shoulder", "elbow"])
+
+
 def test_faults_stops_and_learning_events_are_appended_with_their_time(logger):
     assert logger.record_fault(2, "reset", "did not settle") is None
-    assert logger.record_stop(2, "reset", {"reason": "stopped", "duration_s": 0.3}) is None
+    assert logger.record_stop(2, "reset", _brake("stopped", 0.3)) is None
     logger.record_learning_event({"kind": "rollback", "to_trial": 1})
     assert logger.record_fault(3, "trial", "tick 5: torque") is None
     document = run_json(logger)
@@ -75,9 +84,11 @@ def test_a_run_json_that_cannot_be_read_back_is_said_in_one_line_not_raised(logg
     assert why.startswith(f"{logger.run_dir / RUN_JSON}: cannot record the fault (")
     assert why.endswith("): tick 9: envelope") and "\n" not in why
     (logger.run_dir / RUN_JSON).write_bytes(b"[]")
-    why = logger.record_stop(1, "trial", {"reason": "stopped"})
+    brake = _brake("stopped", 0.3)
+    why = logger.record_stop(1, "trial", brake)
     assert why.startswith(f"{logger.run_dir / RUN_JSON}: cannot record the stop (")
-    assert why.endswith("): stopped")
+    # What could not be recorded is said: how the arm was stopped and released.
+    assert why.endswith(f"): {brake.describe()}") and "brake (stopped)" in why
 
 
 def test_a_resume_adds_to_run_json_what_it_resumed_with(tmp_path):
@@ -127,8 +138,11 @@ def test_a_trials_metadata_is_text_and_its_layout_names_the_trial_its_plan_and_j
     fill_rows(record, 0, plan.ticks)
     log = read_trial(logger.end_trial(record, summary_of(record, 3)))
     assert log.metadata == {"law": "mac", "s": "[0.5,0.25]", "gain": "2.0", "7": "true"}
+    # Room for the trial's stop and the run's last after it, the longest this config's take.
+    stops = str(stop_capacity(load_config(), stops=2))
     assert log.layout == {"run_id": "run", "trial": "3", "plan_trial": "2", "ticks": "50",
-                          "joint_names": '["shoulder","elbow"]', "malc_version": __version__}
+                          "joint_names": '["shoulder","elbow"]', "malc_version": __version__,
+                          "stop_ticks": stops}
     assert log.trial == 3 and log.record.plan.trial == 2
 
 
@@ -138,7 +152,7 @@ def test_the_interrupted_flag_is_the_records_unless_the_summary_says(logger):
         record = logger.begin_trial(trial, plan, desired, {})
         fill_rows(record, 0, 30)
         record.interrupted = interrupted
-        path = logger.end_trial(record, {**summary_of(record, trial), **summary})
+        path = logger.end_trial(record, dataclasses.replace(summary_of(record, trial), **summary))
         assert read_trial(path).summary.interrupted is True
     record = logger.begin_trial(2, plan, desired, {})
     fill_rows(record, 0, plan.ticks)
@@ -239,8 +253,9 @@ def test_a_writer_that_died_is_named_with_its_exit_status(logger):
     plan, desired = make_path(50)
     with pytest.raises(LogWriterError) as refused:
         logger.begin_trial(0, plan, desired, {})
+    # Before trial 0's file was begun: no file is incomplete.
     assert str(refused.value) == ("log writer process died (exit status -9) during "
-                                  "begin_trial(0); the trial's log is incomplete")
+                                  "begin_trial(0); no trial file was open")
 
 
 
