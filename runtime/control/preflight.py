@@ -6,7 +6,8 @@ position window, the speed limit, or (by the best model at hand, with the *model
 and gravity included when the arm moves in a vertical plane) the torque limit. ``preflight`` is
 all of what ``malc run`` and ``malc check`` check before anything moves, in one place: the task,
 the learner and its guard, the driver built from its own settings with its capabilities checked
-(``runtime.control.hardware.build_driver``), and the status endpoints.
+(``runtime.control.hardware.build_driver``), every hold's discrete-time stability on the arm the
+driver moves as the driver applies its law (``runtime.control.hold``), and the status endpoints.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from runtime.trial import DesiredPath
 
 if TYPE_CHECKING:
     from drivers.base import Driver
+    from runtime.control.hold import HoldReport
     from runtime.learning import Learner
     from runtime.learning.guard import LearningGuard
 
@@ -76,6 +78,8 @@ class Preflight:
 
     ``model`` is the arm with every term (``full_model``), built once for the run's checks,
     its settle and its stops, and the learner's own when the configured model is the full one.
+    ``plant`` is the arm the driver moves (``runtime.learning.convergence.plant_for``: the
+    sim's, with its payload and friction), ``holds`` every hold's stability on it.
     """
 
     desired: DesiredPath
@@ -84,6 +88,8 @@ class Preflight:
     guard: LearningGuard
     driver: Driver
     model: ArmModel
+    plant: tuple[ArmModel, np.ndarray | None, str]
+    holds: HoldReport
 
 
 def check_status_endpoints(config: RunConfig) -> None:
@@ -101,7 +107,9 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     """Everything ``malc run`` and ``malc check`` check before anything moves (module
     docstring); any refusal is bad input (exit 2)."""
     from runtime.control.hardware import build_driver
+    from runtime.control.hold import check_holds, refuse_unstable
     from runtime.learning import make_learner
+    from runtime.learning.convergence import plant_for
     from runtime.learning.guard import make_guard
 
     desired = desired_path(config)
@@ -113,5 +121,9 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     learner = make_learner(config, desired, model=learned)
     guard = make_guard(config, learner, desired, config.arm.joints)
     driver = build_driver(config, gui=gui, start=desired.start.tolist())
+    # After the driver is built (its capabilities say where its law runs), before it opens.
+    plant = plant_for(config)
+    holds = check_holds(config, desired, plant[0], plant[1], driver.capabilities())
+    refuse_unstable(holds)
     check_status_endpoints(config)
-    return Preflight(desired, demands, learner, guard, driver, model)
+    return Preflight(desired, demands, learner, guard, driver, model, plant, holds)

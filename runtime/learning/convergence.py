@@ -18,9 +18,9 @@ the paper's condition (14), which ``runtime.paper.condition`` estimates for line
 
 The plant is the arm the driver drives: for the ``sim`` driver, and for ``mit-can`` and
 ``cia402-can`` against their emulated motors or drives, the simulated arm itself (the packaged
-URDF's true values, its viscous friction); for real motors the configured model with every term
-kept (``runtime.arm.models.full_model``), which is the best knowledge of the real arm there is.
-Coulomb friction, a payload and sensor noise are not in the linearisation (the soak of
+URDF's true values, its viscous friction, its payload); for real motors the configured model
+with every term kept (``runtime.arm.models.full_model``), which is the best knowledge of the real
+arm there is. Coulomb friction and sensor noise are not in the linearisation (the soak of
 ``malc bench --soak`` covers them). Linearisation: the continuous dynamics under the motor law
 ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` by central differences at every tick of the
 path, discretised exactly for a command held over the tick (the matrix exponential of the
@@ -40,19 +40,20 @@ import math
 import time
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import expm
 from scipy.sparse.linalg import LinearOperator, eigs, splu, svds
 
-from runtime.arm.models import GRAVITY, ArmModel, TwoLinkArm
+from runtime.arm.models import ArmModel
 from runtime.learning.laws import PAPERS_LAW, Learner, make_learner, zero_phase_lowpass
 from runtime.learning.lifted import command_torque_operator, gradient_operator
 from runtime.trial import DesiredPath
 
 if TYPE_CHECKING:
+    from drivers.base import DriverCapabilities
     from runtime.config import RunConfig
 
 DENSE_LIMIT = 4000
@@ -69,6 +70,64 @@ WINDOW_S = 1.0
 
 STEP = 1e-6
 """Central-difference step of the linearisation, rad and rad/s."""
+
+
+# --- how a driver applies the impedance law ---------------------------------------------------
+
+Integration = Literal["semi-implicit-euler", "sampled-pd"]
+
+MIT_INNER_RATE_HZ = 40_000.0
+"""The rate at which an MIT motor computes its law: the MIT Mini Cheetah motor controller's
+current loop and impedance law run at 40 kHz (Ben Katz's ``motorcontrol`` firmware, ``DT =
+0.000025`` s), and the CubeMars AK controllers derive from it."""
+
+
+@dataclass(frozen=True)
+class HoldIntegration:
+    """How a driver applies the impedance law: the integration, its step, s, and how many steps
+    old the state the law acts on is (``delay``: 0 at a motor's or the simulation's inner rate;
+    the driver's ``control_delay_periods`` for a law the driver computes once per period)."""
+
+    kind: Integration
+    step: float
+    what: str
+    delay: int = 0
+
+
+def integration_for(
+    config: RunConfig, capabilities: DriverCapabilities | None = None
+) -> HoldIntegration | None:
+    """The hold's integration for ``config``'s driver, or None for a driver of unknown inside.
+
+    ``capabilities`` (the built driver's, ``None``: the law at the drive, no delay) say where
+    the law runs. A law in the driver (``law_at_drive = False``, ``cia402-can``) is computed
+    once per control period on a state ``control_delay_periods`` old, its torque held for the
+    period. At the drive: the ``sim`` driver and the CAN emulators' arm (``[driver.sim]``) step
+    PyBullet ``substeps`` times per control period; real MIT motors run their own loop at
+    ``MIT_INNER_RATE_HZ``.
+    """
+    from drivers.sim.config import SimConfig
+
+    name = config.driver.name
+    if capabilities is not None and not capabilities.law_at_drive:
+        delay = capabilities.control_delay_periods
+        return HoldIntegration(
+            "sampled-pd", config.period,
+            f"the driver's law once per {config.period * 1e3:g} ms period (torque held) on a "
+            f"state {delay} period{'s' if delay != 1 else ''} old", delay)
+    emulated = name in ("mit-can", "cia402-can") and config.driver.settings.emulator
+    if name == "sim" or emulated:
+        sim = config.driver.table_settings("sim", SimConfig)
+        step = config.period / sim.substeps
+        where = "the CAN emulator's simulated arm" if emulated else "the sim"
+        return HoldIntegration("semi-implicit-euler", step,
+                               f"{where}'s {step * 1e3:.3g} ms physics step (semi-implicit Euler)")
+    if name == "mit-can":
+        step = 1.0 / MIT_INNER_RATE_HZ
+        return HoldIntegration("sampled-pd", step,
+                               f"the MIT motors' {MIT_INNER_RATE_HZ / 1e3:g} kHz inner loop "
+                               "(sampled PD, torque held)")
+    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -343,27 +402,42 @@ def learning_map(learner: Learner, held: HeldArm) -> LearningMap:
 
 
 def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
-    """The plant the check linearises: (model, viscous friction or None, what it is)."""
+    """The arm the driver moves: (model of it, viscous joint friction or None, what it is).
+
+    For the ``sim`` driver, and for ``mit-can`` and ``cia402-can`` against their emulated
+    motors or drives, the simulated arm of ``[driver.sim]`` as PyBullet builds it: its URDF (the
+    packaged one with Table I's true values), its payload on its payload link, its viscous
+    friction, gravity as the arm's plane puts it. Coulomb friction and sensor noise are not
+    linear and are left out (``runtime/learning/CHECK.md``). For any other driver, the
+    configured model with every term (``runtime.arm.models.full_model``).
+    """
     emulated = config.driver.name in ("mit-can", "cia402-can") and config.driver.settings.emulator
     if config.driver.name == "sim" or emulated:
         from drivers.sim.config import SimConfig
         from drivers.urdf.pybullet_tools import is_packaged_urdf
-
-        sim = config.driver.table_settings("sim", SimConfig)
-        gravity = GRAVITY if config.arm.plane == "vertical" else 0.0
-        friction = np.asarray(sim.friction, dtype=float)
-        if is_packaged_urdf(sim.urdf):
-            what = "the emulated motors' arm" if emulated else "the simulated arm"
-            return (TwoLinkArm(2.0, 2.0, 0.5, gravity=gravity), friction,
-                    f"{what} (the packaged URDF's true values, Table I)")
         from runtime.arm.urdf_model import UrdfArm
 
+        sim = config.driver.table_settings("sim", SimConfig)
+        packaged = is_packaged_urdf(sim.urdf)
         plant_config = config.replace(**{
-            "model.kind": "urdf", "model.urdf": sim.urdf, "model.scale": 1.0,
-            "model.payload_kg": sim.payload_kg, "model.payload_link": sim.payload_link,
+            "model.kind": "urdf", "model.urdf": "two_link" if packaged else sim.urdf,
+            "model.scale": 1.0, "model.payload_kg": sim.payload_kg,
+            "model.payload_link": sim.payload_link,
+            # the packaged URDF is rebuilt from these: Table I's true values
+            "model.m1": 2.0, "model.m2": 2.0, "model.l": 0.5,
         })
         what = "the emulated motors' arm" if emulated else "the simulated arm"
-        return UrdfArm(plant_config), friction, f"{what} ({sim.urdf})"
+        urdf = "the packaged URDF's true values, Table I" if packaged else sim.urdf
+        extras = [f"{sim.payload_kg:g} kg payload"] if sim.payload_kg > 0 else []
+        if any(sim.friction):
+            extras.append("viscous friction " + ", ".join(f"{f:g}" for f in sim.friction)
+                          + " N m s/rad")
+        if any(sim.coulomb):
+            extras.append("Coulomb friction left out")
+        if sim.noise_rad > 0:
+            extras.append("sensor noise left out")
+        detail = "; ".join([urdf, *extras])
+        return UrdfArm(plant_config), np.asarray(sim.friction, dtype=float), f"{what} ({detail})"
     from runtime.arm.models import full_model
 
     return (full_model(config), None,
