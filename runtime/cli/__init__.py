@@ -250,14 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "in lockstep 0: normal scheduling)")
 
     check = sub.add_parser(
-        "check", help="validate a config and estimate convergence (14)",
+        "check", help="validate a config and predict its run (14)",
         description=_wrap(
-            "Validate a config, sample its task and check it against the arm's limits, "
-            "as malc run does before anything moves; for a linear plant, estimate the paper's "
-            "condition (14)."
+            "Validate a config, sample its task and check it against the arm's limits and "
+            "every hold's discrete-time stability, as malc run does before anything moves; "
+            "then predict the run: its trials on the arm linearised as the driver drives it "
+            "(the error per trial, its rate, the torque against the limit) and the learning "
+            "map's spectral radius. For a linear plant, estimate the paper's condition (14)."
         ),
         epilog="examples:\n"
         "  malc check my-arm.toml\n"
+        "  malc check my-arm.toml --limits   the limits and the holds only: no prediction\n"
         "  malc check paper-example-1    rho = ||I - L PM S|| for the paper's Example 1\n",
     )
     check.add_argument("config", nargs="?", metavar="CONFIG",
@@ -265,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", action="store_true", help="one JSON object on stdout")
     check.add_argument("--compare", action="store_true",
                        help="also the paper's law as published, on the same arm (slower)")
+    check.add_argument("--limits", action="store_true",
+                       help="the limits and the holds only: no prediction of the run (fast)")
 
     layout = sub.add_parser(
         "foxglove-layout", help="print the Foxglove layout for an arm",

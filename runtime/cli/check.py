@@ -1,20 +1,18 @@
-"""``malc check [CONFIG]``: validate without moving anything, and estimate convergence.
+"""``malc check [CONFIG]``: validate without moving anything, and predict the run.
 
 For a linear-plant document (a ``[linear_plant]`` table, e.g. the packaged ``paper-example-1``)
 it prints the estimate of the paper's condition (14), ``rho = ||I - L PM S||`` on the lifted
-system, and whether it is below 1. For a run configuration it validates every section, samples
-the task and checks it against the arm's limits (exactly what ``malc run`` does before the arm
-moves), builds the learner's first plan and checks it against the plan bounds
-(``runtime.learning.guard``), and builds the law's lifted learning map on the arm as the drivers
-drive it (``runtime.learning.convergence``): its spectral radius (does the law converge, bounded for
-ever?) and its norm (does every trial shrink the correction?).
+system, and whether it is below 1. For a run configuration it checks what ``malc run`` checks
+before the arm moves (``runtime.control.preflight``: every section, the task against the arm's
+limits, every hold's discrete-time stability, the learner's first plan against the plan bounds, the
+driver's own settings, the status endpoints), then predicts the run
+(``runtime.control.prediction``): its trials on the arm as the driver drives it, the error's rate
+per trial, the torque against the limit, and the learning map's spectral radius
+(``runtime/learning/CHECK.md``). ``--limits`` stops after the checks.
 
-It also builds the driver from the config without opening it (so the mit-can driver's checks
-of motor ids, models and protocol ranges run) and checks the status endpoints.
-
-Exit 0 when the config is valid and its law converges (for a linear plant, ``rho < 1``), 1 when
-it does not (for a linear plant, when ``S`` does not contract), 2 for bad input, a task out of
-the limits or a first plan out of bounds.
+Exit 0 when the config is valid and the run is predicted to converge (for a linear plant,
+``rho < 1``), 1 when it is not (for a linear plant, when ``S`` does not contract), 2 for bad
+input, a task out of the limits, an unstable hold or a first plan out of bounds.
 """
 
 from __future__ import annotations
@@ -40,10 +38,9 @@ def main(args: argparse.Namespace) -> int:
 
     config = config_from_dict(data, source=source)
     from runtime.control.preflight import TaskRefused, preflight
-    from runtime.learning.convergence import check_arm, format_arm_check
 
     # What ``malc run`` checks before it opens anything, by the same function: the task, the
-    # learner and its first plan, the driver's own settings and capabilities, the endpoints.
+    # holds, the learner and its first plan, the driver's settings and capabilities, endpoints.
     checked = preflight(config)
     desired, demands, learner = checked.desired, checked.demands, checked.learner
     first = checked.guard.first()
@@ -65,12 +62,25 @@ def main(args: argparse.Namespace) -> int:
         **demands,
         "torque_limit": list(config.arm.limits.torque),
         "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
-        "learning_map": check_arm(config, desired, learner, compare=args.compare),
+        "holds": checked.holds.to_dict(),
+        "prediction": None,
     }
-    converges = report["learning_map"]["converges"] is not False
+    if not args.limits:
+        from runtime.control.prediction import check_arm
+        from runtime.learning.guard import make_guard
+
+        names = config.arm.joints
+        report["prediction"] = check_arm(
+            config, desired, learner, lambda: make_guard(config, learner, desired, names),
+            compare=args.compare, plant=checked.plant, model=checked.model,
+            capabilities=checked.driver.capabilities(),
+        )
+    prediction = report["prediction"]
+    converges = prediction is None or prediction["converges"]
+    code = EXIT_OK if converges else EXIT_NOT_CONVERGED
     if args.json:
-        print(orjson.dumps(report).decode())
-        return EXIT_OK if converges else EXIT_NOT_CONVERGED
+        print(orjson.dumps(report, option=orjson.OPT_SERIALIZE_NUMPY).decode())
+        return code
     names = config.arm.joints
 
     def row(label: str, values: list[float], unit: str, scale: float = 1.0) -> str:
@@ -93,6 +103,31 @@ def main(args: argparse.Namespace) -> int:
     print(row("torque limit", list(config.arm.limits.torque), "N m"))
     print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
     print("  the task and the first plan are within the arm's limits; nothing moved")
-    for line in format_arm_check(report["learning_map"]):
+    for line in _hold_lines(report["holds"], names):
         print(line)
-    return EXIT_OK if converges else EXIT_NOT_CONVERGED
+    if prediction is not None:
+        from runtime.control.prediction import format_arm_check
+
+        for line in format_arm_check(prediction, config.learning.tolerance_deg):
+            print(line)
+    return code
+
+
+def _hold_lines(holds: dict, names: list[str]) -> list[str]:
+    """One line for the holds: stable, with the joint closest to its edge; or why not known."""
+    integration = holds["integration"]
+    if integration is None:
+        return ["  holds: not checked (the driver's inner loop is its own)"]
+    closest = None
+    for hold, found in holds["holds"].items():
+        for joint in found["joints"]:
+            share = joint["kd"] / joint["kd_max_alone"] if joint["kd_max_alone"] > 0 else math.inf
+            if closest is None or share > closest[0]:
+                closest = (share, hold, joint)
+    line = f"  holds stable at {integration['what']}"
+    if closest is not None:
+        share, hold, joint = closest
+        line += (f"; the closest to its edge: {joint['joint']} kd {joint['kd']:g} of "
+                 f"{joint['kd_max_alone']:.3g} N m s/rad ({hold}, inertia "
+                 f"{joint['inertia']:.3g} kg m^2)")
+    return [line]

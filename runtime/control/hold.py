@@ -10,7 +10,7 @@ time: an xArm6's last joint (7.97e-5 kg m^2) with ``kd = 1`` at the sim's 0.25 m
 a factor of about 2 every step and reaches 20 rad/s in three ticks.
 
 The exact regions (one joint of inertia ``m``, step ``h``, ``a = h kd / m``, ``b = h^2 kp / m``;
-``runtime/CHECK.md`` derives them):
+``runtime/learning/CHECK.md`` derives them):
 
 - semi-implicit Euler (the sim): stable if and only if ``b > 0``, ``a > 0`` and ``2 a + b < 4``,
   so ``kd < 2 m / h - h kp / 2``;

@@ -1,75 +1,55 @@
-"""Whether the learning law converges on the arm, as the drivers drive it, before anything moves.
+"""The arm as the drivers drive it, linearised along the path, and the law's lifted learning map.
 
-``malc check CONFIG`` builds the law's learning map: what one trial and one update do to the
-learned correction ``dq = qL - qD`` (``runtime.learning.laws``), lifted over the trial's samples and
-linearised along the desired path:
+``malc check CONFIG`` predicts what a run will do before anything moves
+(``runtime/learning/CHECK.md`` says what is modelled and what is not). This module holds its linear
+pieces:
 
-    dq_{k+1} = M dq_k + (terms that do not depend on dq),   M = Pi Q (I - S Lambda P)
+- ``linear_arm``: the arm the driver moves (``plant_for``: the sim's URDF,
+  payload and friction, every difference the config states) linearised along the desired
+  path, ``M dqdd + K dq + D dqd = dtau`` at every tick (the mass matrix, and the gradients of
+  gravity, of the velocity terms and of the friction).
+- ``held_arm``: the arm under the motor law ``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff``
+  over one tick, each command held for its tick and integrated as the driver does
+  (``driver_hold``: PyBullet's semi-implicit Euler at the sim's physics step, or an MIT motor's
+  sampled law at its inner rate), read as the driver reads it (a tick late on real motors).
+- ``LearningMap``: what one trial and one update do to the learned correction ``dq = qL - qD``
+  of the ``mac`` law, ``dq_{k+1} = Pi Q (dq_k + S lead(e_k))`` with ``e_k = -P C dq_k``,
+  linearised about a learned reference (the converged plan's, which ``runtime.control.prediction``
+  predicts: with a model 50 % off, pure feedforward learns a reference 105 degrees from the
+  desired path, and the feedforward's sensitivity there is not the one at the path).
+- ``map_spectrum``: the map's largest eigenvalues, and which of them the arm cannot feel (drift)
+  rather than diverges along.
 
-with ``P`` the arm's response to a correction (the plan's set-point, damping and modelled
-feedforward, held for one tick each as every driver holds a command, the state read before the
-tick's command acts), ``Lambda`` the lead, ``S`` the learning gain, ``Q`` the Q-filter and ``Pi``
-the removal of the corrections the commanded torque cannot see. The law converges to a bounded
-plan, for ever, when the spectral radius ``rho(M) < 1`` (the asymptotic condition); it shrinks
-the correction every single trial when ``||M|| < 1`` (the monotone one, in the 2-norm over the
-samples). These are the lifted conditions of Bristow, Tharayil and Alleyne ("A survey of
-iterative learning control", IEEE Control Systems Magazine 26(3), 2006), the arm's counterpart of
-the paper's condition (14), which ``runtime.paper.condition`` estimates for linear plants.
-
-The plant is the arm the driver drives: for the ``sim`` driver, and for ``mit-can`` and
-``cia402-can`` against their emulated motors or drives, the simulated arm itself (the packaged
-URDF's true values, its viscous friction, its payload); for real motors the configured model
-with every term kept (``runtime.arm.models.full_model``), which is the best knowledge of the real
-arm there is. Coulomb friction and sensor noise are not in the linearisation (the soak of
-``malc bench --soak`` covers them). Linearisation: the continuous dynamics under the motor law
-``tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff`` by central differences at every tick of the
-path, discretised exactly for a command held over the tick (the matrix exponential of the
-augmented system).
-
-Up to ``DENSE_LIMIT`` unknowns the map is built as a matrix (LAPACK finds its eigenvalues, which
-takes 10 to 40 s for a 1 s trial of two joints on this project's 2-core machine); above, it is
-applied as an operator (forward and adjoint sweeps over the trial) and ARPACK finds the spectral
-radius. The norms come from ARPACK either way. Above ``WHOLE_LIMIT`` unknowns (a 7-joint arm's
-motion of several seconds) the map of the motion's first ``WINDOW_S`` second is built instead,
-and the report says so (``window``): the whole map would take far longer than a check should.
+The lifted system is sparse: the recursion over the trial is one block-bidiagonal solve (no
+fill-in), so applying the map costs milliseconds even for a 7-joint arm's 5.5 s motion (38,829
+unknowns), and ARPACK works on the operator, never on a matrix.
 """
 
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import expm
-from scipy.sparse.linalg import LinearOperator, eigs, splu, svds
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, splu
 
-from runtime.arm.models import ArmModel
-from runtime.learning.laws import PAPERS_LAW, Learner, make_learner, zero_phase_lowpass
-from runtime.learning.lifted import command_torque_operator, gradient_operator
-from runtime.trial import DesiredPath
+from runtime.learning.laws import Learner, zero_phase_lowpass
+from runtime.learning.lifted import command_torque_operator, gradient_operator, model_jacobians
 
 if TYPE_CHECKING:
     from drivers.base import DriverCapabilities
+    from runtime.arm.models import ArmModel
     from runtime.config import RunConfig
-
-DENSE_LIMIT = 4000
-"""Largest lifted size (samples x joints) built as a dense matrix."""
-
-WHOLE_LIMIT = 8000
-"""Largest lifted size (samples x joints) ``check_arm`` takes the whole motion at. Above it the
-map of a leading window is built instead (``WINDOW_S``): the operator's sweeps and ARPACK grow
-faster than the size, and a 7-joint arm's 5.5 s motion (38,829 unknowns) had not finished after
-25 minutes on a 2-core machine, where its first 0.96 s (6,720 unknowns) took 22 s."""
-
-WINDOW_S = 1.0
-"""The leading window, s, whose map ``check_arm`` builds for a motion above ``WHOLE_LIMIT``."""
+    from runtime.trial import DesiredPath
 
 STEP = 1e-6
 """Central-difference step of the linearisation, rad and rad/s."""
+
+CONTINUOUS_SUBSTEPS = 40
+"""Steps per tick for a driver whose inner loop is not known (a plug-in's): the law taken as
+sampled at 40 kHz, which is as good as continuous at a 1 kHz tick."""
 
 
 # --- how a driver applies the impedance law ---------------------------------------------------
@@ -130,275 +110,53 @@ def integration_for(
     return None
 
 
-@dataclass(frozen=True, eq=False)
-class HeldArm:
-    """The arm linearised along a path, one tick at a time, for commands held over each tick.
+# --- how a driver plays a tick ----------------------------------------------------------------
 
-    ``a`` (ticks, 2n, 2n) and ``b`` (ticks, 2n, 3n): ``x_{i+1} = a_i x_i + b_i c_i`` for the
-    state ``x = (q, qd)`` and the command ``c = (q_ref, qd_ref, tau_ff)``, deviations from the
-    path. The state of tick ``i`` is what the loop reads before it writes command ``i``.
+
+@dataclass(frozen=True)
+class DriverHold:
+    """How a driver turns one tick's command into motion, and when it reads the state.
+
+    ``integration`` is the inner step (``integration_for``), ``substeps`` how many of them make a
+    tick, ``delay_ticks`` how many ticks old the state the loop reads is (an MIT motor answers
+    a command with the state it had when the command arrived, before the command acts).
     """
 
-    a: np.ndarray
-    b: np.ndarray
-
-    @property
-    def ticks(self) -> int:
-        return int(self.a.shape[0])
-
-    @property
-    def joints(self) -> int:
-        return int(self.a.shape[1] // 2)
-
-    @cached_property
-    def _lifted(self) -> tuple[Any, sp.csr_matrix, sp.csr_matrix]:
-        """The recursion over the whole trial as one sparse system: ``L X = B c``, ``q = C X``.
-
-        ``X`` stacks the states of every tick; ``L`` is the identity less ``a_{i-1}`` below its
-        diagonal (block bidiagonal, so its LU has no fill-in) and ``B`` places ``b_{i-1} c_{i-1}``
-        in block row ``i``. A sweep is then one sparse triangular solve in compiled code.
-        """
-        ticks, n = self.ticks, self.joints
-        m = 2 * n
-        rows_below = np.arange(1, ticks)
-
-        def below(blocks: np.ndarray, width: int) -> sp.csr_matrix:
-            coo_rows, coo_cols, values = [], [], []
-            r, c = np.meshgrid(np.arange(m), np.arange(width), indexing="ij")
-            for i in rows_below:
-                coo_rows.append(i * m + r.ravel())
-                coo_cols.append((i - 1) * width + c.ravel())
-                values.append(blocks[i - 1].ravel())
-            return sp.csr_matrix(
-                (np.concatenate(values), (np.concatenate(coo_rows), np.concatenate(coo_cols))),
-                shape=(ticks * m, ticks * width),
-            )
-
-        system = (sp.identity(ticks * m, format="csr") - below(self.a, m)).tocsc()
-        inputs = below(self.b, 3 * n)
-        select = sp.kron(sp.identity(ticks), sp.eye(n, m), format="csr")
-        return splu(system), inputs, select
-
-    def response(self, commands: np.ndarray) -> np.ndarray:
-        """Joint positions (ticks, n, k) for commands (ticks, 3n, k), from zero deviation."""
-        lu, inputs, select = self._lifted
-        ticks, _, k = commands.shape
-        states = lu.solve(np.asarray(inputs @ commands.reshape(-1, k)))
-        return np.asarray(select @ states).reshape(ticks, self.joints, k)
-
-    def adjoint(self, positions: np.ndarray) -> np.ndarray:
-        """The transpose of ``response``: cotangents of positions (ticks, n, k) to commands."""
-        lu, inputs, select = self._lifted
-        ticks, _, k = positions.shape
-        states = lu.solve(np.asarray(select.T @ positions.reshape(-1, k)), trans="T")
-        return np.asarray(inputs.T @ states).reshape(ticks, 3 * self.joints, k)
+    integration: HoldIntegration
+    substeps: int
+    delay_ticks: int
+    what: str
 
 
-def linearise(
-    plant: ArmModel,
-    desired: DesiredPath,
-    kp: np.ndarray,
-    kd: np.ndarray,
-    period: float,
-    friction: np.ndarray | None = None,
-) -> HeldArm:
-    """``plant`` under the motor law, linearised along ``desired`` and held per tick.
-
-    ``friction``: viscous joint friction (N m s/rad), part of the plant and not of its model.
-    """
-    q, qd, qdd = desired.q, desired.qd, desired.qdd
-    ticks, n = q.shape
-    viscous = np.zeros(n) if friction is None else np.asarray(friction, dtype=float)
-    hold = plant.inverse_dynamics(q, qd, qdd) + viscous * qd  # the torque that keeps the path
-
-    def acceleration(q_: np.ndarray, qd_: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        bias = plant.inverse_dynamics(q_, qd_, np.zeros_like(q_)) + viscous * qd_
-        solved: np.ndarray = np.linalg.solve(_masses(plant, q_), (tau - bias)[..., None])[..., 0]
-        return solved
-
-    # Under the law, tau = kp (q_ref - q) + kd (qd_ref - qd) + tau_ff; at the path with the
-    # command (qD, qdD, hold) the arm follows the path exactly.
-    a_cont = np.zeros((ticks, 2 * n, 2 * n))
-    a_cont[:, :n, n:] = np.eye(n)
-
-    def accelerated(position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        torque = kp * (q - position) + kd * (qd - velocity) + hold
-        return acceleration(position, velocity, torque)
-
-    for j in range(2 * n):
-        plus, minus = [q.copy(), qd.copy()], [q.copy(), qd.copy()]
-        plus[j // n][:, j % n] += STEP
-        minus[j // n][:, j % n] -= STEP
-        a_cont[:, n:, j] = (accelerated(*plus) - accelerated(*minus)) / (2 * STEP)
-    # The command enters through the torque only: d qdd / d c = M^-1 [Kp, Kd, I].
-    inverse = np.linalg.inv(_masses(plant, q))
-    b_cont = np.zeros((ticks, 2 * n, 3 * n))
-    b_cont[:, n:, :n] = inverse * kp[None, None, :]
-    b_cont[:, n:, n : 2 * n] = inverse * kd[None, None, :]
-    b_cont[:, n:, 2 * n :] = inverse
-    a = np.empty_like(a_cont)
-    b = np.empty_like(b_cont)
-    augmented = np.zeros((5 * n, 5 * n))
-    for i in range(ticks):
-        augmented[: 2 * n, : 2 * n] = a_cont[i]
-        augmented[: 2 * n, 2 * n :] = b_cont[i]
-        held = expm(augmented * period)  # exact for a command constant over the tick
-        a[i] = held[: 2 * n, : 2 * n]
-        b[i] = held[: 2 * n, 2 * n :]
-    return HeldArm(a, b)
+def driver_hold(
+    config: RunConfig, capabilities: DriverCapabilities | None = None
+) -> DriverHold:
+    """The hold of ``config``'s driver (the class docstring). A law the driver computes once
+    per period on a delayed state (``capabilities.law_at_drive`` False, ``cia402-can``) is
+    taken as at the drive: the prediction does not model its delay (``CHECK.md``)."""
+    name = config.driver.name
+    found = integration_for(config)
+    if capabilities is not None and not capabilities.law_at_drive and found is not None:
+        found = HoldIntegration(found.kind, found.step,
+                                f"{found.what}, the driver's law per period and its "
+                                f"{capabilities.control_delay_periods}-period delay not modelled")
+    if found is None:
+        step = config.period / CONTINUOUS_SUBSTEPS
+        integration = HoldIntegration("sampled-pd", step, "a law sampled at 40 kHz (assumed)")
+        return DriverHold(integration, CONTINUOUS_SUBSTEPS, 0,
+                          f"driver {name!r}: its inner loop taken as continuous, no delay")
+    substeps = max(1, round(config.period / found.step))
+    if name == "mit-can":
+        settings = config.driver.settings
+        lockstep = settings.emulator and settings.emulator_mode == "lockstep"
+        delay = 0 if lockstep else 1
+        reading = ("the emulator answers with the state after the tick" if lockstep
+                   else "the motors answer with the state before the command acts: a tick late")
+        return DriverHold(found, substeps, delay, f"{found.what}; {reading}")
+    return DriverHold(found, substeps, 0, f"{found.what}; the state read after the tick")
 
 
-def _masses(plant: ArmModel, q: np.ndarray) -> np.ndarray:
-    """Mass matrices (ticks, n, n) by inverse dynamics, batched over the samples."""
-    ticks, n = q.shape
-    zero = np.zeros_like(q)
-    base = plant.inverse_dynamics(q, zero, zero)
-    columns = []
-    for j in range(n):
-        unit = zero.copy()
-        unit[:, j] = 1.0
-        columns.append(plant.inverse_dynamics(q, zero, unit) - base)
-    return np.stack(columns, axis=-1)
-
-
-def q_filter_matrix(learner: Learner) -> sp.csr_matrix | None:
-    """The Q-filter as a sparse (ticks, ticks) matrix acting on each joint's samples, or None.
-
-    Built by filtering the identity (the filter is linear, its ends included), entries below
-    1e-12 of the largest dropped: the filter's response dies out within a few of its periods.
-    """
-    if learner.filter_hz <= 0:
-        return None
-    ticks = learner.desired.ticks
-    rate = 1.0 / learner.desired.period
-    blocks = []
-    for start in range(0, ticks, 512):
-        stop = min(ticks, start + 512)
-        unit = np.zeros((ticks, stop - start))
-        unit[np.arange(start, stop), np.arange(stop - start)] = 1.0
-        filtered = zero_phase_lowpass(unit, learner.filter_hz, rate)
-        filtered[np.abs(filtered) < 1e-12] = 0.0
-        blocks.append(sp.csc_matrix(filtered))
-    return sp.hstack(blocks, format="csr")
-
-
-@dataclass
-class LearningMap:
-    """``M`` for one law on one arm, with a matrix-free ``apply`` and ``transpose``."""
-
-    held: HeldArm
-    command: sp.csr_matrix  # dq (ticks n) -> c (ticks 3n), time-major
-    s: np.ndarray
-    lead_ticks: int
-    q_filter: sp.csr_matrix | None
-    null_space: tuple[np.ndarray, np.ndarray] | None
-
-    @property
-    def size(self) -> int:
-        return self.held.ticks * self.held.joints
-
-    def _lead(self, x: np.ndarray, forward: bool) -> np.ndarray:
-        """Rows advanced by the lead (zero fill), or the transpose (delayed)."""
-        shift = self.lead_ticks
-        if shift <= 0:
-            return x
-        out = np.zeros_like(x)
-        if forward:
-            out[:-shift] = x[shift:]
-        else:
-            out[shift:] = x[:-shift]
-        return out
-
-    def _filter(self, x: np.ndarray, transpose: bool) -> np.ndarray:
-        if self.q_filter is None:
-            return x
-        ticks, n, k = x.shape
-        q = self.q_filter.T if transpose else self.q_filter
-        return np.asarray(q @ x.reshape(ticks, n * k)).reshape(ticks, n, k)
-
-    def _project(self, x: np.ndarray, transpose: bool) -> np.ndarray:
-        if self.null_space is None:
-            return x
-        basis, weights = self.null_space
-        flat = x.reshape(self.size, -1)
-        removed = weights.T @ (basis.T @ flat) if transpose else basis @ (weights @ flat)
-        return (flat - removed).reshape(x.shape)
-
-    def _response(self, x: np.ndarray) -> np.ndarray:
-        ticks, n, k = x.shape
-        commands = (self.command @ x.reshape(ticks * n, k)).reshape(ticks, 3 * n, k)
-        return self.held.response(commands)
-
-    def _response_adjoint(self, y: np.ndarray) -> np.ndarray:
-        ticks, n, k = y.shape
-        commands = self.held.adjoint(y).reshape(ticks * 3 * n, k)
-        return np.asarray(self.command.T @ commands).reshape(ticks, n, k)
-
-    def apply(self, x: np.ndarray) -> np.ndarray:
-        """``M x`` for corrections ``x`` (ticks n, k)."""
-        ticks, n = self.held.ticks, self.held.joints
-        dq = x.reshape(ticks, n, -1)
-        error = -self._response(dq)
-        step = dq + self.s[None, :, None] * self._lead(error, forward=True)
-        return self._project(self._filter(step, False), False).reshape(x.shape)
-
-    def transpose(self, y: np.ndarray) -> np.ndarray:
-        """``M^T y`` for ``y`` (ticks n, k)."""
-        ticks, n = self.held.ticks, self.held.joints
-        z = self._filter(self._project(y.reshape(ticks, n, -1), True), True)
-        back = self._lead(self.s[None, :, None] * z, forward=False)
-        return (z - self._response_adjoint(back)).reshape(y.shape)
-
-    def operator(self) -> LinearOperator:
-        size = self.size
-
-        def matvec(v: np.ndarray) -> np.ndarray:
-            return self.apply(np.asarray(v, dtype=float).reshape(size, 1)).ravel()
-
-        def rmatvec(v: np.ndarray) -> np.ndarray:
-            return self.transpose(np.asarray(v, dtype=float).reshape(size, 1)).ravel()
-
-        def matmat(v: np.ndarray) -> np.ndarray:
-            return self.apply(np.asarray(v, dtype=float))
-
-        return LinearOperator((size, size), matvec=matvec, rmatvec=rmatvec, matmat=matmat,
-                              dtype=float)
-
-    def dense(self) -> np.ndarray:
-        """``M`` as a matrix (small cases and tests)."""
-        return self.apply(np.eye(self.size))
-
-
-def learning_map(learner: Learner, held: HeldArm) -> LearningMap:
-    """The mac law's learning map on ``held`` (module docstring)."""
-    desired = learner.desired
-    ticks, n = desired.q.shape
-    derivative = sp.kron(gradient_operator(ticks, desired.period), sp.identity(n), format="csr")
-    feedforward = command_torque_operator(
-        learner.model, desired.q, np.zeros(n), np.zeros(n), desired.period
-    )
-    # Per tick the command is (q_ref, qd_ref, tau_ff): interleave the three lifted operators.
-    parts = [sp.identity(ticks * n, format="csr"), derivative, feedforward]
-    rows = []
-    for part in parts:
-        rows.append(part.tocoo())
-    stacked = []
-    for which, part in enumerate(rows):
-        tick, joint = np.divmod(part.row, n)
-        stacked.append((tick * 3 * n + which * n + joint, part.col, part.data))
-    command = sp.csr_matrix(
-        (np.concatenate([s[2] for s in stacked]),
-         (np.concatenate([s[0] for s in stacked]), np.concatenate([s[1] for s in stacked]))),
-        shape=(ticks * 3 * n, ticks * n),
-    )
-    return LearningMap(
-        held=held,
-        command=command,
-        s=np.asarray(learner.s, dtype=float),
-        lead_ticks=learner.lead_ticks,
-        q_filter=q_filter_matrix(learner),
-        null_space=learner.null_space,
-    )
+# --- the plant, linearised
 
 
 def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
@@ -444,12 +202,393 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
             "the configured model with every term (the real arm is not known to malc)")
 
 
-SMALL = 300
-"""Up to this size singular values by LAPACK in full; above, by ARPACK."""
+@dataclass(frozen=True, eq=False)
+class LinearArm:
+    """The arm linearised along a path: ``M dqdd + K dq + D dqd = dtau`` at every tick.
+
+    ``mass``, ``stiffness`` (``d tau / d q``, gravity's and the velocity terms' gradients),
+    ``damping`` (``d tau / d qd`` with the viscous friction) are (ticks, n, n); ``torque``
+    (ticks, n) is the motor torque that keeps the arm on the path exactly.
+    """
+
+    desired: DesiredPath
+    mass: np.ndarray
+    stiffness: np.ndarray
+    damping: np.ndarray
+    torque: np.ndarray
+
+    @cached_property
+    def inverse_mass(self) -> np.ndarray:
+        inverse: np.ndarray = np.linalg.inv(self.mass)
+        return inverse
 
 
-NEAR_ONE = 0.01
-"""An ARPACK spectral radius this close to 1 is refined by LAPACK on the whole matrix."""
+JACOBIAN_EVERY = 4
+"""The arm's mass matrix and gradients are evaluated every this many ticks and interpolated
+linearly between: they change with the pose, which moves little in 4 ms (the linearised arm
+then matches PyBullet's response to a command to 2e-5 of it, as at every tick), and their
+evaluation is most of the check's own time on a 7-joint arm."""
+
+
+def linear_arm(
+    plant: ArmModel, desired: DesiredPath, friction: np.ndarray | None = None
+) -> LinearArm:
+    """``plant`` linearised along ``desired`` (central differences, one batched call)."""
+    ticks, n = desired.q.shape
+    viscous = np.zeros(n) if friction is None else np.asarray(friction, dtype=float)
+    picked = np.unique(np.append(np.arange(0, ticks, JACOBIAN_EVERY), ticks - 1))
+    q, qd, qdd = desired.q[picked], desired.qd[picked], desired.qdd[picked]
+    # Every evaluation in one batch: n unit accelerations on the path (the mass matrix: inverse
+    # dynamics is linear in qdd), and +-STEP on each position and each velocity.
+    qs, qds, qdds = [q], [qd], [qdd]
+    for j in range(n):
+        unit = qdd.copy()
+        unit[:, j] += 1.0
+        qs.append(q)
+        qds.append(qd)
+        qdds.append(unit)
+    for which in (0, 1):
+        for j in range(n):
+            for sign in (1.0, -1.0):
+                moved = (q if which == 0 else qd).copy()
+                moved[:, j] += sign * STEP
+                qs.append(moved if which == 0 else q)
+                qds.append(qd if which == 0 else moved)
+                qdds.append(qdd)
+    tau = plant.inverse_dynamics(np.concatenate(qs), np.concatenate(qds), np.concatenate(qdds))
+    tau = tau.reshape(-1, picked.size, n)
+    mass = np.moveaxis(tau[1 : n + 1] - tau[0], 0, -1)
+    differences = tau[n + 1 :].reshape(2, n, 2, picked.size, n)
+    gradient = np.moveaxis((differences[:, :, 0] - differences[:, :, 1]) / (2 * STEP), 1, -1)
+
+    def every_tick(values: np.ndarray) -> np.ndarray:
+        flat = values.reshape(picked.size, -1)
+        columns = [np.interp(np.arange(ticks), picked, flat[:, c]) for c in range(flat.shape[1])]
+        return np.stack(columns, axis=-1).reshape((ticks, *values.shape[1:]))
+
+    torque = plant.inverse_dynamics(desired.q, desired.qd, desired.qdd) + viscous * desired.qd
+    return LinearArm(desired, every_tick(mass), every_tick(gradient[0]),
+                     every_tick(gradient[1]) + np.diag(viscous), torque)
+
+
+@dataclass(frozen=True, eq=False)
+class HeldArm:
+    """The arm under the motor law, one tick at a time, for commands held over each tick.
+
+    ``a`` (ticks, 2n, 2n) and ``b`` (ticks, 2n, 3n): ``x_{i+1} = a_i x_i + b_i c_i`` for the
+    state ``x = (q, qd)`` and the command ``c = (q_ref, qd_ref, tau_ff)``, deviations from the
+    path. What the loop reads at tick ``i`` is ``x_{i - delay}`` (``x_0`` before that): the
+    record's row ``i``, from which the law learns.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    delay: int = 0
+
+    @property
+    def ticks(self) -> int:
+        return int(self.a.shape[0])
+
+    @property
+    def joints(self) -> int:
+        return int(self.a.shape[1] // 2)
+
+    @cached_property
+    def _lifted(self) -> tuple[Any, sp.csr_matrix]:
+        """The recursion over the whole trial as one sparse system: ``L X = B c``.
+
+        ``X`` stacks the states of every tick; ``L`` is the identity less ``a_{i-1}`` below its
+        diagonal (block bidiagonal, so its LU has no fill-in) and ``B`` places ``b_{i-1} c_{i-1}``
+        in block row ``i``. A sweep is then one sparse triangular solve in compiled code.
+        """
+        ticks, n = self.ticks, self.joints
+        m = 2 * n
+
+        def below(blocks: np.ndarray, width: int) -> sp.csr_matrix:
+            r, c = np.meshgrid(np.arange(m), np.arange(width), indexing="ij")
+            rows = (np.arange(1, ticks)[:, None] * m + r.ravel()[None, :]).ravel()
+            cols = (np.arange(ticks - 1)[:, None] * width + c.ravel()[None, :]).ravel()
+            return sp.csr_matrix((blocks[:-1].reshape(ticks - 1, -1).ravel(), (rows, cols)),
+                                 shape=(ticks * m, ticks * width))
+
+        system = (sp.identity(ticks * m, format="csr") - below(self.a, m)).tocsc()
+        return splu(system), below(self.b, 3 * n)
+
+    def trajectory(self, commands: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """The states of the ticks themselves (ticks, 2n, k) for commands (ticks, 3n, k), from
+        the deviation ``start`` (2n, k) at tick 0 (default none)."""
+        lu, inputs = self._lifted
+        ticks, _, k = commands.shape
+        rhs = np.asarray(inputs @ commands.reshape(-1, k))
+        if start is not None:
+            rhs[: 2 * self.joints] += start
+        solved: np.ndarray = lu.solve(rhs)
+        return solved.reshape(ticks, -1, k)
+
+    def read(self, states: np.ndarray) -> np.ndarray:
+        """What the loop reads of ``states`` (ticks, ...): row ``i`` is ``x_{i - delay}``,
+        ``x_0`` before that (the state the settle left)."""
+        if not self.delay:
+            return states
+        read = np.empty_like(states)
+        read[self.delay :] = states[: -self.delay]
+        read[: self.delay] = states[:1]
+        return read
+
+    def response(self, commands: np.ndarray) -> np.ndarray:
+        """Joint positions (ticks, n, k) as read, for commands (ticks, 3n, k)."""
+        return self.read(self.trajectory(commands)[:, : self.joints])
+
+
+def held_arm(arm: LinearArm, kp: np.ndarray, kd: np.ndarray, hold: DriverHold) -> HeldArm:
+    """``arm`` under the motor law with gains ``kp, kd``, over each tick as ``hold`` plays it."""
+    a_sub, b_sub = substep_matrices(arm, kp, kd, hold.integration)
+    a, b = a_sub.copy(), b_sub.copy()
+    for _ in range(hold.substeps - 1):
+        b = a_sub @ b + b_sub
+        a = a_sub @ a
+    return HeldArm(a, b, hold.delay_ticks)
+
+
+def substep_matrices(
+    arm: LinearArm, kp: np.ndarray, kd: np.ndarray, integration: HoldIntegration
+) -> tuple[np.ndarray, np.ndarray]:
+    """One inner step of the driver at every tick: (ticks, 2n, 2n) and (ticks, 2n, 3n).
+
+    ``qdd = M^-1 (-(K + Kp) dq - (D + Kd) dqd + Kp dq_ref + Kd dqd_ref + dtau_ff)`` from the
+    state at the start of the step; the sim's semi-implicit Euler moves the position with the
+    new velocity, a sampled law on a rigid body moves it by ``h qd + h^2/2 qdd``.
+    """
+    h = integration.step
+    inverse = arm.inverse_mass
+    ticks, n, _ = inverse.shape
+    kp, kd = np.asarray(kp, dtype=float), np.asarray(kd, dtype=float)
+    accel_q = -inverse @ (arm.stiffness + np.diag(kp))
+    accel_v = -inverse @ (arm.damping + np.diag(kd))
+    accel_c = np.concatenate([inverse * kp, inverse * kd, inverse], axis=-1)
+    eye = np.broadcast_to(np.eye(n), (ticks, n, n))
+    velocity = np.concatenate([h * accel_q, eye + h * accel_v], axis=-1)
+    if integration.kind == "semi-implicit-euler":
+        position = np.concatenate([eye, np.zeros_like(eye)], axis=-1) + h * velocity
+        position_c = h * h * accel_c
+    else:
+        position = np.concatenate([eye + 0.5 * h * h * accel_q, h * eye + 0.5 * h * h * accel_v],
+                                  axis=-1)
+        position_c = 0.5 * h * h * accel_c
+    a = np.concatenate([position, velocity], axis=-2)
+    b = np.concatenate([position_c, h * accel_c], axis=-2)
+    return a, b
+
+
+# --- the mac law's learning map -------------------------------------------------------------
+
+
+@dataclass
+class LearningMap:
+    """``M`` for the ``mac`` law on one arm, applied matrix-free (``apply``, ``operator``).
+
+    The map's state at each tick is the learned correction ``dq`` (n values), and with
+    ``learn_velocity`` (the paper's law as published) its velocity ``dqd`` too (2n values,
+    learned from the measured velocity error with the same ``S``).
+    """
+
+    held: HeldArm
+    command: sp.csr_matrix  # state (ticks w) -> command (ticks 3n), time-major
+    s: np.ndarray
+    lead_ticks: int
+    filter_hz: float
+    null_space: tuple[np.ndarray, np.ndarray] | None
+    period: float
+    learn_velocity: bool = False
+
+    @property
+    def width(self) -> int:
+        """Values of the state per tick."""
+        return self.held.joints * (2 if self.learn_velocity else 1)
+
+    @property
+    def size(self) -> int:
+        return self.held.ticks * self.width
+
+    def _lead(self, x: np.ndarray) -> np.ndarray:
+        """Rows advanced by the lead, the last ones zero (``runtime.learning.laws.lead``)."""
+        shift = self.lead_ticks
+        if shift <= 0:
+            return x
+        out = np.zeros_like(x)
+        out[:-shift] = x[shift:]
+        return out
+
+    def _filter(self, x: np.ndarray) -> np.ndarray:
+        """The law's Q-filter (``zero_phase_lowpass``) on every column at once."""
+        if self.filter_hz <= 0:
+            return x
+        ticks, w, k = x.shape
+        filtered = zero_phase_lowpass(x.reshape(ticks, w * k), self.filter_hz, 1.0 / self.period)
+        return filtered.reshape(ticks, w, k)
+
+    def _project(self, x: np.ndarray) -> np.ndarray:
+        if self.null_space is None:
+            return x
+        basis, weights = self.null_space
+        flat = x.reshape(self.size, -1)
+        return (flat - basis @ (weights @ flat)).reshape(x.shape)
+
+    def error(self, x: np.ndarray) -> np.ndarray:
+        """The error (ticks, w, k) a state ``x`` (ticks, w, k) makes, as the loop reads it: the
+        position error, and with ``learn_velocity`` the velocity error beside it."""
+        ticks, w, k = x.shape
+        n = self.held.joints
+        commands = (self.command @ x.reshape(ticks * w, k)).reshape(ticks, 3 * n, k)
+        states = self.held.read(self.held.trajectory(commands))
+        error: np.ndarray = -states[:, :w]
+        return error
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """``M x`` for states ``x`` (ticks w, k)."""
+        ticks, w, s = self.held.ticks, self.width, self.s
+        state = x.reshape(ticks, w, -1)
+        gain = np.concatenate([s, s]) if self.learn_velocity else s
+        step = state + gain[None, :, None] * self._lead(self.error(state))
+        return self._project(self._filter(step)).reshape(x.shape)
+
+    def operator(self) -> LinearOperator:
+        size = self.size
+
+        def matvec(v: np.ndarray) -> np.ndarray:
+            return self.apply(np.asarray(v, dtype=float).reshape(size, 1)).ravel()
+
+        def matmat(v: np.ndarray) -> np.ndarray:
+            return self.apply(np.asarray(v, dtype=float))
+
+        return LinearOperator((size, size), matvec=matvec, matmat=matmat, dtype=float)
+
+    def dense(self) -> np.ndarray:
+        """``M`` as a matrix (small cases and tests)."""
+        return self.apply(np.eye(self.size))
+
+
+def learning_map(learner: Learner, held: HeldArm, about: np.ndarray | None = None) -> LearningMap:
+    """The ``mac`` law's learning map on ``held``, its feedforward linearised about ``about``.
+
+    ``about`` (ticks, n) is the learned reference the law's model is evaluated at (default:
+    the desired path, where the first update starts).
+    """
+    desired = learner.desired
+    ticks, n = desired.q.shape
+    reference = desired.q if about is None else np.asarray(about, dtype=float)
+    lifted_d = sp.kron(gradient_operator(ticks, desired.period), sp.identity(n), format="csr")
+    eye = sp.identity(ticks * n, format="csr")
+    if learner.learn_velocity:
+        # The state is (dq, dqd) per tick: the plan's q_ref, qd_ref and the model's torque
+        # for them, g(qL, qdL, d/dt qdL).
+        d = gradient_operator(ticks, desired.period)
+        rate = d @ reference
+        g_q, g_qd, g_qdd = model_jacobians(learner.model, reference, rate, d @ rate)
+        blocks = [sp.block_diag(list(g), format="csr") for g in (g_q, g_qd, g_qdd)]
+        parts = [[eye, None], [None, eye], [blocks[0], blocks[1] + blocks[2] @ lifted_d]]
+        width = 2 * n
+    else:
+        feedforward = command_torque_operator(
+            learner.model, reference, np.zeros(n), np.zeros(n), desired.period
+        )
+        parts = [[eye], [lifted_d], [feedforward]]
+        width = n
+    # Per tick the command is (q_ref, qd_ref, tau_ff) and the state has ``width`` values:
+    # interleave the lifted operators, each (ticks n, ticks n), into time-major order.
+    rows, cols, data = [], [], []
+    for which, row in enumerate(parts):
+        for half, part in enumerate(row):
+            if part is None:
+                continue
+            coo = part.tocoo()
+            tick, joint = np.divmod(coo.row, n)
+            col_tick, col_joint = np.divmod(coo.col, n)
+            rows.append(tick * 3 * n + which * n + joint)
+            cols.append(col_tick * width + half * n + col_joint)
+            data.append(coo.data)
+    command = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(ticks * 3 * n, ticks * width))
+    return LearningMap(
+        held=held,
+        command=command,
+        s=np.asarray(learner.s, dtype=float),
+        lead_ticks=learner.lead_ticks,
+        filter_hz=float(learner.filter_hz),
+        null_space=learner.null_space,
+        period=desired.period,
+        learn_velocity=learner.learn_velocity,
+    )
+
+
+# --- its spectrum: converges, drifts, diverges --------------------------------------------------
+
+EIGENVALUES = 12
+"""Eigenvalues ARPACK is asked for when they are to be found exactly: the largest come in
+close pairs and clusters (0.52497, 0.52497, 0.52455, ... on the default arm), and asked for
+fewer, in a narrow subspace, ARPACK settles on a value 3 % off (0.537) as if converged."""
+
+TOLERANCE = 1e-6
+"""ARPACK's relative tolerance when the eigenvalues are to be found exactly."""
+
+EXACT_LIMIT = 8000
+"""Up to this many unknowns (ticks x joints) the largest eigenvalues are found exactly. Above,
+a first estimate of the largest alone (``ROUGH_TOLERANCE``): on the iiwa's 5.5 s motion
+(38,829 unknowns) the largest of a dense cluster at 0.245-0.255 comes out right to 1e-4 in 19
+applications, where a dozen to 1e-6 took thousands (minutes); it is made exact when it is
+near 1 (``NEAR_ONE``) or is drift, where the eigenvalues that matter stand apart and ARPACK
+settles quickly."""
+
+ROUGH_TOLERANCE = 1e-2
+NEAR_ONE = 0.9
+
+MARGIN = 1e-5
+"""An eigenvalue within this of 1 is marginal: a direction the law never corrects. (ARPACK
+finds the largest to 1e-7 or better here; a lead of one tick on the default arm gives 1.00006,
+a divergence, slow but real.)"""
+
+
+@dataclass
+class Spectrum:
+    """The map's largest eigenvalues and, for each, how much of it the arm feels.
+
+    ``visibility`` is the largest error an eigenvector makes per its own largest value (both
+    max-abs over the trial's samples and joints); a direction is felt when that is at least
+    ``invisible`` (``map_spectrum``).
+    """
+
+    values: np.ndarray  # complex, by magnitude, largest first
+    visibility: np.ndarray
+    joints: np.ndarray  # the joint each eigenvector lives on most (its largest share)
+    invisible: float
+    seconds: float = 0.0
+    exact: bool = True  # False: the largest eigenvalue only, to ROUGH_TOLERANCE
+
+    @property
+    def felt(self) -> np.ndarray:
+        result: np.ndarray = self.visibility >= self.invisible
+        return result
+
+    @property
+    def rho(self) -> float:
+        """The spectral radius."""
+        return float(np.abs(self.values).max())
+
+    @property
+    def rho_felt(self) -> float | None:
+        """The largest eigenvalue among the directions the arm feels: the error's rate for ever
+        after (None if every eigenvalue found is drift)."""
+        felt = np.abs(self.values)[self.felt]
+        return float(felt.max()) if felt.size else None
+
+    @property
+    def drift(self) -> float | None:
+        """The largest eigenvalue among directions the arm cannot feel, if it is at or above
+        ``1 - MARGIN`` (the plan moves along them, the error does not), else None."""
+        unfelt = np.abs(self.values)[~self.felt]
+        if unfelt.size and float(unfelt.max()) >= 1.0 - MARGIN:
+            return float(unfelt.max())
+        return None
 
 
 def _start_vector(size: int) -> np.ndarray:
@@ -459,216 +598,95 @@ def _start_vector(size: int) -> np.ndarray:
     return np.random.default_rng(0).standard_normal(size)
 
 
-def spectral_radius(m: LearningMap, exact: bool = False) -> float:
-    """``rho(M)``: the largest eigenvalue magnitude.
+def map_spectrum(m: LearningMap, invisible: float) -> Spectrum:
+    """The largest eigenvalues of ``m`` by ARPACK on the operator (``EXACT_LIMIT``), each with
+    whether the arm feels it: ``invisible`` is the error per size under which a direction is
+    drift (``Spectrum``)."""
+    import time
 
-    ARPACK on the operator finds it in seconds (to 1e-7 on the default arm; the verdicts count
-    it good to ``ARPACK_MARGIN``); where that is not enough to
-    tell (within ``NEAR_ONE`` of 1, or ``exact``) LAPACK computes every eigenvalue of the
-    matrix, up to ``DENSE_LIMIT`` unknowns (tens of seconds for two joints over a 1 s trial).
-    """
-    small = m.size <= SMALL
-    rho = math.nan
-    if not (small or exact):
-        # The largest eigenvalues come in close pairs and clusters (0.52497, 0.52497, 0.52455,
-        # ... on the default arm): six Ritz values to 1e-6 settled up to 2e-3 off the largest;
-        # twenty to 1e-8 in a wider subspace settle to 1e-7, and faster.
-        values = eigs(m.operator(), k=min(20, m.size - 2), which="LM",
-                      ncv=min(120, m.size - 1), tol=1e-8, maxiter=20 * m.size,
-                      v0=_start_vector(m.size), return_eigenvectors=False)
-        rho = float(np.abs(values).max())
-    if (small or exact or abs(rho - 1.0) < NEAR_ONE) and m.size <= DENSE_LIMIT:
-        rho = float(np.abs(np.linalg.eigvals(m.dense())).max())
-    return rho
-
-
-def _largest_singular_value(apply: Any, transpose: Any, rows: int, columns: int) -> float:
-    if min(rows, columns) <= SMALL:
-        return float(np.linalg.norm(apply(np.eye(columns)), 2))
-    if rows * columns <= DENSE_LIMIT * DENSE_LIMIT:
-        matrix = apply(np.eye(columns))
-        return float(svds(matrix, k=1, tol=1e-6, v0=_start_vector(min(rows, columns)),
-                          return_singular_vectors=False).max())
-    operator = LinearOperator(
-        (rows, columns), dtype=float,
-        matvec=lambda v: apply(np.asarray(v, dtype=float).reshape(columns, 1)).ravel(),
-        rmatvec=lambda v: transpose(np.asarray(v, dtype=float).reshape(rows, 1)).ravel(),
-    )
-    return float(svds(operator, k=1, tol=1e-6, v0=_start_vector(min(rows, columns)),
-                      return_singular_vectors=False).max())
-
-
-def norm(m: LearningMap) -> float:
-    """``||M||_2`` over every correction, the largest singular value."""
-    return _largest_singular_value(m.apply, m.transpose, m.size, m.size)
-
-
-def smooth_corrections(desired: DesiredPath, band_hz: float) -> np.ndarray:
-    """An orthonormal basis (ticks n, k) of the corrections slower than ``band_hz``.
-
-    The cosines of frequency ``j / (2 T)`` Hz below ``band_hz`` on each joint (as
-    ``runtime.paper.condition`` does for linear plants).
-    """
-    ticks, n = desired.q.shape
-    span = desired.t[-1]
-    modes = max(1, int(2 * band_hz * span) + 1)
-    cosines = np.cos(np.pi * np.outer(desired.t / span, np.arange(modes)))
-    basis = np.einsum("tj,cd->tcjd", cosines, np.eye(n)).reshape(ticks * n, modes * n)
-    orthonormal, _ = np.linalg.qr(basis)
-    return orthonormal
-
-
-MONOTONE_BANDS_HZ = (0.5, 1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0)
-
-
-def monotone_band(m: LearningMap, desired: DesiredPath, up_to_hz: float) -> tuple[float, float]:
-    """The widest band (Hz, from ``MONOTONE_BANDS_HZ`` up to ``up_to_hz``) on whose corrections
-    ``||M|| < 1``, and the norm there; ``(0, norm on the narrowest band)`` if none."""
-    found, value = 0.0, math.nan
-    for band in MONOTONE_BANDS_HZ:
-        if band > up_to_hz:
-            break
-        basis = smooth_corrections(desired, band)
-        size = _largest_singular_value(
-            lambda x, basis=basis: m.apply(basis @ x),
-            lambda y, basis=basis: basis.T @ m.transpose(y),
-            m.size, basis.shape[1],
-        )
-        if size >= 1.0:
-            if not found:
-                value = size
-            break
-        found, value = band, size
-    return found, value
-
-
-def check_arm(
-    config: RunConfig,
-    desired: DesiredPath,
-    learner: Learner | None = None,
-    compare: bool = False,
-) -> dict:
-    """The learning map's spectral radius and norm for ``config``'s law on its arm.
-
-    Returns a report: ``rho``, ``norm``, ``verdict`` (``converges``, ``marginal`` or
-    ``diverges``), ``monotone`` (``norm < 1``) and the band below which it is, the plant used,
-    the size and the seconds taken; with ``compare``, the same for the paper's law as published
-    (``papers_law``: the velocity learned on its own, no Q-filter, lead, start response or
-    projection). Only the ``mac`` law has a map here; for others ``rho`` is None.
-    """
     started = time.perf_counter()
-    learning = config.learning
-    report: dict[str, Any] = {
-        "law": learning.law,
-        "ticks": desired.ticks,
-        "joints": desired.joints,
-        "hold": "zero-order",
-    }
-    if learning.law != "mac":
-        report.update(rho=None, norm=None, converges=None, monotone=None,
-                      note="the lifted map is built for the mac law only")
-        return report
-    whole = desired
-    if desired.ticks * desired.joints > WHOLE_LIMIT:
-        # The map of a leading window: the law's own behaviour on the first second of the
-        # motion (its gains, filter and lead are the same), in tens of seconds, rather than no
-        # answer at all. What comes later in the motion is not checked, and the report says so.
-        ticks = max(2, min(desired.ticks, round(WINDOW_S / desired.period) + 1,
-                           WHOLE_LIMIT // desired.joints))
-        desired = leading_window(desired, ticks)
-        learner = make_learner(config, desired)
-        report.update(ticks=desired.ticks, window={
-            "ticks": desired.ticks, "seconds": float(desired.t[-1] - desired.t[0]),
-            "motion_ticks": whole.ticks, "motion_seconds": float(whole.t[-1] - whole.t[0]),
-            "motion_unknowns": whole.ticks * whole.joints, "limit_unknowns": WHOLE_LIMIT,
-        })
-    learner = learner or make_learner(config, desired)
-    plant, friction, what = plant_for(config)
-    held = linearise(plant, desired, learner.kp, learner.kd, desired.period, friction)
-    m = learning_map(learner, held)
-    rho, size = spectral_radius(m), norm(m)
-    up_to = learner.filter_hz if learner.filter_hz > 0 else 0.1 / desired.period
-    band, band_norm = monotone_band(m, desired, up_to)
-    exact = m.size <= DENSE_LIMIT and abs(rho - 1.0) < NEAR_ONE or m.size <= SMALL
-    margin = MARGINAL if exact else ARPACK_MARGIN
-    report.update(plant=what, rho=rho, norm=size, converges=rho < 1.0 - margin,
-                  monotone=size < 1.0, verdict=_verdict(rho, margin),
-                  monotone_below_hz=band, norm_below=band_norm,
-                  method="LAPACK, every eigenvalue" if exact else "ARPACK, rho to about 1e-3")
-    # The paper's law has eigenvalues clustered at the unit circle, where ARPACK converges
-    # slowly and only to about 1e-3: it is compared where LAPACK takes the whole matrix.
-    if compare and m.size <= DENSE_LIMIT:
-        papers = config.replace(**PAPERS_LAW)
-        baseline = spectral_radius(learning_map(make_learner(papers, desired), held), exact=True)
-        report["papers_law"] = {"rho": baseline, "verdict": _verdict(baseline, MARGINAL)}
-    report["seconds"] = time.perf_counter() - started
-    return report
+    size = m.size
+    exact = size <= EXACT_LIMIT
+    if not exact:
+        found = _classified(m, *_eigs(m, 1, ROUGH_TOLERANCE), invisible)
+        exact = found.rho >= NEAR_ONE or found.rho_felt is None
+        found.exact = False
+    if exact:
+        found = _classified(m, *_eigs(m, EIGENVALUES, TOLERANCE), invisible)
+    found.seconds = time.perf_counter() - started
+    return found
 
 
-def leading_window(desired: DesiredPath, ticks: int) -> DesiredPath:
-    """The first ``ticks`` samples of ``desired``, as a path of its own."""
-    return DesiredPath(desired.t[:ticks].copy(), desired.q[:ticks].copy(),
-                       desired.qd[:ticks].copy(), desired.qdd[:ticks].copy())
+def _eigs(m: LearningMap, count: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` largest eigenvalues of ``m`` and their vectors, largest first."""
+    size = m.size
+    if size <= 2 * count + 2:
+        values, vectors = np.linalg.eig(m.dense())
+    else:
+        try:
+            values, vectors = eigs(m.operator(), k=count, which="LM", tol=tolerance,
+                                   ncv=min(size - 1, max(20, 4 * count)), maxiter=100 * size,
+                                   v0=_start_vector(size))
+        except ArpackNoConvergence as partial:  # what converged, if anything did
+            values, vectors = partial.eigenvalues, partial.eigenvectors
+            if values.size == 0:
+                raise
+    order = np.argsort(-np.abs(values))
+    return values[order], vectors[:, order]
 
 
-MARGINAL = 1e-6
-"""A spectral radius within this of 1 is marginal: directions the law never corrects."""
-ARPACK_MARGIN = 2e-3
-"""The same, for a spectral radius ARPACK found on the operator (it is good to about 1e-3)."""
+def _classified(
+    m: LearningMap, values: np.ndarray, vectors: np.ndarray, invisible: float
+) -> Spectrum:
+    ticks, w, n = m.held.ticks, m.width, m.held.joints
+    shaped = vectors.reshape(ticks, w, -1)
+    # A complex pair's real and imaginary parts span one real plane of motion: its error per
+    # size is that plane's, taken over both parts.
+    parts = np.concatenate([shaped.real, shaped.imag], axis=-1)
+    made = np.abs(m.error(parts)).max(axis=(0, 1))
+    own = np.abs(parts).max(axis=(0, 1))
+    k = values.shape[0]
+    visibility = np.maximum(made[:k], made[k:]) / np.maximum(np.maximum(own[:k], own[k:]), 1e-300)
+    share = (np.abs(shaped) ** 2).sum(axis=0).reshape(-1, n, k).sum(axis=0)  # (n, k)
+    return Spectrum(values, visibility, share.argmax(axis=0), invisible)
 
 
-def _verdict(rho: float, margin: float) -> str:
-    if rho < 1.0 - margin:
+def verdict(spectrum: Spectrum) -> str:
+    """``converges``, ``marginal`` or ``diverges`` on the directions the arm feels."""
+    rho = spectrum.rho_felt
+    if rho is None:  # every eigenvalue found is drift: the felt ones are below the last
+        rho = float(np.abs(spectrum.values).min())
+    if rho < 1.0 - MARGIN:
         return "converges"
-    if rho <= 1.0 + margin:
+    if rho <= 1.0 + MARGIN:
         return "marginal"
     return "diverges"
 
 
-def _window_lines(window: dict | None) -> list[str]:
-    if window is None:
-        return []
-    return [
-        f"    window: the first {window['seconds']:.2f} s of the {window['motion_seconds']:.2f} s "
-        f"motion ({window['ticks']} of {window['motion_ticks']} ticks); the rest is not checked",
-        f"      (the whole motion's map has {window['motion_unknowns']:,} unknowns, above the "
-        f"{window['limit_unknowns']:,} a check builds in reasonable time)",
-    ]
+def _joint_rates(spectrum: Spectrum, names: list[str]) -> list[str]:
+    """The felt eigenvalues above 1, by the joint they live on."""
+    out = []
+    for value, felt, joint in zip(np.abs(spectrum.values), spectrum.felt, spectrum.joints,
+                                  strict=True):
+        if felt and value > 1.0 + MARGIN and names[joint] not in out:
+            out.append(names[int(joint)])
+    return out
 
 
-def format_arm_check(report: dict) -> list[str]:
-    """The report's lines for ``malc check`` (indented, one verdict each)."""
-    if report["rho"] is None:
-        return [f"  learning map: not built ({report['note']})"]
-    rho, size = report["rho"], report["norm"]
-    lines = [
-        f"  learning map of the {report['law']} law over {report['ticks']} ticks x "
-        f"{report['joints']} joints, each command held for its tick as the drivers hold it",
-        f"    plant: {report['plant']}",
-        *_window_lines(report.get("window")),
-        f"    spectral radius rho(M) = {rho:.5f}: " + {
-            "converges": f"converges: bounded for ever, settling by a factor {rho:.3g} per trial",
-            "marginal": "marginal: some corrections are never corrected, the plan can drift",
-            "diverges": "DIVERGES: the plan grows without bound, however slowly",
-        }[report["verdict"]],
-        f"    norm ||M|| = {size:.4g}: "
-        + ("monotone: the correction shrinks every trial" if size < 1
-           else "not monotone: some corrections grow for a few trials before they decay"),
-    ]
-    if size >= 1:
-        band = report["monotone_below_hz"]
-        lines.append(
-            f"    on corrections slower than {band:g} Hz ||M|| = {report['norm_below']:.3g}: "
-            "those shrink every trial" if band > 0 else
-            f"    not monotone on slow corrections either (||M|| = {report['norm_below']:.3g} "
-            f"below {MONOTONE_BANDS_HZ[0]:g} Hz)"
-        )
-    papers = report.get("papers_law")
-    if papers is not None:
-        lines.append(
-            f"    the paper's law as published (no Q-filter, lead or projection): "
-            f"rho = {papers['rho']:.5f}, {papers['verdict']}"
-        )
-    if math.isfinite(report.get("seconds", math.nan)):
-        lines.append(f"    ({report['method']}, {report['seconds']:.1f} s)")
-    return lines
+def spectrum_summary(spectrum: Spectrum, names: list[str]) -> dict:
+    """The JSON form of a spectrum (``malc check --json``)."""
+    return {
+        "rho": spectrum.rho,
+        "rho_felt": spectrum.rho_felt,
+        "drift": spectrum.drift,
+        "verdict": verdict(spectrum),
+        "diverging_joints": _joint_rates(spectrum, names),
+        "eigenvalues": [
+            {"abs": float(abs(v)), "felt": bool(f), "error_per_size": float(e),
+             "joint": names[int(j)]}
+            for v, f, e, j in zip(spectrum.values, spectrum.felt, spectrum.visibility,
+                                  spectrum.joints, strict=True)
+        ],
+        "exact": spectrum.exact,
+        "seconds": spectrum.seconds,
+    }

@@ -136,8 +136,9 @@ def test_an_unstable_hold_is_refused_before_anything_moves(malc, tmp_path, comma
 
 @needs_xarm
 def test_a_damping_inside_the_region_passes(malc, tmp_path):
-    result = malc("check", str(xarm(tmp_path, 0.03)))
-    assert result.returncode != 2 and not result.stderr, result.stderr
+    result = malc("check", str(xarm(tmp_path, 0.03)), "--limits")
+    assert result.returncode == 0, result.stderr
+    assert "holds stable at the sim's 0.25 ms physics step" in result.stdout
 
 
 def test_the_drivers_integrations():

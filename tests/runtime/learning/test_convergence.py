@@ -1,4 +1,4 @@
-"""The lifted learning map on the arm (``malc check CONFIG``): the plant as the drivers hold it."""
+"""The arm as the drivers drive it, linearised, and the mac law's lifted learning map."""
 
 from __future__ import annotations
 
@@ -7,87 +7,136 @@ import json
 import numpy as np
 import pytest
 
-from runtime.arm.models import TwoLinkArm
+from drivers.sim.config import SimConfig
+from drivers.sim.physics import PyBulletArm
 from runtime.config import load_config
+from runtime.control.hardware import arm_description
 from runtime.learning import convergence, make_learner
 from runtime.learning.convergence import (
-    check_arm,
+    driver_hold,
+    held_arm,
     learning_map,
-    linearise,
+    linear_arm,
+    map_spectrum,
     plant_for,
-    spectral_radius,
 )
-from runtime.paper.plants import TwoLinkPlant
 from runtime.paths import desired_path
 
 SHORT = {"task.duration": 0.4}  # a short trial keeps the dense matrices small
 
 
-def held_map(**changes):
-    config = load_config("default").replace(**{**SHORT, **changes})
+def held_map(config):
     desired = desired_path(config)
     learner = make_learner(config, desired)
     plant, friction, _ = plant_for(config)
-    held = linearise(plant, desired, learner.kp, learner.kd, desired.period, friction)
-    return learning_map(learner, held), held, learner, desired
+    arm = linear_arm(plant, desired, friction)
+    held = held_arm(arm, learner.kp, learner.kd, driver_hold(config))
+    return learning_map(learner, held), held, arm, learner, desired
 
 
-def test_the_linearised_arm_is_the_held_arm():
-    """A small change of the plan moves the simulated arm (RK4, each command held for its
-    tick, as the drivers hold it) as the linearisation says."""
-    _, held, learner, desired = held_map()
-    plan = learner.first_plan()
-    true_arm = TwoLinkArm(2.0, 2.0, 0.5, gravity=9.81)
-    plant = TwoLinkPlant(true_arm, hold="zero-order")
-    hold_torque = true_arm.inverse_dynamics(desired.q, desired.qd, desired.qdd)
+@pytest.mark.parametrize("payload", [0.0, 1.0])
+def test_the_linearised_arm_moves_as_the_simulated_arm_does(payload):
+    """A small change of the feedforward moves PyBullet's arm (the sim driver's physics, four
+    semi-implicit Euler steps per tick, the impedance law at each, a 1 kg payload or none) as
+    the held linearisation says, to a few parts in 100,000 of the response."""
+    config = load_config("default").replace(**{"driver.sim.payload_kg": payload})
+    _, held, arm, learner, desired = held_map(config)
+    sim = config.driver.table_settings("sim", SimConfig)
+    ticks, n = desired.q.shape
 
     def played(delta: np.ndarray) -> np.ndarray:
-        q, _, _ = plant.simulate(desired.t, hold_torque + delta, desired.q, desired.qd,
-                                 plan.kp, plan.kd, desired.start)
+        with PyBulletArm(arm_description(config, desired.start.tolist()), sim) as simulated:
+            simulated.reset_state(desired.q[0], desired.qd[0])
+            q, qd, tau = np.zeros((ticks, n)), np.zeros(n), np.zeros(n)
+            for i in range(ticks):
+                simulated.read(q[i], qd, tau)
+                simulated.step(desired.q[i], desired.qd[i], learner.kp, learner.kd,
+                               arm.torque[i] + delta[i])
         return q
 
     t = desired.t[:, None]
     delta = 1e-3 * np.hstack([np.sin(9 * t), np.cos(23 * t)])  # N m
     measured = (played(delta) - played(-delta)) / 2
-    commands = np.zeros((desired.ticks, 6, 1))
-    commands[:, 4:, 0] = delta
+    commands = np.zeros((ticks, 3 * n, 1))
+    commands[:, 2 * n :, 0] = delta
     predicted = held.response(commands)[:, :, 0]
     assert np.abs(measured).max() > 1e-6
     np.testing.assert_allclose(predicted, measured, atol=1e-4 * np.abs(measured).max())
 
 
-def test_the_transpose_is_the_adjoint():
-    m, _, _, _ = held_map()
-    rng = np.random.default_rng(1)
-    x, y = rng.standard_normal((m.size, 2)), rng.standard_normal((m.size, 2))
-    left, right = (m.apply(x) * y).sum(axis=0), (x * m.transpose(y)).sum(axis=0)
-    np.testing.assert_allclose(left, right, rtol=1e-9, atol=1e-9 * np.abs(left).max())
+def test_the_payload_is_in_the_plant():
+    """The sim's payload rides on the plant the check linearises (issue 21: it was dropped)."""
+    bare = load_config("default")
+    loaded = bare.replace(**{"driver.sim.payload_kg": 1.0})
+    desired = desired_path(bare)
+    arms = [linear_arm(plant_for(c)[0], desired) for c in (bare, loaded)]
+    # 1 kg at the tip, 1 m from the shoulder and 0.5 m from the elbow, the arm level at the
+    # start: 9.81 and 4.905 N m more to hold it against gravity, and a point mass's inertia.
+    held = [plant_for(c)[0].inverse_dynamics(np.zeros(2), np.zeros(2), np.zeros(2))
+            for c in (bare, loaded)]
+    np.testing.assert_allclose(held[1] - held[0], [9.81, 4.905], rtol=1e-6)
+    np.testing.assert_allclose(arms[1].mass[0] - arms[0].mass[0], [[1.0, 0.5], [0.5, 0.25]],
+                               atol=1e-6)
+    assert "1 kg payload" in plant_for(loaded)[2]
 
 
-def test_the_operator_and_the_matrix_agree(monkeypatch):
-    m, _, _, _ = held_map()
-    dense = spectral_radius(m)
-    monkeypatch.setattr(convergence, "DENSE_LIMIT", 10)
-    assert spectral_radius(m) == pytest.approx(dense, abs=2e-3)
-    assert convergence.norm(m) == pytest.approx(np.linalg.norm(m.dense(), 2), rel=1e-4)
+def test_drivers_hold_and_read_as_they_do():
+    sim = driver_hold(load_config("default"))
+    assert (sim.integration.kind, sim.substeps, sim.delay_ticks) == ("semi-implicit-euler", 4, 0)
+    emulated = load_config("can-emulated")
+    assert driver_hold(emulated).delay_ticks == 0  # lockstep: the state after the tick
+    realtime = emulated.replace(**{"driver.mit_can.emulator_mode": "realtime"})
+    assert driver_hold(realtime).delay_ticks == 1  # answered before the command acts
+    motors = driver_hold(emulated.replace(**{"driver.mit_can.emulator": False}))
+    assert (motors.integration.kind, motors.substeps, motors.delay_ticks) == ("sampled-pd", 40, 1)
 
 
-def test_arpack_answers_the_same_every_time_and_as_lapack_does():
-    """``malc check`` gives the same figure on every call (ARPACK's start vector is fixed), and
-    on the default arm's clustered eigenvalues it agrees with LAPACK's far inside its margin."""
-    m, *_ = held_map()
-    assert m.size > convergence.SMALL  # the ARPACK path
-    first = spectral_radius(m)
-    assert spectral_radius(m) == first
-    assert first == pytest.approx(spectral_radius(m, exact=True), abs=1e-6)
+def test_a_delay_reads_the_state_one_tick_late():
+    config = load_config("default").replace(**SHORT)
+    _, held, arm, learner, _ = held_map(config)
+    late = held_arm(arm, learner.kp, learner.kd,
+                    convergence.DriverHold(driver_hold(config).integration, 4, 1, "late"))
+    commands = np.random.default_rng(0).standard_normal((held.ticks, 6, 1))
+    now, then = held.response(commands), late.response(commands)
+    np.testing.assert_array_equal(then[1:], now[:-1])
+    np.testing.assert_array_equal(then[0], now[0])
+
+
+def test_the_operator_and_the_matrix_agree():
+    m, *_ = held_map(load_config("default").replace(**SHORT))
+    dense = float(np.abs(np.linalg.eigvals(m.dense())).max())
+    found = map_spectrum(m, invisible=1e-3)
+    assert found.rho == pytest.approx(dense, abs=1e-6)
+    assert found.rho_felt == pytest.approx(dense, abs=1e-6)
+
+
+def test_arpack_answers_the_same_every_time():
+    """The same check gives the same figure on every call (ARPACK's start vector is fixed)."""
+    m, *_ = held_map(load_config("default").replace(**SHORT))
+    assert map_spectrum(m, 1e-3).rho == map_spectrum(m, 1e-3).rho
+
+
+def test_the_rough_estimate_of_a_large_map_agrees_with_the_exact_one(monkeypatch):
+    """Above ``EXACT_LIMIT`` unknowns only the largest eigenvalue is estimated, loosely; on the
+    default arm's clustered spectrum it lands within the cluster's spread of the exact one."""
+    m, *_ = held_map(load_config("default"))
+    exact = map_spectrum(m, 1e-3)
+    monkeypatch.setattr(convergence, "EXACT_LIMIT", 100)
+    rough = map_spectrum(m, 1e-3)
+    assert not rough.exact and exact.exact
+    assert rough.rho == pytest.approx(exact.rho, rel=0.05)
 
 
 def test_the_default_law_converges_and_the_papers_law_as_published_does_not():
+    from runtime.paper.examples import PAPERS_LAW
+
     config = load_config("default").replace(**SHORT)
-    report = check_arm(config, desired_path(config), compare=True)
-    assert report["verdict"] == "converges" and report["rho"] < 0.9
-    assert report["papers_law"]["verdict"] == "diverges"  # the hold: rho just above 1
-    assert report["monotone_below_hz"] > 0 and report["norm_below"] < 1
+    m, held, _, learner, desired = held_map(config)
+    assert convergence.verdict(map_spectrum(m, 1e-3)) == "converges"
+    papers = make_learner(config.replace(**PAPERS_LAW), desired, learner.model)
+    spectrum = map_spectrum(learning_map(papers, held), 1e-3)
+    assert convergence.verdict(spectrum) == "diverges"
+    assert spectrum.rho_felt > 1.05  # its velocity, learned from the measured one
 
 
 def test_a_lead_that_does_not_match_the_hold_is_caught_before_anything_moves(malc, tmp_path):
@@ -95,37 +144,19 @@ def test_a_lead_that_does_not_match_the_hold_is_caught_before_anything_moves(mal
     path.write_text("[task]\nduration = 0.4\n[learning]\nlead_ticks = 1\nfilter_hz = 50.0\n")
     result = malc("check", str(path), "--json")
     assert result.returncode == 1, result.stderr
-    learning_map_report = json.loads(result.stdout)["learning_map"]
-    assert learning_map_report["verdict"] == "diverges" and learning_map_report["rho"] > 1
+    found = json.loads(result.stdout)["prediction"]
+    assert found["verdict"] == "diverges" and found["map"]["rho_felt"] > 1
 
 
-def test_malc_check_prints_the_verdict(malc):
-    result = malc("check", "default")
-    assert result.returncode == 0, result.stderr
-    assert "spectral radius rho(M) = 0.52" in result.stdout
-    assert "converges: bounded for ever" in result.stdout
-
-
-def test_a_motion_too_large_to_check_whole_is_checked_over_its_leading_window(monkeypatch):
-    """Above the size bound the map of the motion's first second is built, on that window's
-    own learner, and the report and the text say which part was checked."""
-    config = load_config("default").replace(**{"task.duration": 2.0})
-    desired = desired_path(config)
-    assert desired.ticks * desired.joints == 4002
-    short = config.replace(**SHORT)
-    assert "window" not in check_arm(short, desired_path(short))  # below the bound: whole
-    monkeypatch.setattr(convergence, "WHOLE_LIMIT", 4000)
-    report = check_arm(config, desired)
-    window = report["window"]
-    assert report["ticks"] == window["ticks"] == 1001 and window["motion_ticks"] == 2001
-    assert window["seconds"] == pytest.approx(1.0) and window["motion_unknowns"] == 4002
-    # the first second of the 2 s path is the map of that second's samples alone
-    first = convergence.leading_window(desired, 1001)
-    learner = make_learner(config, first)
-    plant, friction, _ = plant_for(config)
-    held = linearise(plant, first, learner.kp, learner.kd, first.period, friction)
-    direct = spectral_radius(learning_map(learner, held), exact=True)
-    assert report["rho"] == pytest.approx(direct, abs=convergence.ARPACK_MARGIN)
-    text = "\n".join(convergence.format_arm_check(report))
-    assert "window: the first 1.00 s of the 2.00 s motion (1001 of 2001 ticks)" in text
-    assert "the rest is not checked" in text
+def test_a_drift_the_arm_cannot_feel_is_not_a_divergence():
+    """paper-example-2 without the projection: the reference drifts x1.00005 per trial along
+    offsets the inertia-only model cannot see (issue 21: "diverges", exit 1, before); the error
+    converges at the rate the run shows."""
+    config = load_config("paper-example-2").replace(**{"learning.project_null_space": False})
+    m, *_ = held_map(config)
+    invisible = config.learning.tolerance / np.radians(config.learning.max_drift_deg)
+    spectrum = map_spectrum(m, invisible)
+    assert spectrum.rho > 1.0  # as the old check had it
+    assert spectrum.drift is not None and spectrum.drift > 1.0
+    assert spectrum.rho_felt < 0.99
+    assert convergence.verdict(spectrum) == "converges"

@@ -1,0 +1,143 @@
+"""``malc check``'s prediction of a run: held against what ``malc run --fast --json`` measures."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from runtime.config import load_config
+from runtime.control.prediction import (
+    Forecast,
+    PredictedTrial,
+    _Player,
+    check_arm,
+    measured_rate,
+    overall_verdict,
+    rate_to_tolerance,
+)
+from runtime.learning import make_learner
+from runtime.learning.convergence import driver_hold, held_arm, linear_arm, plant_for
+from runtime.learning.guard import make_guard
+from runtime.paths import desired_path
+
+
+def predict(config):
+    desired = desired_path(config)
+    learner = make_learner(config, desired)
+    return check_arm(config, desired, learner,
+                     lambda: make_guard(config, learner, desired, config.arm.joints))
+
+
+def test_the_rate_is_the_contraction_per_trial_down_to_the_tolerance():
+    # 4 -> 2 -> 1 -> 0.5: x0.5 per trial, the tolerance 1 crossed at trial 2 exactly
+    assert rate_to_tolerance(np.array([4.0, 2.0, 1.0, 0.5]), 1.0) == pytest.approx(0.5)
+    # the crossing between two trials is interpolated: 2 -> 0.5 crosses 1 half-way
+    assert rate_to_tolerance(np.array([4.0, 2.0, 0.5]), 1.0) == pytest.approx(0.25 ** (1 / 1.5))
+    # never within: the rate over every trial
+    assert rate_to_tolerance(np.array([8.0, 4.0, 2.0]), 1.0) == pytest.approx(0.5)
+    assert rate_to_tolerance(np.array([0.5, 0.2]), 1.0) is None  # within from the start
+    summaries = [{"max_error": [4.0, 1.0]}, {"max_error": [0.5, 2.0]}, {"max_error": [0.5, 1.0]}]
+    assert measured_rate(summaries, 1.0) == pytest.approx(rate_to_tolerance(
+        np.array([4.0, 2.0, 1.0]), 1.0))
+
+
+def test_the_predicted_trials_are_the_measured_ones(malc, tmp_path):
+    """The default arm: the predicted error of each of the first trials and the rate per
+    trial down to the tolerance, against a lockstep run's (the acceptance: within 25 %)."""
+    check = malc("check", "default", "--json")
+    assert check.returncode == 0, check.stderr
+    predicted = json.loads(check.stdout)["prediction"]["forecast"]
+    run = malc("run", "default", "--fast", "--json", "--forever", "--trials", "3",
+               "--no-status", "--logs", str(tmp_path / "logs"))
+    assert run.returncode == 0, run.stderr
+    summaries = [json.loads(line) for line in run.stdout.splitlines() if '"max_error"' in line]
+    measured = np.array([s["max_error"] for s in summaries])
+    np.testing.assert_allclose(np.array(predicted["trials"][0]["max_error"]), measured[0],
+                               rtol=0.02)  # trial 0: the plant's answer to the model's plan
+    for trial in (1, 2):  # the law's own updates on the predicted records
+        np.testing.assert_allclose(np.array(predicted["trials"][trial]["max_error"]),
+                                   measured[trial], rtol=0.1)
+    tolerance = math.radians(1.0)
+    assert predicted["rate"] == pytest.approx(measured_rate(summaries, tolerance), rel=0.25)
+    assert predicted["to_tolerance"] == 1
+
+
+def test_the_payload_changes_the_prediction():
+    """1 kg at the two-link arm's tip: the plant the check plays now carries it (issue 21),
+    so the first trial misses the path by far more, the motors saturate, and the tolerance
+    takes about 11 updates, as the run measures (x0.81 per trial, saturated in trials 0-5)."""
+    bare = predict(load_config("default"))["forecast"]
+    loaded = predict(load_config("default").replace(**{"driver.sim.payload_kg": 1.0}))
+    forecast = loaded["forecast"]
+    assert forecast["worst_error"][0] > 2 * bare["worst_error"][0]
+    assert bare["saturating_trials"] == [] and forecast["saturating_trials"][:2] == [0, 1]
+    assert 8 <= forecast["to_tolerance"] <= 14 and bare["to_tolerance"] == 1
+    assert forecast["rate"] == pytest.approx(0.81, abs=0.1)
+    assert loaded["verdict"] == "converges"
+
+
+def test_the_clamped_trial_keeps_the_torque_within_the_limit():
+    config = load_config("default").replace(**{"driver.sim.payload_kg": 1.0})
+    desired = desired_path(config)
+    learner = make_learner(config, desired)
+    plant, friction, _ = plant_for(config)
+    arm = linear_arm(plant, desired, friction)
+    hold = driver_hold(config)
+    held = held_arm(arm, learner.kp, learner.kd, hold)
+    limit = np.asarray(config.arm.limits.torque)
+    plan = learner.first_plan()
+    start = np.zeros(4)
+    free = _Player(arm, held, hold, learner.kp, learner.kd, np.full(2, 1e9))
+    clamped = _Player(arm, held, hold, learner.kp, learner.kd, limit)
+    states, asked, applied = free.play(plan, start)
+    # without a limit, tick by tick is the lifted solve
+    np.testing.assert_allclose(free._clamped(free.deviation(plan), start)[0], states,
+                               atol=1e-12)
+    assert np.abs(asked).max(axis=0)[1] > limit[1]  # this plan asks too much of the elbow
+    _, asked_c, applied_c = clamped.play(plan, start)
+    assert np.all(np.abs(applied_c) <= limit) and np.abs(applied_c[:, 1]).max() == limit[1]
+
+
+def test_a_drift_the_arm_cannot_feel_is_reported_as_drift(malc, tmp_path):
+    """paper-example-2 without the projection tracks best and drifts its reference where the
+    arm cannot feel it: the check said "diverges" (1.000045, exit 1); it is drift."""
+    path = tmp_path / "drift.toml"
+    path.write_text(load_config("paper-example-2").replace(
+        **{"learning.project_null_space": False}).to_toml())
+    result = malc("check", str(path))
+    assert result.returncode == 0, result.stderr
+    assert "DIVERGES" not in result.stdout
+    assert "drift: x1.0000" in result.stdout and "the arm cannot feel" in result.stdout
+    assert "within 1 deg after 18 updates" in result.stdout  # the run: 18
+
+
+def test_limits_checks_without_predicting(malc):
+    result = malc("check", "default", "--limits", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["prediction"] is None
+    assert report["holds"]["holds"]["learning"]["stable"]
+    text = malc("check", "default", "--limits")
+    assert "holds stable" in text.stdout and "predicted" not in text.stdout
+
+
+def _forecast(worst: list[float], tolerance: float = 1.0) -> Forecast:
+    trials = [PredictedTrial(i, np.array([w]), np.array([0.0]), np.array([0]), "learned")
+              for i, w in enumerate(worst)]
+    return Forecast(trials, tolerance, np.array([1.0]), last_plan=None)  # type: ignore[arg-type]
+
+
+def test_the_verdicts():
+    assert overall_verdict(_forecast([4.0, 1.0, 0.5, 0.4, 0.4, 0.4, 0.4, 0.4]),
+                           None) == "converges"
+    # within the tolerance once, then out of it again (the settle's start error amplified)
+    assert overall_verdict(_forecast([4.0, 1.0, 0.5, 1.4, 1.3, 1.5, 1.4, 1.5, 1.4]),
+                           None) == "exceeds-tolerance"
+    assert overall_verdict(_forecast([4.0, 2.0, 1.5, 1.6, 2.0, 2.6, 3.3, 4.2, 5.5]),
+                           None) == "diverges"
+    aborted = _forecast([4.0])
+    aborted.trials[0].abort = "tick 3: joint: velocity 20 rad/s outside [-3, 3]"
+    assert overall_verdict(aborted, None) == "aborts"
