@@ -3,13 +3,16 @@
 The check plays the run's trials on the arm the driver moves, linearised along the desired path
 and held per tick as the driver holds its commands (``runtime.learning.convergence``), with the
 run's own learner and guard making every plan (``Learner.update`` through ``LearningGuard.decide``,
-so any law the learner has is predicted as it is, with its fallbacks and rollbacks). Each predicted
-trial gives its error per joint, the torque it asks of each motor against the limit (the
-prediction clamps it where the driver would), and whether a safety limit would end it.
+so any law the learner has is predicted as it is, with its fallbacks and rollbacks), each trial
+from where the reset move and the settle before it leave the arm (``Settle``, as the sequencer
+plays them): the start error that the law learns from and that sets the error's floor. Each
+predicted trial gives its error per joint, the torque it asks of each motor against the limit
+(the prediction clamps it where the driver would), and whether a safety limit would end it.
 
 From the predicted errors the check gives what a user sees: the error's contraction per trial
 up to the tolerance (``rate_to_tolerance``, the same figure ``measured_rate`` takes from a run's
-trial summaries, so the two are held against each other as they are), and the trials it takes.
+trial summaries, so the two are held against each other as they are), the trials it takes,
+and where the error settles.
 Then the ``mac`` law's learning map, linearised about the last predicted plan's learned
 reference, gives the rate for ever after (its spectral radius) and tells directions the arm
 cannot feel (a plan drifting without an error) from a divergence. ``runtime/learning/CHECK.md`` says
@@ -60,6 +63,17 @@ GROWING = 1.05
 per trial (the geometric mean over ``TREND_TRIALS``) while outside the tolerance."""
 
 TREND_TRIALS = 5
+
+HORIZON = 10_000
+"""A divergence slower than this many trials (from where the error settles to the tolerance)
+is reported, not held against the run: a direction growing x1.00001 per trial on the xArm6's
+last joint would take 200,000 trials, weeks of a daemon's learning, to show."""
+
+STEADY = 0.01
+"""The prediction stops early once the worst error of ``TREND_TRIALS`` trials in a row, all
+within the tolerance, differs by less than this fraction: the run has levelled off (a joint
+that turns away from the tolerance does so within a few trials of reaching it, as on the
+Panda with a payload, and the learning map covers what grows more slowly)."""
 
 
 @dataclass
@@ -173,7 +187,7 @@ def measured_rate(summaries: list[dict[str, Any]], tolerance: float) -> float | 
 
 
 @dataclass(eq=False)
-class _Player:
+class Player:
     """Plays a plan on the linearised arm as the driver would: the command held per tick, the
     torque clamped at the limit, the state read as the driver reads it."""
 
@@ -208,9 +222,9 @@ class _Player:
         asked = self.torque(states, command)
         if np.all(np.abs(asked) <= self.limit):
             return states, asked, asked
-        return self._clamped(command, start)
+        return self.clamped(command, start)
 
-    def _clamped(
+    def clamped(
         self, command: np.ndarray, start: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The trial tick by tick with the torque clamped at every inner step, as the sim's
@@ -243,6 +257,17 @@ class _Player:
                 torque_in[2 * n:] = np.clip(tau, -limit, limit) - arm.torque[i]
                 x = open_a[i] @ x + open_b[i] @ torque_in
         return states, asked, applied
+
+
+def _steady(predicted: list[PredictedTrial], config: RunConfig) -> bool:
+    """True when the last ``TREND_TRIALS`` trials are within the tolerance and level
+    (``STEADY``), with no rollback or fallback among them."""
+    recent = predicted[-TREND_TRIALS:]
+    if len(recent) < TREND_TRIALS or any(t.event for t in recent):
+        return False
+    worst = np.array([float(t.max_error.max()) for t in recent])
+    return bool(worst.max() <= config.learning.tolerance
+                and worst.max() - worst.min() <= STEADY * worst.max())
 
 
 def _abort_reason(
@@ -380,7 +405,7 @@ def forecast(
     limit = np.asarray(config.arm.limits.torque, dtype=float)
     names = list(config.arm.joints)
     held = held_arm(arm, learner.kp, learner.kd, hold)
-    player = _Player(arm, held, hold, np.asarray(learner.kp, float),
+    player = Player(arm, held, hold, np.asarray(learner.kp, float),
                      np.asarray(learner.kd, float), limit)
     decision = guard.first()
     plan = decision.plan
@@ -409,7 +434,7 @@ def forecast(
         predicted.append(PredictedTrial(trial, record.max_error(), np.abs(asked).max(axis=0),
                                         saturated, source, abort))
         last = plan
-        if abort is not None or trial == trials - 1:
+        if abort is not None or trial == trials - 1 or _steady(predicted, config):
             break
         guard.observe(trial, record)
         decision = guard.decide(trial, record)
@@ -481,6 +506,7 @@ def check_arm(
     else:
         report["map"] = None
     report["verdict"] = overall_verdict(predicted, spectrum)
+    report["slow_growth_trials"] = slow_growth(predicted, spectrum)
     report["converges"] = report["verdict"] in ("converges", "drifts")
     report["seconds"] = time.perf_counter() - started
     return report
@@ -495,7 +521,9 @@ def overall_verdict(predicted: Forecast, spectrum: Spectrum | None) -> str:
     if any(t.abort for t in predicted.trials):
         return "aborts"
     found = verdict(spectrum) if spectrum is not None else None
-    if found in ("diverges", "marginal"):
+    if found == "marginal":
+        return found
+    if found == "diverges" and slow_growth(predicted, spectrum) is None:
         return found
     if predicted.growing() is not None:
         return "diverges"
@@ -506,6 +534,19 @@ def overall_verdict(predicted: Forecast, spectrum: Spectrum | None) -> str:
     if spectrum is not None and spectrum.drift is not None:
         return "drifts"
     return "converges"
+
+
+def slow_growth(predicted: Forecast, spectrum: Spectrum | None) -> float | None:
+    """The trials a divergence the arm feels would take to grow from where the predicted error
+    settles to the tolerance, if more than ``HORIZON``; None for none, or a faster one."""
+    if spectrum is None or verdict(spectrum) != "diverges":
+        return None
+    floor = predicted.floor()
+    rho = spectrum.rho_felt
+    if rho is None or not 0 < floor < predicted.tolerance:
+        return None
+    trials = math.log(predicted.tolerance / floor) / math.log(rho)
+    return trials if trials > HORIZON else None
 
 
 def _forecast_summary(predicted: Forecast, config: RunConfig, names: list[str]) -> dict:
@@ -648,6 +689,10 @@ def _map_lines(spectrum: dict, report: dict) -> list[str]:
            else ""),
     }[spectrum["verdict"]]
     lines.append(f"    spectral radius on what the arm feels: {rho:.5f}: {text}")
+    slow = report.get("slow_growth_trials")
+    if slow is not None:
+        lines.append(f"    so slowly that from where the error settles it would reach the "
+                     f"tolerance after about {slow:,.0f} trials (not held against the run)")
     if spectrum["drift"] is not None:
         lines.append(
             f"    drift: x{spectrum['drift']:.6f} per trial along corrections the arm cannot feel "

@@ -533,19 +533,18 @@ TOLERANCE = 1e-6
 
 EXACT_LIMIT = 8000
 """Up to this many unknowns (ticks x joints) the largest eigenvalues are found exactly. Above,
-a first estimate of the largest alone (``ROUGH_TOLERANCE``): on the iiwa's 5.5 s motion
-(38,829 unknowns) the largest of a dense cluster at 0.245-0.255 comes out right to 1e-4 in 19
-applications, where a dozen to 1e-6 took thousands (minutes); it is made exact when it is
-near 1 (``NEAR_ONE``) or is drift, where the eigenvalues that matter stand apart and ARPACK
-settles quickly."""
+the largest alone (``map_spectrum``): on the iiwa's 5.5 s motion (38,829 unknowns) the
+largest of a dense cluster at 0.245-0.255 comes out right to 1e-4 in 19 applications, where a
+dozen to 1e-6 took thousands (minutes); near 1 (``NEAR_ONE``), where the eigenvalues that
+matter stand apart, ARPACK makes it exact in a few dozen more."""
 
 ROUGH_TOLERANCE = 1e-2
 NEAR_ONE = 0.9
 
-MARGIN = 1e-5
-"""An eigenvalue within this of 1 is marginal: a direction the law never corrects. (ARPACK
-finds the largest to 1e-7 or better here; a lead of one tick on the default arm gives 1.00006,
-a divergence, slow but real.)"""
+MARGIN = 1e-6
+"""An eigenvalue within this of 1 is marginal: a direction the law never corrects (ARPACK finds
+the largest to 1e-7 or better here). Above it an eigenvalue the arm feels is a divergence,
+however slow; ``runtime.control.prediction`` says how many trials it would take to matter."""
 
 
 @dataclass
@@ -599,32 +598,70 @@ def _start_vector(size: int) -> np.ndarray:
 
 
 def map_spectrum(m: LearningMap, invisible: float) -> Spectrum:
-    """The largest eigenvalues of ``m`` by ARPACK on the operator (``EXACT_LIMIT``), each with
-    whether the arm feels it: ``invisible`` is the error per size under which a direction is
-    drift (``Spectrum``)."""
+    """The largest eigenvalues of ``m`` by ARPACK on the operator, each with whether the arm
+    feels it: ``invisible`` is the error per size under which a direction is drift
+    (``Spectrum``).
+
+    Up to ``EXACT_LIMIT`` unknowns the ``EIGENVALUES`` largest, to ``TOLERANCE``. Above, the
+    largest alone, to ``ROUGH_TOLERANCE``, made exact when it is near 1; while it is drift, the
+    next is found the same way on the map with the drift's directions taken out (they span an
+    invariant subspace, so the rest of the spectrum is the spectrum of what is left), up to
+    ``EIGENVALUES`` of them.
+    """
     import time
 
     started = time.perf_counter()
-    size = m.size
-    exact = size <= EXACT_LIMIT
-    if not exact:
-        found = _classified(m, *_eigs(m, 1, ROUGH_TOLERANCE), invisible)
-        exact = found.rho >= NEAR_ONE or found.rho_felt is None
-        found.exact = False
-    if exact:
-        found = _classified(m, *_eigs(m, EIGENVALUES, TOLERANCE), invisible)
+    if m.size <= EXACT_LIMIT:
+        found = _classified(m, *_eigs(m.operator(), m.size, EIGENVALUES, TOLERANCE), invisible)
+        found.seconds = time.perf_counter() - started
+        return found
+    values: list[np.ndarray] = []
+    vectors: list[np.ndarray] = []
+    deflated = np.zeros((m.size, 0))
+    while True:
+        operator = _without(m.operator(), deflated)
+        value, vector = _eigs(operator, m.size, 1, ROUGH_TOLERANCE)
+        if abs(value[0]) >= NEAR_ONE:
+            value, vector = _eigs(operator, m.size, 1, TOLERANCE)
+        one = _classified(m, value, vector, invisible)
+        values.append(value)
+        vectors.append(vector)
+        if bool(one.felt[0]) or len(values) >= EIGENVALUES:
+            break
+        # A complex pair's real and imaginary parts span its invariant plane; a real
+        # eigenvector has no imaginary part to add.
+        parts = [vector.real] + ([vector.imag] if np.abs(vector.imag).max() > 0 else [])
+        deflated, _ = np.linalg.qr(np.hstack([deflated, *parts]))
+    found = _classified(m, np.concatenate(values), np.hstack(vectors), invisible)
+    found.exact = bool(np.abs(found.values[-1]) >= NEAR_ONE)
     found.seconds = time.perf_counter() - started
     return found
 
 
-def _eigs(m: LearningMap, count: int, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """The ``count`` largest eigenvalues of ``m`` and their vectors, largest first."""
-    size = m.size
+def _without(operator: LinearOperator, basis: np.ndarray) -> LinearOperator:
+    """``operator`` on the orthogonal complement of ``basis`` (orthonormal columns)."""
+    if basis.shape[1] == 0:
+        return operator
+
+    def complement(x: np.ndarray) -> np.ndarray:
+        flat = x.reshape(basis.shape[0], -1)
+        return flat - basis @ (basis.T @ flat)
+
+    def matvec(v: np.ndarray) -> np.ndarray:
+        return complement(operator.matmat(complement(v))).ravel()
+
+    return LinearOperator(operator.shape, matvec=matvec, dtype=float)
+
+
+def _eigs(
+    operator: LinearOperator, size: int, count: int, tolerance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` largest eigenvalues of ``operator`` and their vectors, largest first."""
     if size <= 2 * count + 2:
-        values, vectors = np.linalg.eig(m.dense())
+        values, vectors = np.linalg.eig(operator.matmat(np.eye(size)))
     else:
         try:
-            values, vectors = eigs(m.operator(), k=count, which="LM", tol=tolerance,
+            values, vectors = eigs(operator, k=count, which="LM", tol=tolerance,
                                    ncv=min(size - 1, max(20, 4 * count)), maxiter=100 * size,
                                    v0=_start_vector(size))
         except ArpackNoConvergence as partial:  # what converged, if anything did

@@ -11,15 +11,16 @@ import pytest
 from runtime.config import load_config
 from runtime.control.prediction import (
     Forecast,
+    Player,
     PredictedTrial,
-    _Player,
     check_arm,
     measured_rate,
     overall_verdict,
     rate_to_tolerance,
+    slow_growth,
 )
 from runtime.learning import make_learner
-from runtime.learning.convergence import driver_hold, held_arm, linear_arm, plant_for
+from runtime.learning.convergence import Spectrum, driver_hold, held_arm, linear_arm, plant_for
 from runtime.learning.guard import make_guard
 from runtime.paths import desired_path
 
@@ -90,11 +91,11 @@ def test_the_clamped_trial_keeps_the_torque_within_the_limit():
     limit = np.asarray(config.arm.limits.torque)
     plan = learner.first_plan()
     start = np.zeros(4)
-    free = _Player(arm, held, hold, learner.kp, learner.kd, np.full(2, 1e9))
-    clamped = _Player(arm, held, hold, learner.kp, learner.kd, limit)
+    free = Player(arm, held, hold, learner.kp, learner.kd, np.full(2, 1e9))
+    clamped = Player(arm, held, hold, learner.kp, learner.kd, limit)
     states, asked, applied = free.play(plan, start)
     # without a limit, tick by tick is the lifted solve
-    np.testing.assert_allclose(free._clamped(free.deviation(plan), start)[0], states,
+    np.testing.assert_allclose(free.clamped(free.deviation(plan), start)[0], states,
                                atol=1e-12)
     assert np.abs(asked).max(axis=0)[1] > limit[1]  # this plan asks too much of the elbow
     _, asked_c, applied_c = clamped.play(plan, start)
@@ -141,3 +142,22 @@ def test_the_verdicts():
     aborted = _forecast([4.0])
     aborted.trials[0].abort = "tick 3: joint: velocity 20 rad/s outside [-3, 3]"
     assert overall_verdict(aborted, None) == "aborts"
+
+
+def _spectrum(rho: float) -> Spectrum:
+    """One eigenvalue the arm feels at ``rho``."""
+    return Spectrum(np.array([rho + 0j]), np.array([1.0]), np.array([0]), invisible=1e-3)
+
+
+def test_a_divergence_too_slow_to_matter_is_said_not_held_against_the_run():
+    """From a floor of 0.1 the tolerance 1 is a factor 10 away: at x1.00001 per trial that is
+    about 230,000 trials (past ``HORIZON``: converges, the count said); at x1.001, 2,300
+    trials (diverges)."""
+    settled = _forecast([4.0, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
+    slow = slow_growth(settled, _spectrum(1.00001))
+    assert slow == pytest.approx(math.log(10) / math.log(1.00001))
+    assert overall_verdict(settled, _spectrum(1.00001)) == "converges"
+    assert slow_growth(settled, _spectrum(1.001)) is None
+    assert overall_verdict(settled, _spectrum(1.001)) == "diverges"
+    assert overall_verdict(settled, _spectrum(1.0 + 1e-7)) == "marginal"
+    assert slow_growth(settled, _spectrum(0.5)) is None
