@@ -60,6 +60,9 @@ MARGIN = 2.0
 inertia is a guess (a tool, a cable, a motor's rotor change it), and a hold near the edge of
 its region rings at the step's rate for a long time before it decays."""
 
+EDGE = 1.0 + 1e-9
+"""A one-joint map of at most this spectral radius is stable (``_delayed_bounds``)."""
+
 POSES = 200
 """Poses along the path at which the coupled map is taken (the start among them)."""
 
@@ -134,7 +137,9 @@ def _delayed_bounds(
 ) -> tuple[float, float]:
     """The stable range of one joint's damping on a delayed law, found on its map: the most
     stable damping on a log grid up to four times the undelayed edge, then each edge by
-    bisection; ``(0, 0)`` when no damping is stable."""
+    bisection; ``(0, 0)`` when no damping is stable. Without stiffness the position's own
+    eigenvalue is 1 whatever the damping (the hold does not pull back, nor does it grow), so
+    "stable" is a radius at most 1 to rounding."""
     mass, gain = np.array([[[inertia]]]), np.array([kp])
 
     def radius(kd: float) -> float:
@@ -144,19 +149,19 @@ def _delayed_bounds(
     grid = np.geomspace(top * 1e-9, top, 200)
     radii = np.array([radius(kd) for kd in grid])
     best = int(radii.argmin())
-    if radii[best] >= 1.0:
+    if radii[best] > EDGE:
         return 0.0, 0.0
 
     def edge(stable: float, unstable: float) -> float:
         for _ in range(60):
             middle = 0.5 * (stable + unstable)
-            if radius(middle) < 1.0:
+            if radius(middle) <= EDGE:
                 stable = middle
             else:
                 unstable = middle
         return stable
 
-    low = edge(float(grid[best]), 0.0) if radius(0.0) >= 1.0 else 0.0
+    low = edge(float(grid[best]), 0.0) if radius(0.0) > EDGE else 0.0
     return low, edge(float(grid[best]), top)
 
 
