@@ -18,8 +18,9 @@ SKIP = {".git", ".venv", "logs", "__pycache__", ".pytest_cache", ".ruff_cache", 
 DOCUMENT = re.compile(r"(?<![\w/.-])((?:\.\.?/)*(?:[\w-]+/)*[\w-]+\.md)\b")
 #: A markdown link's target.
 LINK = re.compile(r"\]\(([^)\s]+)\)")
-DOCUMENTS = ["README.md", "runtime/DESIGN.md", "runtime/FACTS.md", "runtime/paper/PAPER.md",
-             "drivers/FACTS.md", "drivers/can/PROTOCOL.md", "drivers/can/localbus/LOCAL_BUS.md"]
+DOCUMENTS = ["README.md", "runtime/DESIGN.md", "runtime/FACTS.md", "runtime/learning/CHECK.md",
+             "runtime/paper/PAPER.md", "drivers/FACTS.md", "drivers/can/PROTOCOL.md",
+             "drivers/can/localbus/LOCAL_BUS.md"]
 
 
 def tree_files() -> list[Path]:

@@ -1,0 +1,90 @@
+"""``malc check`` held against the arms no one tuned it on (issue 21): for each case its verdict
+and its predicted rate per trial against what a lockstep ``malc run`` of the same config does.
+
+The check and the run are separate processes reading the same TOML file; the run's figures come
+from its ``--json`` trial summaries alone (``measured_rate`` is the figure ``rate_to_tolerance``
+gives for the predicted trials, taken from the summaries). Tolerances: the verdict's class is the
+same; the rate per trial down to the tolerance within 25 % (the issue's acceptance); the
+updates to the tolerance within two, or 20 % (a trial just over or under the line moves the
+count by one). ``runtime/learning/CHECK.md`` has the table these cases measured.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from runtime.config import load_config
+from runtime.control.prediction import measured_rate
+
+CLASS = {"converges": "converges", "drifts": "converges", "converges-slowly": "slow",
+         "exceeds-tolerance": "diverges", "marginal": "diverges", "diverges": "diverges",
+         "aborts": "diverges"}
+"""The check's verdicts in the three a run shows: within the tolerance and staying there; not
+within it yet in the trials predicted; not staying within it (or growing, or aborted)."""
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    base: str
+    changes: dict
+    trials: int  # the run's: past the predicted crossing, and far enough to see a turn away
+
+
+CASES = [
+    Case("two-link", "default", {}, 8),
+    Case("two-link-payload", "default", {"driver.sim.payload_kg": 1.0}, 16),
+    Case("paper-example-2", "paper-example-2", {}, 30),
+    # its best-tracking variant: the reference drifts where the arm cannot feel it
+    Case("paper-example-2-best", "paper-example-2", {"learning.project_null_space": False}, 24),
+    Case("panda-payload", "panda", {"driver.sim.payload_kg": 1.0}, 16),
+    Case("iiwa", "iiwa", {}, 6),
+    Case("can-emulated", "can-emulated", {}, 12),
+]
+
+
+def run_verdict(worst: np.ndarray, tolerance: float) -> str:
+    """The run's own class: within the tolerance from some trial on and every trial after it;
+    never within it but falling (``slow``); else not staying within it (``diverges``)."""
+    within = np.flatnonzero(worst <= tolerance)
+    if within.size == 0:
+        tail = worst[-6:]
+        return "slow" if tail[-1] < tail[0] else "diverges"
+    return "converges" if np.all(worst[within[0]:] <= tolerance) else "diverges"
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_the_check_predicts_the_run(malc, tmp_path, case):
+    config = load_config(case.base).replace(**case.changes) if case.changes else load_config(
+        case.base)
+    path = tmp_path / f"{case.name}.toml"
+    path.write_text(config.to_toml())
+    tolerance = config.learning.tolerance
+
+    checked = malc("check", str(path), "--json")
+    assert checked.returncode in (0, 1), checked.stderr
+    prediction = json.loads(checked.stdout)["prediction"]
+    assert (checked.returncode == 0) == prediction["converges"]
+    forecast = prediction["forecast"]
+
+    ran = malc("run", str(path), "--fast", "--forever", "--trials", str(case.trials), "--json",
+               "--no-status", "--logs", str(tmp_path / "logs"))
+    assert ran.returncode in (0, 1), ran.stderr
+    summaries = [json.loads(line) for line in ran.stdout.splitlines() if '"max_error"' in line]
+    worst = np.array([max(s["max_error"]) for s in summaries])
+
+    assert CLASS[prediction["verdict"]] == run_verdict(worst, tolerance), (
+        prediction["verdict"], np.degrees(worst).round(4).tolist())
+
+    rate = measured_rate(summaries, tolerance)
+    assert (forecast["rate"] is None) == (rate is None)
+    if rate is not None:
+        assert forecast["rate"] == pytest.approx(rate, rel=0.25), (forecast["rate"], rate)
+    reached = np.flatnonzero(worst <= tolerance)
+    if forecast["to_tolerance"] is not None and reached.size:
+        assert abs(forecast["to_tolerance"] - reached[0]) <= max(2, math.ceil(0.2 * reached[0]))
