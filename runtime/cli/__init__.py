@@ -14,6 +14,7 @@ import signal
 import sys
 import textwrap
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 from runtime import __version__
@@ -51,20 +52,32 @@ start here:
 """
 
 RUN_EPILOG = """\
-CONFIG is a TOML file or a packaged config: default, paper-example-2, waypoints,
-can-emulated. Progress goes to stderr: a header line (arm, joints, driver, clock,
-log folder), then a line per trial with the max tracking error per joint in degrees.
-With --json, stdout carries one JSON object per trial (the malc.TrialSummary fields:
-errors in rad, times in ns) and a last one for the run.
+CONFIG is a TOML file or a packaged config: {packaged}.
+Progress goes to stderr: a header line (arm, joints, driver, clock, log folder),
+then a line per trial with the max tracking error per joint in degrees. With --json,
+stdout carries one JSON object per trial (the malc.TrialSummary fields: errors in
+rad, times in ns) and a last one for the run.
 
 examples:
   malc run                               the default arm in real time at 1 kHz
   malc run --fast --no-status            lockstep (deterministic), no Zenoh status
-  malc run paper-example-2 --fast        the paper's own setting: 19 trials
+  malc run paper-example-2 --fast        the paper's own setting: 26 trials
   malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
   malc run --resume logs/<run_id>        continue a stopped or killed run
 
 """ + EXIT_CODES
+
+
+def run_epilog() -> str:
+    """``malc run --help``'s epilog, naming every packaged config that describes an arm (the
+    package's own list: ``paper-example-1`` is a linear plant, for ``malc check``)."""
+    # The folder itself, not runtime.config.packaged_configs: building the parser imports
+    # nothing heavy (``malc -V`` answers at once).
+    folder = Path(__file__).resolve().parent.parent / "config" / "packaged"
+    names = sorted(p.stem for p in folder.glob("*.toml") if p.stem != "paper-example-1")
+    listed = textwrap.fill(", ".join(names), width=80, break_on_hyphens=False,
+                           initial_indent=" " * len("CONFIG is a TOML file or a packaged config: "))
+    return RUN_EPILOG.format(packaged=listed.strip())
 
 
 def _wrap(text: str) -> str:
@@ -74,7 +87,7 @@ def _wrap(text: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="malc", description=DESCRIPTION, epilog=EXIT_CODES)
-    parser.add_argument("--version", action="version", version=f"malc {__version__}")
+    parser.add_argument("-V", "--version", action="version", version=f"malc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
                                 metavar="COMMAND")
 
@@ -84,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Learn the task on an arm: reset, settle, play a trial, learn, repeat "
             "until the max tracking error is within learning.tolerance_deg on every joint."
         ),
-        epilog=RUN_EPILOG,
+        epilog=run_epilog(),
     )
     run.add_argument("config", nargs="?", metavar="CONFIG",
                      help="TOML file or packaged config name (default: default)")
@@ -127,10 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n"
         "  malc config > my-arm.toml                 start your own arm from the default\n"
         "  malc config can-emulated > my-can.toml    start from MIT motors on CAN\n"
+        "  malc config --driver mit-can              the default with [driver.mit_can]'s keys\n"
         "  malc config my-arm.toml                   your file, completed with every default\n",
     )
     config.add_argument("config", nargs="?", metavar="CONFIG",
                         help="TOML file or packaged config name (default: default)")
+    config.add_argument("--driver", metavar="NAME",
+                        help="switch to driver NAME (sim, mit-can, a plug-in's) and print its "
+                        "table; says on stderr which gains it cannot carry")
 
     paper = sub.add_parser(
         "paper", help="reproduce the paper's two examples",
@@ -163,7 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
         "  malc replay logs/<run_id> --verify   recompute every learning update, bit for bit\n"
         "  malc replay logs --plots fig/        tracking error, torque, paths per trial (PNG)\n"
         "  malc replay logs --drive sim         play the logged plans through a driver again\n"
-        "  malc replay logs --foxglove          the run again in the Foxglove app, at its pace\n\n"
+        "  malc replay logs --foxglove          the run again in the Foxglove app, at its pace,\n"
+        "                                       once a client has connected\n"
+        "  malc replay logs --foxglove --loop   again and again, until Ctrl-C\n\n"
         "exit 0 when all is well, 1 when --verify finds a difference, 2 for unreadable files\n",
     )
     replay.add_argument("path", metavar="PATH", help="run folder, trial file or folder of runs")
@@ -176,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
                         help="serve the run to the Foxglove app at its real pace "
                         "(default 127.0.0.1:8765)")
+    replay.add_argument("--wait", type=float, metavar="S",
+                        help="--foxglove: wait at most S seconds for a client, then play anyway "
+                        "(default: until one connects)")
+    replay.add_argument("--loop", action="store_true",
+                        help="--foxglove: play the run again and again, until Ctrl-C")
     replay.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     replay.add_argument("--json", action="store_true", help="JSON lines: one per trial, a last one")
 
@@ -188,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="examples:\n"
         "  malc monitor                     live, until Ctrl-C\n"
-        "  malc monitor --once --timeout 5  the current picture; exit 1 if no arm answers\n"
+        "  malc monitor --once --timeout 30 the picture once an arm answers (waits up to\n"
+        "                                   30 s for a daemon to start); exit 1 if none does\n"
         "  malc monitor --connect tcp/10.0.0.7:7447 --json\n"
         "  malc monitor --connect tcp/127.0.0.1:7447 --connect tcp/10.0.0.8:7447\n"
         "                                   every arm of a cell, through its two routers\n"
@@ -199,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     monitor.add_argument("--connect", metavar="ENDPOINT", action="append",
                          help="Zenoh endpoint to connect to (repeatable)")
     monitor.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                         help="--once: seconds to wait for answers (default 1)")
+                         help="--once: seconds to wait for an arm to answer, asking again "
+                         "until one does (default 1)")
     monitor.add_argument("--zenoh-config", metavar="FILE",
                          help="a Zenoh configuration file (JSON5) for the session: TLS, user "
                          "and password")
@@ -269,7 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--compare", action="store_true",
                        help="also the paper's law as published, on the same arm (slower)")
     check.add_argument("--limits", action="store_true",
-                       help="the limits and the holds only: no prediction of the run (fast)")
+                       help="the config, the task, the holds and the first plan against the "
+                       "arm's limits only: no prediction of the run (seconds, not tens of "
+                       "seconds)")
 
     layout = sub.add_parser(
         "foxglove-layout", help="print the Foxglove layout for an arm",
@@ -352,10 +380,12 @@ def interrupted_early() -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        # Ctrl-C is a KeyboardInterrupt from here on (commands that move an arm install their
-        # own handlers); before, ``runtime.__main__`` ends the process quietly.
-        if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-            signal.signal(signal.SIGINT, _interrupt)
+        # Ctrl-C and SIGTERM are a KeyboardInterrupt from here on, so every command ends on
+        # either with exit 130 (commands that move an arm install their own handlers); before,
+        # ``runtime.__main__`` ends the process quietly.
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                signal.signal(signum, _interrupt)
         return _main(argv)
     except KeyboardInterrupt:
         print("malc: interrupted", file=sys.stderr)

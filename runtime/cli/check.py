@@ -23,8 +23,8 @@ import math
 import numpy as np
 import orjson
 
-from runtime.config import config_from_dict, read_config_document
-from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+from runtime.config import config_from_dict, document_folder, read_config_document
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
 
 
 def main(args: argparse.Namespace) -> int:
@@ -32,11 +32,13 @@ def main(args: argparse.Namespace) -> int:
     from runtime.paper.condition import check_linear_plant, format_check, is_linear_plant
 
     if is_linear_plant(data):
+        if getattr(args, "limits", False):
+            raise BadInput(f"--limits: {source} is a linear plant, it has no arm limits")
         report = check_linear_plant(data, source)
         print(orjson.dumps(report).decode() if args.json else format_check(report))
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
 
-    config = config_from_dict(data, source=source)
+    config = config_from_dict(data, source=source, base=document_folder(source))
     from runtime.control.preflight import TaskRefused, preflight
 
     # What ``malc run`` checks before it opens anything, by the same function: the task, the
@@ -65,7 +67,7 @@ def main(args: argparse.Namespace) -> int:
         "holds": checked.holds.to_dict(),
         "prediction": None,
     }
-    if not args.limits:
+    if not getattr(args, "limits", False):
         from runtime.control.prediction import check_arm
         from runtime.learning.guard import make_guard
 
@@ -97,7 +99,11 @@ def main(args: argparse.Namespace) -> int:
         f"law {config.learning.law}, model {config.model.kind}, "
         f"tolerance {config.learning.tolerance_deg:g} deg"
     )
+    limits = config.arm.limits
+    print(row("position min", list(limits.position_min), "deg", 180 / math.pi))
+    print(row("position max", list(limits.position_max), "deg", 180 / math.pi))
     print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
+    print(row("velocity limit", list(limits.velocity), "rad/s"))
     print(row("peak velocity", demands["peak_velocity"], "rad/s"))
     print(row("peak torque (model)", demands["peak_torque"], "N m"))
     print(row("torque limit", list(config.arm.limits.torque), "N m"))

@@ -52,6 +52,16 @@ CONTINUOUS_SUBSTEPS = 40
 sampled at 40 kHz, which is as good as continuous at a 1 kHz tick."""
 
 
+def emulates_sim(config: RunConfig) -> bool:
+    """Whether ``config``'s driver moves emulated hardware in front of the sim's arm: its class
+    says the arm behind its emulation is ``[driver.sim]``'s (``Driver.emulated_arm``) and its
+    table asks for the emulation (``emulator = true``)."""
+    from drivers import get_driver
+
+    cls = get_driver(config.driver.name)
+    return cls.emulated_arm == "sim" and bool(getattr(config.driver.settings, "emulator", False))
+
+
 # --- how a driver applies the impedance law ---------------------------------------------------
 
 Integration = Literal["semi-implicit-euler", "sampled-pd"]
@@ -95,7 +105,7 @@ def integration_for(
             "sampled-pd", config.period,
             f"the driver's law once per {config.period * 1e3:g} ms period (torque held) on a "
             f"state {delay} period{'s' if delay != 1 else ''} old", delay)
-    emulated = name in ("mit-can", "cia402-can") and config.driver.settings.emulator
+    emulated = emulates_sim(config)
     if name == "sim" or emulated:
         sim = config.driver.table_settings("sim", SimConfig)
         step = config.period / sim.substeps
@@ -169,7 +179,7 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
     linear and are left out (``runtime/learning/CHECK.md``). For any other driver, the
     configured model with every term (``runtime.arm.models.full_model``).
     """
-    emulated = config.driver.name in ("mit-can", "cia402-can") and config.driver.settings.emulator
+    emulated = emulates_sim(config)
     if config.driver.name == "sim" or emulated:
         from drivers.sim.config import SimConfig
         from drivers.urdf.pybullet_tools import is_packaged_urdf

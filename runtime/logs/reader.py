@@ -17,8 +17,13 @@ chunks) and is decompressed only that far; a chunk holds only the records MCAP a
 no channel carries more messages than the ``malc.layout`` metadata's ticks (plus
 ``SPARE_MESSAGES``), which must come before the first message; the layout itself is bounded by
 what a malc configuration can make (``MAX_TICKS``, ``MAX_JOINTS``). Messages are decoded one at a
-time straight into the record's arrays, so memory follows the record, not the file's message
-count.
+time straight into the record's arrays, which grow with the ticks the file holds, not with what
+its layout claims: memory follows the ticks read. The record of a trial that ended early spans
+its layout's ticks all the same, the ticks it never played NaN; a file that holds too few of
+them to be worth that padding (``MAX_PADDING_BYTES``) is refused instead.
+
+Trial files are read only as regular files, never through a symlink (``runtime.logs.folder``):
+one given by name is refused, one in a run folder is left out and named in ``unreadable``.
 
 Recovery (``resume_point``) never gives up a readable trial and never destroys bytes: a ``.part``
 is rewritten as a finished ``trial-NNNN.interrupted.mcap`` (then ``-2``, ``-3``, ... for a trial
@@ -53,6 +58,7 @@ from runtime.logs.folder import (
     LOCK_NAME,
     free_name,
     link_into_place,
+    open_regular,
     read_regular,
     unique_temporary,
 )
@@ -73,6 +79,12 @@ MAX_TICKS = 600 * 20_000 + 1
 MAX_JOINTS = 64
 SPARE_MESSAGES = 16
 """Messages a channel may carry beyond the layout's ticks (the trial summary and the like)."""
+FIRST_ROWS = 4096
+"""Ticks the record's arrays hold before the first message; they double as the file needs."""
+MAX_PADDING_BYTES = 512 * 1024 * 1024
+"""Largest padding a read adds for the ticks a trial that ended early never played: a trial of 7
+joints at 1 kHz killed at its first tick pads a million ticks within it, a file claiming the
+12 million of ``MAX_TICKS`` and holding 10 would take 2 GiB for 2 joints and is refused."""
 _CHUNK_RECORDS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)
 
 
@@ -247,31 +259,54 @@ def _layout(metadata: dict[str, str], path: Path) -> _Layout:
 _MEASURED = (("q", "position"), ("qd", "velocity"), ("tau", "effort"))
 
 
+_JOINT_ARRAYS = ("q", "qd", "tau", "q_ref", "qd_ref", "tau_ff", "des_q", "des_qd", "des_qdd")
+
+
+def _resized(array: np.ndarray, rows: int, fill: float) -> np.ndarray:
+    """``array``'s rows followed by ``fill`` up to ``rows`` rows."""
+    grown = np.full((rows, *array.shape[1:]), fill, dtype=array.dtype)
+    grown[: array.shape[0]] = array
+    return grown
+
+
 class _TrialRows:
-    """The arrays of one trial, filled message by message as the file is read."""
+    """The arrays of one trial, filled message by message as the file is read, grown as the
+    ticks come (module docstring)."""
 
     def __init__(self, layout: _Layout) -> None:
         ticks, n = layout.ticks, len(layout.joint_names)
         self.ticks, self.n = ticks, n
         self.joint_index = {name: k for k, name in enumerate(layout.joint_names)}
-
-        def rows() -> np.ndarray:
-            return np.full((ticks, n), np.nan)
-
-        self.arrays = {name: rows() for name in (
-            "q", "qd", "tau", "q_ref", "qd_ref", "tau_ff", "des_q", "des_qd", "des_qdd")}
-        self.plan_t = np.full(ticks, np.nan)
-        self.desired_t = np.full(ticks, np.nan)
-        self.timing = {name: np.zeros(ticks, dtype=np.int64)
+        self.arrays = {name: np.empty((0, n)) for name in _JOINT_ARRAYS}
+        self.plan_t = np.empty(0)
+        self.desired_t = np.empty(0)
+        self.timing = {name: np.empty(0, dtype=np.int64)
                        for name in ("scheduled_ns", "actual_ns", "lateness_ns")}
-        self.overrun = np.zeros(ticks, dtype=bool)
+        self.overrun = np.empty(0, dtype=bool)
+        self.capacity = 0
+        self._grow(min(ticks, FIRST_ROWS))
         self.gains: dict[str, list[Any]] | None = None
         self.counts = dict.fromkeys(ch.PER_TICK, 0)
+
+    def _grow(self, rows: int) -> None:
+        self.arrays = {name: _resized(a, rows, np.nan) for name, a in self.arrays.items()}
+        self.plan_t = _resized(self.plan_t, rows, np.nan)
+        self.desired_t = _resized(self.desired_t, rows, np.nan)
+        self.timing = {name: _resized(a, rows, 0) for name, a in self.timing.items()}
+        self.overrun = _resized(self.overrun, rows, False)
+        self.capacity = rows
+
+    def padding_bytes(self) -> int:
+        """What the rows the file did not reach would cost to pad to the layout's ticks."""
+        row = (len(_JOINT_ARRAYS) * self.n + 2 + len(self.timing)) * 8 + 1
+        return (self.ticks - self.capacity) * row
 
     def put(self, topic: str, data: bytes) -> None:
         i = self.counts[topic]
         if i >= self.ticks:
             raise _Bound(f"more {topic} messages than the layout's {self.ticks} ticks")
+        if i >= self.capacity:
+            self._grow(min(self.ticks, 2 * self.capacity))
         self._decoders[topic](self, i, orjson.loads(data))
         self.counts[topic] = i + 1
 
@@ -337,6 +372,9 @@ class _TrialRows:
     }
 
     def record(self, done: int, plan_trial: int) -> Record:
+        """The trial's Record, spanning the layout's ticks (padded: ``padding_bytes``)."""
+        if self.capacity < self.ticks:
+            self._grow(self.ticks)
         a, n = self.arrays, self.n
         gains = self.gains or {"kp": [np.nan] * n, "kd": [np.nan] * n}
         plan = Plan(
@@ -384,11 +422,7 @@ class _TrialScan:
 
     def run(self) -> _TrialScan:
         path = self.path
-        try:
-            stream = open(path, "rb")  # noqa: SIM115 - closed below
-        except OSError as exc:
-            raise LogFileError(f"{path}: cannot open: {exc.strerror}") from exc
-        with stream:
+        with open_regular(path) as stream:
             if stream.read(8) != b"\x89MCAP0\r\n":
                 raise LogFileError(f"{path}: not an MCAP file")
             stream.seek(0)
@@ -469,7 +503,7 @@ def read_trial(path: Path | str) -> TrialLog:
     of the module docstring.
     """
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise LogFileError(f"{path}: no such file")
     return _read_trial(path, lenient=is_recovered_name(path.name))
 
@@ -487,6 +521,11 @@ def _read_trial(path: Path, lenient: bool) -> TrialLog:
     if not lenient and len(set(counts.values())) != 1:
         detail = ", ".join(f"{c} {t}" for t, c in counts.items())
         raise LogFileError(f"{path}: per-tick channels disagree ({detail})")
+    if rows.padding_bytes() > MAX_PADDING_BYTES:
+        raise LogFileError(
+            f"{path}: holds {done} of the {layout.ticks} ticks its {ch.METADATA_LAYOUT} metadata "
+            f"says; the rest would take {rows.padding_bytes() >> 20} MiB to pad, over the "
+            f"{MAX_PADDING_BYTES >> 20} MiB a read adds")
     record = rows.record(done, layout.plan_trial)
     summary = scan.summary
     if summary is not None:
@@ -543,20 +582,32 @@ def _brake_metadata(metadata: dict[str, str] | None) -> dict | None:
 # -- run folders ------------------------------------------------------------------------------
 
 
-def _trial_files(run_dir: Path) -> tuple[dict[int, Path], list[Path]]:
-    """Trial index -> the file to read (finished preferred over .part); interrupted files."""
+def _trial_files(
+    run_dir: Path,
+) -> tuple[dict[int, Path], list[Path], list[tuple[Path, str]]]:
+    """Trial index -> the file to read (finished preferred over .part); interrupted files; the
+    names of trial files that are symlinks or not regular files, with why they are not read."""
     main: dict[int, Path] = {}
     interrupted: list[Path] = []
+    refused: list[tuple[Path, str]] = []
     for entry in sorted(run_dir.iterdir()):
         match = _TRIAL_FILE.match(entry.name)
-        if not match or entry.is_symlink() or not entry.is_file():
+        if not match:
+            continue
+        if entry.is_symlink() or not entry.is_file():
+            try:
+                open_regular(entry).close()  # the one-line reason it is not read
+                why = f"{entry}: not a regular file"
+            except LogFileError as exc:
+                why = str(exc)
+            refused.append((entry, why))
             continue
         index, suffix = int(match.group(1)), match.group(2)
         if suffix not in (ch.FINISHED_SUFFIX, ch.PART_SUFFIX):
             interrupted.append(entry)
         elif suffix == ch.FINISHED_SUFFIX or index not in main:
             main[index] = entry
-    return main, interrupted
+    return main, interrupted, refused
 
 
 def read_run_json(run_dir: Path) -> tuple[dict, RunConfig]:
@@ -581,17 +632,18 @@ def read_run(path: Path | str, *, allow_empty: bool = False) -> RunLog:
 
     A folder without ``run.json``, or (unless ``allow_empty``) without trial files, is a
     ``LogFileError``, and so is a finished trial that cannot be read. A file that was never
-    finished (``.part``, ``.interrupted.mcap``) and cannot be read is left out and listed in
-    ``unreadable``: the rest of the run still reads.
+    finished (``.part``, ``.interrupted.mcap``) and cannot be read, and a symlink (or anything
+    but a regular file) under a trial file's name, are left out and listed in ``unreadable``:
+    the rest of the run still reads.
     """
     run_dir = Path(path)
     if not run_dir.is_dir():
         raise LogFileError(f"{run_dir}: no such run folder")
     document, config = read_run_json(run_dir)
-    files, interrupted = _trial_files(run_dir)
+    files, interrupted, refused = _trial_files(run_dir)
     if not files and not interrupted and not allow_empty:
         raise LogFileError(f"{run_dir}: no trial files (trial-NNNN.mcap) in the run folder")
-    unreadable: list[tuple[Path, str]] = []
+    unreadable: list[tuple[Path, str]] = list(refused)
 
     def readable(file: Path) -> TrialLog | None:
         try:
@@ -631,7 +683,7 @@ def _finish_recovered(part: Path, target: Path) -> None:
             writer.start(profile="", library=f"malc {__version__} (recovered)")
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
-            with open(part, "rb") as source:
+            with open_regular(part) as source:
                 try:
                     for record in _records(source):
                         if isinstance(record, Schema):
@@ -690,7 +742,7 @@ def resume_point(run_dir: Path | str) -> tuple[RunLog, int, TrialLog | None]:
         raise LogFileError(f"{run_dir}: no such run folder")
     read_run_json(run_dir)  # not a run folder: nothing is touched
     _refuse_planted(run_dir)
-    files, _ = _trial_files(run_dir)
+    files, _, _ = _trial_files(run_dir)
     set_aside: list[tuple[Path, str]] = []
     for index, file in sorted(files.items()):
         if not file.name.endswith(ch.PART_SUFFIX):

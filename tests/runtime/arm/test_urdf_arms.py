@@ -239,11 +239,9 @@ def test_the_packaged_cartesian_arm_reports_its_tool_error_in_millimetres(malc, 
     assert "error mm" in table.stdout and f"{trials[1]['tool_error_mm']:.3f}" in table.stdout
 
 
-def test_the_readme_s_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
-
-    readme = (ROOT / "README.md").read_text()
-    section = readme.split("## Any URDF arm", 1)[1]
-    text = section.split("```toml\n", 1)[1].split("```", 1)[0]
+def test_the_documented_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
+    document = (ROOT / "runtime/arm/URDF.md").read_text()
+    text = document.split("```toml\n", 1)[1].split("```", 1)[0]
     lines = [line for line in text.splitlines() if line.strip() and not line.startswith("[")]
     assert len(lines) <= 12  # a dozen lines, the table headers aside
     path = tmp_path / "my-iiwa.toml"
@@ -266,7 +264,8 @@ def test_the_readme_s_dozen_line_urdf_arm_runs_as_printed(malc, tmp_path):
     ('[arm]\nurdf = "pybullet_data/kuka_iiwa/model.urdf"\n[learning]\nkp = 1\nkd = 1\n'
      '[task]\nkind = "cartesian"\n[task.cartesian]\ntool_link = "flange"\nstart = 0\n',
      "task.cartesian.tool_link: model.urdf has no link 'flange'"),
-    ('[arm]\nurdf = "no/such/arm.urdf"\n', "arm.urdf: no such URDF file: no/such/arm.urdf"),
+    ('[arm]\nurdf = "no/such/arm.urdf"\n',
+     "arm.urdf: no such file: no/such/arm.urdf (relative to the config file's folder, "),
 ])
 def test_bad_names_stop_malc_check_and_run_with_one_line_and_exit_2(malc, tmp_path, text, message):
     path = tmp_path / "arm.toml"
@@ -285,16 +284,18 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
     from runtime.bench.soak import cases_named, default_cases, soak_cases
 
     default = [case.name for case in default_cases()]
-    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "paper-example-2",
-                                      "masses+30%", "masses-30%", "friction", "payload",
-                                      "noise"])
+    assert sorted(default) == sorted(["default", "waypoints", "can-emulated", "cia402-emulated",
+                                      "paper-example-2", "masses+30%", "masses-30%", "friction",
+                                      "payload", "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
-    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-circle", "panda"]
+    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-cia402-emulated", "iiwa-circle",
+                             "panda"]
     assert [case.name for case in cases_named(["panda", "default", "panda"])] == ["panda",
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")
     assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert "--soak-case: no case 'no-such' (cases: can-emulated, default, iiwa" in result.stderr
+    assert ("--soak-case: no case 'no-such' (cases: can-emulated, cia402-emulated, default, "
+            "iiwa") in result.stderr
     result = malc("bench", "--soak", "--soak-case", "iiwa", "--soak-trials", "2", "--json")
     assert result.returncode == 0, result.stderr
     (case,) = json.loads(result.stdout)["soak"]
