@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from drivers.urdf.pybullet_tools import two_link_urdf_text
 from runtime.config import load_config
 from runtime.control.prediction import measured_rate
 
@@ -34,11 +35,15 @@ class Case:
     base: str
     changes: dict
     trials: int  # the run's: past the predicted crossing, and far enough to see a turn away
+    plant_masses: float | None = None  # the simulated two-link arm's links, kg (Table I: 2)
 
 
 CASES = [
     Case("two-link", "default", {}, 8),
     Case("two-link-payload", "default", {"driver.sim.payload_kg": 1.0}, 16),
+    # the soak's masses+30% and masses-30%: the plant, not the model, 30 % off Table I
+    Case("masses+30%", "default", {}, 4, plant_masses=2.6),
+    Case("masses-30%", "default", {}, 4, plant_masses=1.4),
     Case("paper-example-2", "paper-example-2", {}, 30),
     # its best-tracking variant: the reference drifts where the arm cannot feel it
     Case("paper-example-2-best", "paper-example-2", {"learning.project_null_space": False}, 24),
@@ -60,9 +65,13 @@ def run_verdict(worst: np.ndarray, tolerance: float) -> str:
 
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_the_check_predicts_the_run(malc, tmp_path, case):
-    config = load_config(case.base).replace(**case.changes) if case.changes else load_config(
-        case.base)
-    path = tmp_path / f"{case.name}.toml"
+    changes = dict(case.changes)
+    if case.plant_masses is not None:
+        urdf = tmp_path / "arm.urdf"
+        urdf.write_text(two_link_urdf_text(case.plant_masses, case.plant_masses, 0.5))
+        changes["driver.sim.urdf"] = str(urdf)
+    config = load_config(case.base).replace(**changes) if changes else load_config(case.base)
+    path = tmp_path / "case.toml"
     path.write_text(config.to_toml())
     tolerance = config.learning.tolerance
 
