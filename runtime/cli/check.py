@@ -26,6 +26,34 @@ import orjson
 from runtime.config import config_from_dict, document_folder, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
 
+DESCRIPTION = """\
+Validate a config, sample its task and check it against the arm's limits and
+every hold's discrete-time stability, as malc run does before anything moves;
+then predict the run: its trials on the arm linearised as the driver drives it
+(the error per trial, its rate, the torque against the limit) and the learning
+map's spectral radius. For a linear plant, estimate the paper's condition (14).
+"""
+
+EPILOG = """\
+examples:
+  malc check my-arm.toml
+  malc check my-arm.toml --limits   the limits and the holds only: no prediction
+  malc check paper-example-1    rho = ||I - L PM S|| for the paper's Example 1
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc check``'s arguments."""
+    parser.add_argument("config", nargs="?", metavar="CONFIG",
+                        help="TOML file or packaged config name (default: default)")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    parser.add_argument("--compare", action="store_true",
+                        help="also the paper's law as published, on the same arm (slower)")
+    parser.add_argument("--limits", action="store_true",
+                        help="the config, the task, the holds and the first plan against the "
+                        "arm's limits only: no prediction of the run (seconds, not tens of "
+                        "seconds)")
+
 
 def main(args: argparse.Namespace) -> int:
     data, source = read_config_document(args.config)
