@@ -687,6 +687,10 @@ def validate(config: RunConfig) -> RunConfig:
         raise ConfigError("arm.joints: at least one joint is needed")
     if len(set(config.arm.joints)) != n:
         raise ConfigError("arm.joints: joint names must be unique")
+    for i, joint in enumerate(config.arm.joints):
+        # A name is what the logs, the status and Foxglove show a joint by.
+        if not joint.strip():
+            raise ConfigError(f"arm.joints[{i}]: a joint name must not be empty")
     for section, keys in PER_JOINT.items():
         if not _selected(config, section):
             continue  # a section the run does not use is not validated (it may be for later)
@@ -828,6 +832,9 @@ _URDF_CACHE: dict[tuple[str, float], UrdfInfo] = {}
 
 def urdf_info(name: str, where: str) -> UrdfInfo:
     """The joints and links of the URDF a config names (read once per file and version)."""
+    if "\x00" in name:
+        # Read before the sections' own checks (the URDF fills them in): the same refusal.
+        raise ConfigError(f"{where}: must not contain a NUL byte")
     try:
         path = resolve_urdf_path(name, where)
         key = (str(path.resolve()), path.stat().st_mtime)
