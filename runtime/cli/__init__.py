@@ -68,7 +68,7 @@ COMMANDS = {
     "router": "run a Zenoh router for a cell of arms",
     "export": "write a logged run in another tool's format (a ROS 2 bag)",
     "emulate": "emulate the arm's MIT motors on CAN buses, in a process of their own",
-    "check": "validate a config and estimate convergence (14)",
+    "check": "validate a config and predict its run (14)",
     "foxglove-layout": "print the Foxglove layout for an arm",
     "dbc": "print a DBC of the arm's CAN motors",
     "bench": "measure the loop, logging, status and CAN paths",

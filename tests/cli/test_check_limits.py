@@ -1,5 +1,5 @@
 """``malc check --limits``: the config, the task and the first plan against the arm's limits,
-without the learning map's convergence estimate."""
+without the prediction of the run."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def test_limits_only_as_json_has_no_learning_map(malc):
     result = malc("check", "default", "--limits", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert report["valid"] is True and report["learning_map"] is None
+    assert report["valid"] is True and report["prediction"] is None
     assert report["peak_position"] == pytest.approx([math.radians(47.7)] * 2, abs=1e-3)
 
 
