@@ -43,16 +43,20 @@ def spec(
     unit: str = "",
     help: str = "",  # noqa: A002
     per_joint: bool = False,
+    path: bool = False,
 ) -> Any:
     """A dataclass field with validation metadata and its documentation.
 
     ``unit`` is the SI unit of the value (``"rad/s"``; empty for a count, a name or a ratio) and
     ``help`` one line saying what the key does. ``per_joint`` marks a list with one entry per
     joint (its length is the user of the section's to check; ``to_toml`` says so in the key's
-    comment). List and dict defaults are copied per instance.
+    comment). ``path`` marks a file the config names: a relative one is relative to the config
+    file's folder (the runtime resolves it when it loads the file; ``path_keys``). List and dict
+    defaults are copied per instance.
     """
     meta = {
         "per_joint": per_joint,
+        "path": path,
         "min": min,
         "max": max,
         "exclusive_min": exclusive_min,
@@ -65,6 +69,20 @@ def spec(
             default_factory=functools.partial(copy.deepcopy, default), metadata=meta
         )
     return dataclasses.field(default=default, metadata=meta)
+
+
+def path_keys(cls: type[Any]) -> list[tuple[str, ...]]:
+    """The keys of section ``cls`` (its subsections' included) declared ``spec(path=True)``,
+    each as its path of field names: ``[("urdf",)]``."""
+    found: list[tuple[str, ...]] = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        inner = hints.get(f.name)
+        if isinstance(inner, type) and dataclasses.is_dataclass(inner):
+            found += [(f.name, *rest) for rest in path_keys(inner)]
+        elif f.metadata.get("path"):
+            found.append((f.name,))
+    return found
 
 
 def parse_section(cls: type[T], data: Any, where: str) -> T:

@@ -16,7 +16,11 @@ class SimConfig:
     does not describe.
     """
 
-    urdf: str = spec("", help="URDF of the simulated arm; empty: the packaged two-link arm")
+    urdf: str = spec(
+        "", path=True,
+        help="URDF of the simulated arm (a path relative to this file, or pybullet_data/<path>); "
+        "empty: the packaged two-link arm",
+    )
     substeps: int = spec(
         4, min=1, max=100, help="physics steps per control tick; the impedance law runs at each"
     )

@@ -1,6 +1,8 @@
 """URDF files as a config names them, and what a config needs from them (no PyBullet here).
 
-A config names a URDF by path (absolute, or relative to the working folder), by
+A config names a URDF by path (absolute, or relative to the config file's folder: the runtime
+makes it absolute when it loads the file; a configuration made in code, relative to the working
+folder), by
 ``pybullet_data/<path>`` for the robots that ship with PyBullet
 (``pybullet_data/kuka_iiwa/model.urdf``, ``pybullet_data/franka_panda/panda.urdf``), or as
 ``""``/``"two_link"`` for the packaged two-link arm.
@@ -49,17 +51,27 @@ def pybullet_data_path() -> Path | None:
     return Path(pybullet_data.getDataPath())
 
 
+def names_a_file(name: str) -> bool:
+    """Whether a config's URDF name is a file path (not ``""``, ``two_link`` or
+    ``pybullet_data/<path>``, which name files malc finds itself)."""
+    return bool(name) and name != "two_link" and not name.startswith(PYBULLET_DATA)
+
+
 def resolve_urdf_path(name: str, where: str) -> Path:
-    """The file a config's URDF name means; ``UrdfError`` naming ``where`` if there is none."""
+    """The file a config's URDF name means; ``UrdfError`` naming ``where`` if there is none
+    (and, for a relative path, the folder it was taken relative to)."""
     if is_packaged_urdf(name):
         return packaged_urdf()
     if name.startswith(PYBULLET_DATA):
         root = pybullet_data_path()
         path = root / name.removeprefix(PYBULLET_DATA) if root is not None else Path(name)
-    else:
-        path = Path(name).expanduser()
+        if not path.is_file():
+            raise UrdfError(f"{where}: no such URDF file: {name} (in pybullet_data, {root})")
+        return path
+    path = Path(name).expanduser()
     if not path.is_file():
-        raise UrdfError(f"{where}: no such URDF file: {name}")
+        relative = "" if path.is_absolute() else f" (relative to the working folder, {Path.cwd()})"
+        raise UrdfError(f"{where}: no such URDF file: {name}{relative}")
     return path
 
 

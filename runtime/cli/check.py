@@ -25,7 +25,7 @@ import math
 import numpy as np
 import orjson
 
-from runtime.config import config_from_dict, read_config_document
+from runtime.config import config_from_dict, document_folder, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
 
 
@@ -38,7 +38,7 @@ def main(args: argparse.Namespace) -> int:
         print(orjson.dumps(report).decode() if args.json else format_check(report))
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
 
-    config = config_from_dict(data, source=source)
+    config = config_from_dict(data, source=source, base=document_folder(source))
     from runtime.control.preflight import TaskRefused, preflight
     from runtime.learning.convergence import check_arm, format_arm_check
 

@@ -26,10 +26,12 @@ from runtime.config.sections import T as T
 from runtime.config.sections import TaskConfig as TaskConfig
 from runtime.config.sections import WaypointsConfig as WaypointsConfig
 from runtime.config.sections import config_from_dict as config_from_dict
+from runtime.config.sections import document_folder as document_folder
 from runtime.config.sections import driver_settings as driver_settings
 from runtime.config.sections import load_config as load_config
 from runtime.config.sections import packaged_configs as packaged_configs
 from runtime.config.sections import parse_driver_section as parse_driver_section
 from runtime.config.sections import read_config_document as read_config_document
+from runtime.config.sections import resolve_paths as resolve_paths
 from runtime.config.sections import urdf_info as urdf_info
 from runtime.config.sections import validate as validate

@@ -21,6 +21,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -29,8 +30,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeVar, get_type_hints
 
 from drivers.base import GRAVITY
-from drivers.settings import describe, parse_section, spec, to_toml, toml_value
-from drivers.urdf.files import UrdfError, UrdfInfo, read_urdf, resolve_urdf_path
+from drivers.settings import describe, parse_section, path_keys, spec, to_toml, toml_value
+from drivers.urdf.files import UrdfError, UrdfInfo, names_a_file, read_urdf, resolve_urdf_path
 from runtime.errors import ConfigError, MalcError
 
 if TYPE_CHECKING:
@@ -69,7 +70,8 @@ class ArmConfig:
 
     name: str = spec("arm1", help="names the log folder and the status keys: 1-64 of A-Za-z0-9_.-")
     urdf: str = spec(
-        "", help="the arm's URDF (a path, or pybullet_data/<path>); empty: the two-link arm"
+        "", path=True, help="the arm's URDF (a path relative to this file, or "
+        "pybullet_data/<path>); empty: the two-link arm",
     )
     joints: list[str] = spec(
         ["shoulder", "elbow"], help="joint names; their number sets every per-joint list's length"
@@ -294,7 +296,9 @@ class ModelConfig:
         0.4, min=0.0, exclusive_min=True, max=100.0, unit="m", help="modelled length of each link"
     )
     urdf: str = spec(
-        "", help="kind = urdf: the URDF with the modelled masses and lengths; empty: arm.urdf"
+        "", path=True,
+        help="kind = urdf: the URDF with the modelled masses and lengths (a path relative to "
+        "this file); empty: arm.urdf",
     )
     scale: float = spec(
         1.0, min=0.0, exclusive_min=True, max=100.0,
@@ -458,7 +462,10 @@ class LogsConfig:
     """The MCAP log of every trial."""
 
     enabled: bool = spec(True, help="write run.json and one MCAP file per trial")
-    dir: str = spec("logs", help="folder of the runs; each run writes <dir>/<run_id>/ (--logs)")
+    dir: str = spec(
+        "logs", help="folder of the runs, relative to the working folder as --logs is; each run "
+        "writes <dir>/<run_id>/",
+    )
     can_frames: Literal["off", "log", "asc", "trc"] = spec(
         "off",
         help="mit-can: every CAN frame of each trial in trial-NNNN.can.<format> beside its "
@@ -611,7 +618,8 @@ TEMPLATE_HEADER = """\
 # malc run configuration {source!r}, complete: every key with its value (`malc config`).
 # A file needs only the keys it changes; the others take malc's defaults. Units are SI (rad,
 # rad/s, N m, s) unless the comment says otherwise. "one per joint": one entry per arm.joints.
-# Only the driver section that driver.name picks is used.
+# Only the driver section that driver.name picks is used. A relative file path (arm.urdf,
+# model.urdf, driver.sim.urdf) is relative to the folder of the file that names it.
 #
 #   malc check FILE    validate this file and its task against the limits; nothing moves
 #   malc run FILE      run it
@@ -944,16 +952,65 @@ def read_config_document(name_or_path: str | None = None) -> tuple[dict[str, Any
 def load_config(name_or_path: str | None = None) -> RunConfig:
     """Load, validate and return a run configuration (packaged name or TOML path)."""
     data, source = read_config_document(name_or_path)
-    return config_from_dict(data, source=source)
+    return config_from_dict(data, source=source, base=document_folder(source))
+
+
+def document_folder(source: str) -> Path:
+    """The folder the relative paths of a config document are relative to: the file's own
+    folder (``source`` as ``read_config_document`` names it), or the packaged configs'."""
+    path = Path(source)
+    if path.suffix == ".toml" or path.exists():
+        return path.expanduser().absolute().parent
+    return Path(str(resources.files("runtime.config") / "packaged"))
+
+
+def resolve_paths(data: dict[str, Any], base: Path) -> None:
+    """Make the document's relative file paths (the keys declared ``spec(path=True)``: the
+    arm's, the model's and the simulated plant's URDF, a plug-in driver's files) absolute, taken
+    relative to ``base``, the config file's folder; a file that is not there is an error saying
+    relative to what. Only the sections a run parses are looked at (the selected driver's tables,
+    ``_driver_tables``)."""
+    hints = get_type_hints(RunConfig)
+    sections: list[tuple[str, dict[str, Any], type[Any]]] = [
+        (name, data[name], hints[name]) for name in hints
+        if name not in ("driver", "source") and isinstance(data.get(name), dict)
+    ]
+    driver = data.get("driver")
+    if isinstance(driver, dict):
+        for name, settings_type in _driver_tables(driver):
+            if isinstance(driver.get(name), dict):
+                sections.append((f"driver.{name}", driver[name], settings_type))
+    for where, table, section_type in sections:
+        for key_path in path_keys(section_type):
+            inner: Any = table
+            for part in key_path[:-1]:
+                inner = inner.get(part) if isinstance(inner, dict) else None
+            if not isinstance(inner, dict):
+                continue
+            value = inner.get(key_path[-1])
+            if not isinstance(value, str) or not names_a_file(value) or "\x00" in value:
+                continue  # not a path (parse_section says what is wrong with a non-string)
+            path = Path(value).expanduser()
+            if path.is_absolute():
+                continue
+            full = Path(os.path.normpath(base / path))
+            if not full.exists():
+                key = ".".join((where, *key_path))
+                raise ConfigError(f"{key}: no such file: {value} (relative to the config "
+                                  f"file's folder, {base})")
+            inner[key_path[-1]] = str(full)
 
 
 def config_from_dict(
-    data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True
+    data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True,
+    base: Path | None = None,
 ) -> RunConfig:
     """Validate a parsed TOML document into a RunConfig.
 
     ``[driver]`` is parsed after the registry lookup of ``driver.name`` (``DriverConfig``).
-    Errors name the key, after ``source`` unless ``prefix`` is false.
+    Errors name the key, after ``source`` unless ``prefix`` is false. ``base`` is the folder
+    the document's relative file paths are relative to (``document_folder``: the config file's);
+    without it they stay as written, relative to the working folder.
     """
     try:
         if not isinstance(data, dict):
@@ -965,6 +1022,8 @@ def config_from_dict(
         if "source" in data:
             raise ConfigError("source: unknown key")
         data = copy.deepcopy(data)
+        if base is not None:
+            resolve_paths(data, base)
         _expand_urdf_arm(data)
         _broadcast(data)
         rest = {k: v for k, v in data.items() if k != "driver"}
