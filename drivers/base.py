@@ -143,6 +143,13 @@ class DriverCapabilities:
     returns) is older than the start of the period its torque acts over: 0 for a law at the
     drive; 1 for ``cia402-can`` (the TPDOs of SYNC k carry the state at k, the torque computed
     from it goes out before SYNC k + 1 and acts from k + 1 to k + 2).
+
+    ``hand_guiding``: the driver can hold the arm with zero stiffness while a feedforward
+    torque compensates gravity (``kp = 0``, the torque the model says holds the arm at the
+    measured position), so that a person can move it by hand (``malc record``). The MIT
+    motors can (their command with ``kp = kd = 0`` is pure torque), so can CiA 402 drives in
+    cyclic synchronous torque and the simulated arm; a driver says so, it is False unless it
+    does.
     """
 
     kp_max: tuple[float, ...]
@@ -152,11 +159,14 @@ class DriverCapabilities:
     reason: str = "the driver cannot carry it"
     control_delay_periods: int = 0
     law_at_drive: bool = True
+    hand_guiding: bool = False
 
     @classmethod
-    def unbounded(cls, joints: int, carrier: str = "the driver") -> DriverCapabilities:
+    def unbounded(
+        cls, joints: int, carrier: str = "the driver", *, hand_guiding: bool = False
+    ) -> DriverCapabilities:
         inf = (math.inf,) * joints
-        return cls(inf, inf, inf, (carrier,) * joints)
+        return cls(inf, inf, inf, (carrier,) * joints, hand_guiding=hand_guiding)
 
 
 class DriverState(enum.Enum):

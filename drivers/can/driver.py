@@ -323,6 +323,8 @@ class MitCanDriver(Driver):
                 for m, g in zip(self.settings.models, gear, strict=True)
             ),
             reason="the protocol cannot send it",
+            # kp = kd = 0 and a gravity feedforward: the motor applies the torque alone.
+            hand_guiding=True,
         )
 
     # -- what the driver counted --------------------------------------------------------------

@@ -13,7 +13,9 @@ class SimConfig:
 
     ``urdf`` empty means the packaged two-link arm with Table I's true values. The optional plant
     differences (friction, payload, noise) let a user test the learner against a plant its model
-    does not describe.
+    does not describe. ``hand`` is a person's hand on the arm for ``malc record``: a joint-space
+    spring and damper (``hand_kp``, ``hand_kd``) pulling each joint along a script, which the
+    motors do not measure (``drivers/sim/physics.py``).
     """
 
     urdf: str = spec(
@@ -47,3 +49,15 @@ class SimConfig:
         0.0, min=0.0, max=0.1, unit="rad", help="standard deviation of position-sensor noise"
     )
     noise_seed: int = spec(0, min=0, help="seed of the sensor noise")
+    hand: str = spec(
+        "", path=True, help="a scripted hand that moves the arm (malc record without a person): "
+        "a CSV of time (s) and joint positions (rad), a column per joint; empty: none",
+    )
+    hand_kp: list[float] = spec(
+        [100.0, 100.0], min=0.0, unit="N m/rad", per_joint=True,
+        help="the hand's grip: its stiffness towards the script's positions",
+    )
+    hand_kd: list[float] = spec(
+        [5.0, 5.0], min=0.0, unit="N m s/rad", per_joint=True,
+        help="the hand's grip: its damping towards the script's velocities",
+    )

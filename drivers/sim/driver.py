@@ -9,13 +9,15 @@ back, real time waits for the next deadline between writes. The arm starts at re
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.base import ArmDescription, Driver
+from drivers.base import ArmDescription, Driver, DriverCapabilities
 from drivers.errors import ConfigError, DriverFault
 from drivers.sim.config import SimConfig
+from drivers.sim.hand import read_hand_script
 from drivers.sim.physics import PyBulletArm
 
 
@@ -41,12 +43,21 @@ class SimDriver(Driver):
                     f"driver.sim.{key}: needs one entry per joint ({arm.joints}), "
                     f"got {len(getattr(self.settings, key))}"
                 )
+        if self.settings.hand:
+            # A script that is not one is bad input now, before the driver opens.
+            read_hand_script(Path(self.settings.hand).expanduser(), arm.joint_names)
         self.gui = gui
         self.arm: PyBulletArm | None = None
 
     @classmethod
     def from_settings(cls, settings: Any, arm: ArmDescription, *, gui: bool = False) -> SimDriver:
         return cls(arm, settings, gui=gui)
+
+    def capabilities(self) -> DriverCapabilities:
+        """Any gain and torque; and hand guiding: a simulated motor applies ``kp = 0`` and a
+        gravity feedforward as asked, and a hand (``driver.sim.hand``, or the mouse in
+        ``--gui``) moves the arm."""
+        return DriverCapabilities.unbounded(self.joints, f"driver {self.name}", hand_guiding=True)
 
     def reset_state(self, q: np.ndarray, qd: np.ndarray) -> None:
         """Put the simulated arm at ``q`` (rad), ``qd`` (rad/s) at once (tests, sim starts)."""

@@ -7,7 +7,8 @@ values), turns the plane of motion into a base orientation, and plays the MIT mo
 
 at every physics step (``substeps`` steps per control period), as real motors close that loop at
 their own inner rate. Optional plant differences: viscous and Coulomb joint friction, a point
-payload at the tip, Gaussian position-sensor noise.
+payload at the tip, Gaussian position-sensor noise. And a scripted hand that moves the arm
+(``drivers/sim/hand.py``), for ``malc record`` without a person.
 
 Frames (the packaged URDF's convention): joint axes along the base z axis, links along x, angles
 from the base x axis. In the vertical plane the base is turned so its y axis points up (gravity
@@ -33,6 +34,7 @@ import numpy as np
 from drivers.base import ArmDescription
 from drivers.errors import BadInput, ConfigError, DriverFault
 from drivers.sim.config import SimConfig
+from drivers.sim.hand import Hand, read_hand_script
 from drivers.urdf.pybullet_tools import (
     TIP_LINK,
     add_point_mass,
@@ -47,14 +49,17 @@ from drivers.urdf.pybullet_tools import (
 )
 
 
-def start_pose(arm: ArmDescription, sim: SimConfig) -> np.ndarray:
+def start_pose(arm: ArmDescription, sim: SimConfig, hand: Hand | None = None) -> np.ndarray:
     """Where the simulated arm starts: ``driver.sim.start``, else the task's start
-    (``arm.start``), else q = 0 moved inside the position limits: the first reset then begins
-    inside the limits (a Panda's fourth joint cannot be at 0)."""
+    (``arm.start``), else where the scripted hand first holds it, else q = 0 moved inside the
+    position limits: the first reset then begins inside the limits (a Panda's fourth joint
+    cannot be at 0)."""
     if sim.start:
         return np.array(sim.start, dtype=float)
     if arm.start:
         return np.array(arm.start, dtype=float)
+    if hand is not None:
+        return hand.q[0].copy()
     limits = arm.limits
     return np.clip(np.zeros(arm.joints), limits.position_min, limits.position_max)
 
@@ -137,10 +142,19 @@ class PyBulletArm:
         self._tau_hi = [float(x) for x in limit]
         self._tau_lo = [-x for x in self._tau_hi]
         self._viscous_list = [float(x) for x in sim.friction]
+        self._hand: Hand | None = None
+        if sim.hand:
+            for key in ("hand_kp", "hand_kd"):
+                if len(getattr(sim, key)) != arm.joints:
+                    raise ConfigError(f"driver.sim.{key}: needs one entry per joint "
+                                      f"({arm.joints}), got {len(getattr(sim, key))}")
+            t_hand, q_hand = read_hand_script(Path(sim.hand).expanduser(), arm.joint_names)
+            self._hand = Hand(t_hand, q_hand, sim.hand_kp, sim.hand_kd)
+        self._steps = 0  # physics steps since the arm was made: the hand's clock
         self._noise_std = float(sim.noise_rad)
         self._noise = np.zeros(n)
         self._rng = np.random.default_rng(sim.noise_seed)
-        self.reset_state(start_pose(arm, sim), np.zeros(n))
+        self.reset_state(start_pose(arm, sim, self._hand), np.zeros(n))
 
     def _setup(self, arm: ArmDescription, sim: SimConfig, urdf: Path, gui: bool) -> None:
         c = self._client
@@ -232,7 +246,13 @@ class PyBulletArm:
             pybullet.getJointStates, pybullet.setJointMotorControlArray, pybullet.stepSimulation
         )
         torque_control = pybullet.TORQUE_CONTROL
-        for _ in range(self.substeps if steps is None else steps):
+        count = self.substeps if steps is None else steps
+        hand = self._hand
+        if hand is not None:  # the script's target over this period (held, as a command is)
+            hand_q, hand_qd = hand.target(self._steps * self.physics_dt)
+            hand_kp, hand_kd = hand.kp, hand.kd
+        self._steps += count
+        for _ in range(count):
             for j in range(n):
                 q, qd = states[j][0], states[j][1]
                 tau = kp_[j] * (q_ref_[j] - q) + kd_[j] * (qd_ref_[j] - qd) + tau_ff_[j]
@@ -246,6 +266,8 @@ class PyBulletArm:
                     raise DriverFault(f"non-finite torque command on joint {j}")
                 motor[j] = tau
                 forces[j] = tau - viscous[j] * qd
+                if hand is not None:  # a person's pull, which the motor does not measure
+                    forces[j] += hand_kp[j] * (hand_q[j] - q) + hand_kd[j] * (hand_qd[j] - qd)
             # TORQUE_CONTROL holds for one physics step only: set it before each step.
             set_control(body, index, torque_control, forces=forces, physicsClientId=c)
             step(physicsClientId=c)

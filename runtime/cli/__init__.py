@@ -206,10 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Commands that declare their own arguments (the layout the CLI is moving to).
     from runtime.cli import export as export_command
+    from runtime.cli import record as record_command
     from runtime.cli import router as router_command
 
     router_command.add_parser(sub)
     export_command.add_parser(sub)
+    record_command.add_parser(sub)
 
     emulate = sub.add_parser(
         "emulate", help="emulate the arm's MIT motors on CAN buses, in a process of their own",
@@ -327,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures")
+PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures", "out")
 
 
 _interrupts: list[int] = []

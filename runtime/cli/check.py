@@ -67,6 +67,15 @@ def main(args: argparse.Namespace) -> int:
         "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
         "learning_map": check_arm(config, desired, learner, compare=args.compare),
     }
+    from runtime.paths.recorded import RecordedPath
+
+    if isinstance(desired, RecordedPath):
+        report["recording"] = {
+            "file": desired.source, "samples": desired.samples,
+            "sample_rate_hz": desired.sample_rate_hz,
+            "cutoff_hz": config.task.recorded.cutoff_hz,
+            "largest_change_deg": math.degrees(desired.change),
+        }
     converges = report["learning_map"]["converges"] is not False
     if args.json:
         print(orjson.dumps(report).decode())
@@ -87,6 +96,11 @@ def main(args: argparse.Namespace) -> int:
         f"law {config.learning.law}, model {config.model.kind}, "
         f"tolerance {config.learning.tolerance_deg:g} deg"
     )
+    if "recording" in report:
+        rec = report["recording"]
+        print(f"  recorded in {rec['file']}: {rec['samples']} samples at "
+              f"{rec['sample_rate_hz']:.4g} Hz, smoothed at {rec['cutoff_hz']:g} Hz (the "
+              f"smoothing moved a position by {rec['largest_change_deg']:.3g} deg at most)")
     print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
     print(row("peak velocity", demands["peak_velocity"], "rad/s"))
     print(row("peak torque (model)", demands["peak_torque"], "N m"))

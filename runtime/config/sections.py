@@ -235,13 +235,38 @@ class CartesianConfig:
 
 
 @dataclass(frozen=True)
-class TaskConfig:
-    """The desired path xD: ``paper`` (eq. 23 on every joint), ``waypoints`` (a ruckig path) or
-    ``cartesian`` (a tool path through inverse kinematics)."""
+class RecordedConfig:
+    """A demonstrated path: joint positions against time from a CSV or an MCAP file, resampled to
+    the loop's rate and smoothed (``runtime/paths/recorded.py``), at rest at both ends.
 
-    kind: Literal["paper", "waypoints", "cartesian"] = spec(
+    The smoothing is a zero-phase Butterworth low-pass (4th order, run forwards and backwards)
+    at ``cutoff_hz``: it keeps the motion and takes out what the feedforward must not follow
+    (sensor noise, a hand's tremor at 8-12 Hz, the corners of a sparse recording).
+    """
+
+    file: str = spec(
+        "", path=True, help="the recording: a .csv (a time column in s, then one column per "
+        "joint, rad, named by arm.joints) or an .mcap (joint states); a path relative to this file",
+    )
+    topic: str = spec(
+        "/joint_states", help="mcap: the topic of the joint states (foxglove.JointStates or "
+        "sensor_msgs/msg/JointState)",
+    )
+    cutoff_hz: float = spec(
+        5.0, min=0.0, exclusive_min=True, max=100.0, unit="Hz",
+        help="the smoothing's cut-off: the path keeps what moves slower than this",
+    )
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """The desired path xD: ``paper`` (eq. 23 on every joint), ``waypoints`` (a ruckig path),
+    ``cartesian`` (a tool path through inverse kinematics) or ``recorded`` (a demonstrated
+    path from a file)."""
+
+    kind: Literal["paper", "waypoints", "cartesian", "recorded"] = spec(
         "paper", help="paper: eq. 23, 0 to 47.7 deg on every joint; waypoints: "
-        "[task.waypoints]; cartesian: [task.cartesian]",
+        "[task.waypoints]; cartesian: [task.cartesian]; recorded: [task.recorded]",
     )
     duration: float = spec(
         1.0, min=0.0, exclusive_min=True, max=600.0, unit="s",
@@ -250,6 +275,7 @@ class TaskConfig:
     )
     waypoints: WaypointsConfig = field(default_factory=WaypointsConfig)
     cartesian: CartesianConfig = field(default_factory=CartesianConfig)
+    recorded: RecordedConfig = field(default_factory=RecordedConfig)
 
 
 @dataclass(frozen=True)
@@ -691,6 +717,13 @@ def validate(config: RunConfig) -> RunConfig:
             raise ConfigError("task.cartesian.tool_link: a link of the arm's URDF is needed")
         if cart.shape == "circle" and not any(cart.normal):
             raise ConfigError("task.cartesian.normal: must not be zero")
+    if config.task.kind == "recorded":
+        recorded = config.task.recorded
+        if not recorded.file:
+            raise ConfigError("task.recorded.file: a recording (.csv or .mcap) is needed")
+        if not recorded.cutoff_hz < config.loop.rate_hz / 2:
+            raise ConfigError(f"task.recorded.cutoff_hz: must be below the Nyquist rate "
+                              f"{config.loop.rate_hz / 2:g} Hz, got {recorded.cutoff_hz:g}")
     if not ROS_NAMESPACE.fullmatch(config.ros2.namespace):
         raise ConfigError(f"ros2.namespace: {config.ros2.namespace[:40]!r} is not a ROS namespace "
                           "(empty, or /name/name...: letters, digits and _, not starting with a "

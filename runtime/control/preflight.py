@@ -56,13 +56,23 @@ def check_task(config: RunConfig, desired: DesiredPath) -> dict:
             tick, joint = np.argwhere(bad)[0]
             raise TaskRefused(
                 f"task refused: {names[joint]} {what} {values[tick, joint]:.4g} {unit} at "
-                f"t = {t[tick]:.3f} s leaves the limit [{lo[joint]:g}, {hi[joint]:g}] {unit}"
+                f"t = {t[tick]:.3f} s{_in_recording(desired, int(tick))} leaves the limit "
+                f"[{lo[joint]:g}, {hi[joint]:g}] {unit}"
             )
     return {
         "peak_position": np.abs(desired.q).max(axis=0).tolist(),
         "peak_velocity": np.abs(desired.qd).max(axis=0).tolist(),
         "peak_torque": np.abs(tau).max(axis=0).tolist(),
     }
+
+
+def _in_recording(desired: DesiredPath, tick: int) -> str:
+    """Where a recorded path's tick is in its file, for a refusal's message."""
+    from runtime.paths.recorded import RecordedPath
+
+    if not isinstance(desired, RecordedPath):
+        return ""
+    return f" (t = {desired.recording_time(tick):.3f} s in {desired.source})"
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Desired paths: the paper's curve, ruckig waypoints and moves, Cartesian tool paths.
+"""Desired paths: the paper's curve, ruckig waypoints and moves, Cartesian tool paths, recordings.
 
 ``desired_path(config)`` is the configured task's path, whichever kind it is.
 """
@@ -25,6 +25,10 @@ def desired_path(config: RunConfig) -> DesiredPath:
         from runtime.paths.cartesian import cartesian_path
 
         return cartesian_path(config)
+    if task.kind == "recorded":
+        from runtime.paths.recorded import recorded_path
+
+        return recorded_path(config)
     from runtime.paths.motion import waypoint_path
 
     wp = task.waypoints

@@ -366,6 +366,8 @@ class Cia402Driver(Driver):
             reason="the drive cannot give it",
             control_delay_periods=1,
             law_at_drive=False,
+            # Cyclic synchronous torque with kp = kd = 0 is the feedforward alone.
+            hand_guiding=True,
         )
 
     # -- what the driver counted --------------------------------------------------------------
