@@ -300,15 +300,22 @@ class TrialSummary:
         "motor replies that did not arrive within the tick (mit-can)",
     )
     plan_source: str = _field(
-        {"type": "string", "enum": ["first", "learned", "kept", "rollback", "fallback"]},
+        {"type": "string",
+         "enum": ["first", "learned", "kept", "rollback", "fallback", "carried"]},
         "where the trial's plan came from: the learner's first plan, the update of trial "
         "plan_from_trial, kept (deadband), the best plan after worse trials (rollback) or in "
-        "place of a refused plan (fallback)",
+        "place of a refused plan (fallback), or the best plan of an earlier run, trial "
+        "plan_from_trial of run plan_from_run (carried)",
         required=False,
     )
     plan_from_trial: int | None = _field(
         {"type": ["integer", "null"]},
         "the trial the plan was learned from or taken from; null for the first plan",
+        required=False,
+    )
+    plan_from_run: str | None = _field(
+        {"type": ["string", "null"]},
+        "a carried plan's earlier run (its run_id); absent for the other sources",
         required=False,
     )
     saturated: bool = _field(

@@ -63,6 +63,7 @@ examples:
   malc run paper-example-2 --fast        the paper's own setting: 19 trials
   malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
   malc run --resume logs/<run_id>        continue a stopped or killed run
+  malc run my-arm.toml --plans-from logs start from what the newest run learned
 
 """ + EXIT_CODES
 
@@ -99,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="continue a logged run from its last complete trial")
     run.add_argument("--forever", action="store_true",
                      help="keep learning after convergence, until a signal or --trials")
+    run.add_argument("--plans-from", metavar="RUN",
+                     help="start each task from the best plan of an earlier run of the same "
+                     "arm and task: a run folder, or a folder of runs (its newest with every "
+                     "task); overrides learning.plans_from")
     run.add_argument("--no-status", action="store_true",
                      help="no Zenoh status (frees the status port, tcp/127.0.0.1:7447)")
     run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
@@ -329,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures", "out")
+PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures", "out",
+             "plans_from")
 
 
 _interrupts: list[int] = []

@@ -181,7 +181,8 @@ def _played(plan: Plan, ticks: int) -> Plan:
 
 
 def verify(trials: list[TrialLog], config: RunConfig,
-           interrupted: list[TrialLog] | None = None) -> Verification:
+           interrupted: list[TrialLog] | None = None,
+           run_json: dict | None = None) -> Verification:
     """Recompute every trial's plan from the logs and compare it bit for bit (played ticks).
 
     Each plan is decided as the run decided it (``runtime.learning.guard.LearningGuard``, replayed
@@ -189,7 +190,9 @@ def verify(trials: list[TrialLog], config: RunConfig,
     trial, or, where the run kept, rolled back or fell back, the plan it says it played; a
     trial summary's ``plan_source`` must agree. ``interrupted`` (trials kept after a kill and
     re-run under the same number) must have played the same plan as their re-run, up to where
-    they stopped.
+    they stopped. A run whose first plan was carried from an earlier run (``run_json``'s
+    ``plans_from``) must have played that run's logged plan: it is compared with the earlier
+    run's trial file where that is still there, and skipped (but learned on) where it is not.
     """
     from runtime.learning import RecordNotLearnable, make_learner
     from runtime.learning.guard import make_guard
@@ -209,13 +212,16 @@ def verify(trials: list[TrialLog], config: RunConfig,
     for log in trials:
         k = log.trial
         if decision is None and all(i in present for i in range(k)):
-            decision = guard.first()
+            decision, unchecked = _first_decision(guard, log, desired, run_json)
+            if unchecked:
+                result.skipped[k] = unchecked
         if decision is None:
             result.skipped[k] = "earlier trials are not in the log"
         elif decision.plan is not None:
             expected = decision.plan
             source = _described(decision)
-            result.checked.append(k)
+            if k not in result.skipped:
+                result.checked.append(k)
             logged_source = None if log.summary is None else log.summary.plan_source
             if logged_source is not ABSENT and logged_source is not None \
                     and logged_source != decision.source:
@@ -236,6 +242,26 @@ def verify(trials: list[TrialLog], config: RunConfig,
             except RecordNotLearnable:
                 pass
     return result
+
+
+def _first_decision(guard: Any, log: TrialLog, desired: Any,
+                    run_json: dict | None) -> tuple[Decision, str | None]:
+    """The run's first plan: the learner's, or the one carried from an earlier run, read from
+    that run's file; that file gone, the plan this run logged, not checked (and why, second)."""
+    from runtime.learning.guard import Decision
+    from runtime.logs.plans import PLAIN_TASK, carried_plan_of, reload_carried
+
+    plans_from = (run_json or {}).get("plans_from")
+    where = carried_plan_of(plans_from, PLAIN_TASK) if isinstance(plans_from, dict) else None
+    if where is None:
+        return guard.first(), None
+    assert isinstance(plans_from, dict)
+    run_id = str(plans_from.get("run_id", ""))
+    plan = reload_carried(plans_from, PLAIN_TASK, desired)
+    if plan is None:
+        return (Decision(log.record.plan, "carried", where[1], from_run=run_id),
+                f"its plan was carried from {where[0]}, which is no longer there")
+    return guard.carried(plan, run_id, where[1]), None
 
 
 LAW_VERSION = "0.2"
@@ -261,6 +287,7 @@ def _described(decision: Decision) -> str:
         "kept": f"trial {decision.from_trial}'s plan, kept (deadband)",
         "rollback": f"trial {decision.from_trial}'s plan (rollback)",
         "fallback": f"trial {decision.from_trial}'s plan (fallback for a refused plan)",
+        "carried": f"trial {decision.from_trial} of run {decision.from_run}'s plan (carried)",
     }[decision.source]
 
 
@@ -503,7 +530,7 @@ def main(args: argparse.Namespace) -> int:
     if args.verify:
         _same_law(document, "--verify", path)
         verification = verify(trials, _needs_config(config, "--verify", path),
-                              run.interrupted if run is not None else None)
+                              run.interrupted if run is not None else None, document)
     if args.drive:
         deviation = drive(trials, _needs_config(config, "--drive", path), args.drive)
         for row in rows:

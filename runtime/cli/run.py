@@ -37,10 +37,12 @@ from runtime.errors import (
 )
 from runtime.learning.guard import Decision
 from runtime.logs.folder import RunFolderLock
+from runtime.logs.plans import PLAIN_TASK
 from runtime.trial import ABSENT, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.base import Driver
+    from runtime.logs.plans import CarriedPlan
     from runtime.logs.reader import RunLog, TrialLog
     from runtime.trial import DesiredPath
 
@@ -330,7 +332,7 @@ def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) ->
         expected = sequencer._metadata(log.trial)
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
-            if key in ("trial", "run_id", "plan_source", "plan_from_trial") or (
+            if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run") or (
                 key not in log.metadata
             ):
                 continue
@@ -350,6 +352,79 @@ def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) ->
             )
 
 
+def carry(
+    args: argparse.Namespace, config: RunConfig, paths: dict[str, DesiredPath],
+    progress: Progress,
+) -> dict[str, CarriedPlan]:
+    """The plans this run's tasks start from, carried from an earlier run (``--plans-from``,
+    else ``learning.plans_from``; ``runtime.logs.plans``); empty: the learner's first plans."""
+    from runtime.logs.plans import carry_plans, newest_run, source_run
+
+    given = getattr(args, "plans_from", None)
+    flag = "--plans-from" if given else "learning.plans_from:"
+    where = given or config.learning.plans_from
+    if not where:
+        return {}
+    names = list(paths)
+    if where == "newest" and not given:
+        folder = Path(config.logs.dir).expanduser()
+        source = newest_run(folder, config.arm.name, names) if folder.is_dir() else None
+        if source is None:
+            progress.notice(f"learning.plans_from: no earlier run of arm {config.arm.name} in "
+                            f"{folder} with a complete trial of every task: starting from the "
+                            "first plans")
+            return {}
+    else:
+        source = source_run(Path(where).expanduser(), config.arm.name, names, flag)
+    carried = carry_plans(source, config, paths, flag)
+    for plan in carried.values():
+        progress.notice(
+            f"{'task ' + plan.task + ': ' if len(carried) > 1 else ''}starting from the plan of "
+            f"trial {plan.trial} of run {plan.run_id} ({plan.file}: max |e| "
+            f"{math.degrees(plan.error):.4g} deg)")
+    return carried
+
+
+def run_fields(
+    config: RunConfig, paths: dict[str, DesiredPath], carried: dict[str, CarriedPlan]
+) -> dict[str, Any]:
+    """What ``run.json`` says of the run's tasks: each one's plan basis and its hash
+    (``runtime.learning.basis``), and where the first plans came from (``plans_from``)."""
+    from runtime.learning.basis import basis_hash, plan_basis
+
+    tasks = {}
+    for name, desired in paths.items():
+        basis = plan_basis(config, desired)
+        tasks[name] = {"plan_basis": basis, "plan_hash": basis_hash(basis)}
+    fields: dict[str, Any] = {"tasks": tasks}
+    if carried:
+        first = next(iter(carried.values()))
+        fields["plans_from"] = {"run": str(first.run_dir.resolve()), "run_id": first.run_id,
+                                "tasks": {n: c.describe() for n, c in carried.items()}}
+    return fields
+
+
+def resumed_start(run_log: RunLog, guard: Any, desired: DesiredPath) -> Decision | None:
+    """A resumed run's first decision when it was not the learner's first plan: the carried
+    plan, read again from the earlier run's file (``plans_from`` in ``run.json``)."""
+    from runtime.logs.plans import carried_plan_of, reload_carried
+
+    plans_from = run_log.run_json.get("plans_from")
+    if not isinstance(plans_from, dict):
+        return None
+    where = carried_plan_of(plans_from, PLAIN_TASK)
+    if where is None:
+        return None
+    plan = reload_carried(plans_from, PLAIN_TASK, desired)
+    if plan is None:
+        if any(t.record.complete for t in run_log.trials):
+            return None  # a complete trial decides; the carried plan is not needed
+        raise LogFileError(f"{run_log.run_dir}: its first plan came from {where[0]}, which is "
+                           "no longer there, and no trial has completed: not resuming")
+    decision: Decision = guard.carried(plan, str(plans_from.get("run_id", "")), where[1])
+    return decision
+
+
 def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     progress = Progress(args.json, 0.0)
     resume = None
@@ -357,7 +432,9 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         raise BadInput(f"--trials: must be at least 1, got {args.trials}")
     if args.resume:
         given = [flag for flag, value in (("CONFIG", args.config), ("--driver", args.driver),
-                                          ("--logs", args.logs)) if value]
+                                          ("--logs", args.logs),
+                                          ("--plans-from", getattr(args, "plans_from", None)))
+                 if value]
         if given:
             raise BadInput(
                 f"--resume continues a run with its logged configuration and folder; "
@@ -424,15 +501,19 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         on_notice=progress.notice,
         guard=guard,
     )
+    carried: dict[str, CarriedPlan] = {}
     if resume is not None:
         check_resume(resume[0], sequencer, desired)
         # The next plan is decided as the run would have decided it (the guard's watch replayed
         # over the logged trials). It keeps the learner's own trial number (the first plan is
         # trial 0, which the mac law's first update depends on); the file index goes on from
         # ``first_trial``.
-        decision = guard.restore([(t.trial, t.record) for t in resume[0].trials])
+        start = resumed_start(resume[0], guard, desired)
+        decision = guard.restore([(t.trial, t.record) for t in resume[0].trials], start)
     else:
-        decision = guard.first()
+        carried = carry(args, config, {PLAIN_TASK: desired}, progress)
+        decision = guard.first() if PLAIN_TASK not in carried else guard.carried(
+            carried[PLAIN_TASK].plan, carried[PLAIN_TASK].run_id, carried[PLAIN_TASK].trial)
     if decision.plan is None:
         # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
         raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
@@ -474,6 +555,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                                   on_fault=lambda why: stop.set(why, fault=True))
                 driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
+        if logger is not None and resume is None:
+            logger.record_run_fields(run_fields(config, {PLAIN_TASK: desired}, carried))
         sequencer.logger = logger
         sequencer.status = status
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
@@ -519,6 +602,7 @@ def drive(
                     forever=args.forever,
                     plan_source=decision.source,
                     plan_from_trial=decision.from_trial,
+                    plan_from_run=decision.from_run,
                 )
             except (MalcError, OSError) as exc:
                 reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \

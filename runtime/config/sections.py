@@ -404,6 +404,11 @@ class LearningConfig:
         help="keep the plan while max |e| is within this fraction of the tolerance; 0: learn "
         "every trial",
     )
+    plans_from: str = spec(
+        "", help="start each task from the best plan of an earlier run of this arm and task: a "
+        "run folder, or a folder of runs (its newest with every task), relative to this file; "
+        "\"newest\": the newest under logs.dir, if any; empty: the first plans (--plans-from)",
+    )
 
     @property
     def tolerance(self) -> float:
@@ -1034,6 +1039,19 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
             inner[key_path[-1]] = str(full)
 
 
+def _resolve_plans_from(data: dict[str, Any], base: Path) -> None:
+    """``learning.plans_from``, a folder, relative to the config file's folder like the file
+    paths, but not required to exist yet (it is looked at when the run starts: a daemon's
+    folder of runs may not exist before its first run); ``newest`` names no folder."""
+    learning = data.get("learning")
+    value = learning.get("plans_from") if isinstance(learning, dict) else None
+    if not isinstance(value, str) or value in ("", "newest") or "\x00" in value:
+        return
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        learning["plans_from"] = os.path.normpath(base / path)  # type: ignore[index]
+
+
 def config_from_dict(
     data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True,
     base: Path | None = None,
@@ -1057,6 +1075,7 @@ def config_from_dict(
         data = copy.deepcopy(data)
         if base is not None:
             resolve_paths(data, base)
+            _resolve_plans_from(data, base)
         _expand_urdf_arm(data)
         _broadcast(data)
         rest = {k: v for k, v in data.items() if k != "driver"}

@@ -123,6 +123,7 @@ class Sequencer:
         # Where the plan being played came from (its trial summary says so).
         self.plan_source: PlanSource = "first"
         self.plan_from_trial: int | None = None
+        self.plan_from_run: str | None = None  # a carried plan's earlier run
 
     @property
     def loop(self) -> Loop:
@@ -199,6 +200,7 @@ class Sequencer:
             "run_id": self.run_id,
             "plan_source": self.plan_source,
             "plan_from_trial": repr(self.plan_from_trial),
+            **({} if self.plan_from_run is None else {"plan_from_run": self.plan_from_run}),
         }
 
     def _learning_fields(self, record: Record) -> dict:
@@ -211,6 +213,7 @@ class Sequencer:
         return {
             "plan_source": self.plan_source,
             "plan_from_trial": self.plan_from_trial,
+            **({} if self.plan_from_run is None else {"plan_from_run": self.plan_from_run}),
             "saturated": any(saturated),
             "saturated_ticks": saturated,
             "peak_feedforward": np.abs(plan.tau_ff).max(axis=0).tolist(),
@@ -277,16 +280,19 @@ class Sequencer:
         forever: bool = False,
         plan_source: PlanSource = "first",
         plan_from_trial: int | None = None,
+        plan_from_run: str | None = None,
     ) -> RunResult:
         """Play trials from ``plan`` until converged, the trial budget, an abort or a signal.
 
         ``forever`` keeps learning after convergence, until a signal, an abort or, when
-        ``trials_requested``, ``max_trials``. ``plan_source`` and ``plan_from_trial`` say where
-        ``plan`` came from (a resumed run's next plan need not be its learner's first). Every
+        ``trials_requested``, ``max_trials``. ``plan_source``, ``plan_from_trial`` and
+        ``plan_from_run`` say where ``plan`` came from (a resumed run's next plan need not be its
+        learner's first; a carried plan is an earlier run's). Every
         run ends through ``brake_and_hold`` (module docstring), also when an exception leaves
         it, so the caller disables motors that are at rest.
         """
         self.plan_source, self.plan_from_trial = plan_source, plan_from_trial
+        self.plan_from_run = plan_from_run
         try:
             return self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
         finally:
@@ -351,6 +357,7 @@ class Sequencer:
                 return RunResult(EXIT_SAFETY, played, converged, summaries, reason)
             plan = decision.plan
             self.plan_source, self.plan_from_trial = decision.source, decision.from_trial
+            self.plan_from_run = decision.from_run
             trial += 1
         code = EXIT_OK if trials_requested else EXIT_NOT_CONVERGED
         self._publish("stopped", summaries[-1] if summaries else None)

@@ -41,10 +41,11 @@ WORSE_FACTOR = 2.0
 the tolerance): a margin over the trial-to-trial spread of a converged run, which the start state
 sets (within ``reset.settle_deg``)."""
 
-PlanSource = Literal["first", "learned", "kept", "rollback", "fallback"]
+PlanSource = Literal["first", "learned", "kept", "rollback", "fallback", "carried"]
 """Where a trial's plan came from: the learner's first plan, the update of a played trial, the
-same plan kept (deadband), the best plan after a run of worse trials (rollback), or the best plan
-in place of a refused one (fallback)."""
+same plan kept (deadband), the best plan after a run of worse trials (rollback), the best plan
+in place of a refused one (fallback), or the best plan of an earlier run, carried over
+(``malc run --plans-from``, ``runtime.logs.plans``)."""
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,7 @@ class Decision:
     violation: PlanViolation | None = None
     event: str | None = None
     reason: str | None = None
+    from_run: str | None = None  # a carried plan's run (its run_id); ``from_trial`` is its trial
 
 
 class LearningWatch:
@@ -249,6 +251,15 @@ class LearningGuard:
             return Decision(None, "first", None, violation, "stop", str(violation))
         return Decision(plan, "first", None)
 
+    def carried(self, plan: Plan, from_run: str, from_trial: int) -> Decision:
+        """The first trial's plan taken from an earlier run (trial ``from_trial`` of run
+        ``from_run``), checked like every other: refused, the run stops before anything moves."""
+        violation = self.bounds.check(plan, 0)
+        if violation is not None:
+            return Decision(None, "carried", from_trial, violation, "stop", str(violation),
+                            from_run=from_run)
+        return Decision(plan, "carried", from_trial, from_run=from_run)
+
     def observe(self, trial: int, record: Record) -> None:
         """Take a played trial into the watch (only complete ones count)."""
         if record.complete:
@@ -279,16 +290,20 @@ class LearningGuard:
             )
         return Decision(None, "learned", trial, violation, "stop", str(violation))
 
-    def restore(self, trials: Sequence[tuple[int, Record]]) -> Decision:
+    def restore(
+        self, trials: Sequence[tuple[int, Record]], start: Decision | None = None
+    ) -> Decision:
         """The next plan of a run whose trials so far are ``trials`` (index, record), in order.
 
         Replays the watch over them as the run saw them (a rollback decided after a trial reset
-        its count of worse trials then, so it does here); the last complete trial decides. Used
-        by ``malc run --resume``.
+        its count of worse trials then, so it does here); the last complete trial decides.
+        ``start`` is the run's first decision when it was not the learner's first plan (a plan
+        carried from an earlier run): it stands while no trial has completed. Used by ``malc
+        run --resume``.
         """
         complete = [(trial, record) for trial, record in trials if record.complete]
         if not complete:
-            return self.first()
+            return start if start is not None else self.first()
         for trial, record in complete[:-1]:
             self.observe(trial, record)
             if self.watch.rollback_due:

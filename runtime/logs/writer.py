@@ -314,6 +314,14 @@ class RunLogger:
             return f"{path}: cannot record the {key[:-1]} ({why}): {entry.get('reason') or ''}"
         return None
 
+    def record_run_fields(self, fields: dict[str, Any]) -> None:
+        """Set top-level fields of ``run.json``: what the run's tasks depend on (``tasks``) and
+        where their first plans came from (``plans_from``), written before the first trial."""
+        path = self.run_dir / RUN_JSON
+        document = orjson.loads(read_regular(path, RUN_JSON_LIMIT))
+        document.update(fields)
+        self._replace_run_json(document)
+
     def record_learning_event(self, event: dict[str, Any]) -> None:
         """Add a learning event (a rollback to the best plan, a refused plan and what replaced
         it) to ``run.json``'s ``learning_events`` list, with the time."""
