@@ -241,6 +241,17 @@ class TrialSummary:
         {"type": "integer", "minimum": 0},
         "trial index, 0 for the trial under the first plan (u_0)",
     )
+    task: str = _field(
+        {"type": "string"},
+        "the task the trial played: a name of the configuration's cycle, \"task\" for a plain "
+        "[task]; absent in files of malc 0.2",
+        required=False,
+    )
+    task_trial: int = _field(
+        {"type": "integer", "minimum": 0},
+        "the trial's index among its task's own trials (in a cycle of one, trial)",
+        required=False,
+    )
     law: str = _field(
         {"type": "string"},
         "learning law: mac, arimoto-d or arimoto-pd",

@@ -3,13 +3,15 @@
 
 PATH is a run folder (``run.json`` and ``trial-NNNN.mcap`` files), one trial file, or a folder of
 runs such as ``logs`` (then the run written last is replayed, and stderr says which). By default
-a table of the trials: position error per joint (degrees), converged, aborted and why, overruns,
-loop lateness. Unfinished ``.part`` files (a killed run) are read up to their last complete chunk
-and marked as recovered.
+a table of the trials (a table per task for a cycle of tasks): position error per joint
+(degrees), converged, aborted and why, overruns, loop lateness. Unfinished ``.part`` files (a
+killed run) are read up to their last complete chunk and marked as recovered.
 
-- ``--verify`` recomputes every learning update from the logs: trial 0's plan must be the
-  learner's first plan, and trial k's plan the update of the last complete trial before it, bit
-  for bit on every tick played. Exit 1 naming the first trial, field and tick that differ.
+- ``--verify`` recomputes every learning update from the logs, each task's with its own learner:
+  a task's first trial's plan must be the learner's first plan (or the plan carried from an
+  earlier run), and each later trial's plan the update of the last complete trial of the same
+  task before it, bit for bit on every tick played. Exit 1 naming the first trial, field and
+  tick that differ.
 - ``--drive DRIVER`` plays each logged plan through the driver in lockstep from the logged start
   state and reports how far the new trajectory is from the logged one (degrees).
 - ``--plots DIR`` writes PNG figures; ``--publish`` republishes the run's status over Zenoh.
@@ -108,7 +110,8 @@ def load(path: Path) -> tuple[RunLog | None, list[TrialLog], dict | None, RunCon
 
 
 def summary_for(trial: TrialLog, config: RunConfig | None, run_id: str) -> dict[str, Any]:
-    """The logged ``malc.TrialSummary``, or one computed from the record for a recovered file."""
+    """The logged ``malc.TrialSummary``, or one computed from the record for a recovered file
+    (its task from its metadata)."""
     if trial.summary is not None:
         return trial.summary.to_dict()
     tolerance = config.learning.tolerance if config is not None else float(
@@ -194,6 +197,7 @@ def verify(trials: list[TrialLog], config: RunConfig,
     ``plans_from``) must have played that run's logged plan: it is compared with the earlier
     run's trial file where that is still there, and skipped (but learned on) where it is not.
     """
+    from runtime.control.cycle import Cycle
     from runtime.learning import RecordNotLearnable, make_learner
     from runtime.learning.guard import make_guard
     from runtime.paths import desired_path
@@ -201,18 +205,28 @@ def verify(trials: list[TrialLog], config: RunConfig,
     result = Verification()
     if not trials:
         return result
-    # The learner is built as ``malc run`` builds it, from the configured task: a logged
-    # desired path is only complete for the ticks its trial played.
-    desired = desired_path(config)
-    guard = make_guard(config, make_learner(config, desired), desired, config.arm.joints)
+    # Each task is learned on its own (``runtime.control.cycle``): its own learner and guard,
+    # built as ``malc run`` builds them, from the configured task (a logged desired path is
+    # only complete for the ticks its trial played), replayed over its own trials.
+    cycle = Cycle(config.cycle_order)
+    guards, paths = {}, {}
+    for name in config.task_names:
+        task = config.task_config(name)
+        paths[name] = desired_path(task)
+        guards[name] = make_guard(task, make_learner(task, paths[name]), paths[name],
+                                  config.arm.joints)
     present = {t.trial for t in trials}
-    # The plan the next trial must have (the sequencer and ``--resume`` never learn from an
-    # aborted or incomplete trial).
-    decision = None
+    # The plan each task's next trial must have (the sequencer and ``--resume`` never learn
+    # from an aborted or incomplete trial).
+    decisions: dict[str, Decision | None] = dict.fromkeys(guards)
     for log in trials:
         k = log.trial
-        if decision is None and all(i in present for i in range(k)):
-            decision, unchecked = _first_decision(guard, log, desired, run_json)
+        name = log.task if log.task in guards else cycle.task_of(k)
+        guard, desired = guards[name], paths[name]
+        decision = decisions[name]
+        if decision is None and all(i in present for i in range(k)
+                                    if cycle.task_of(i) == name):
+            decision, unchecked = _first_decision(guard, log, desired, run_json, name)
             if unchecked:
                 result.skipped[k] = unchecked
         if decision is None:
@@ -238,26 +252,27 @@ def verify(trials: list[TrialLog], config: RunConfig,
         if decision is not None and log.record.complete:
             guard.observe(k, log.record)
             try:
-                decision = guard.decide(k, log.record)
+                decision = guard.decide(k, log.record, cycle.next_trial_of(k))
             except RecordNotLearnable:
                 pass
+        decisions[name] = decision
     return result
 
 
-def _first_decision(guard: Any, log: TrialLog, desired: Any,
-                    run_json: dict | None) -> tuple[Decision, str | None]:
-    """The run's first plan: the learner's, or the one carried from an earlier run, read from
+def _first_decision(guard: Any, log: TrialLog, desired: Any, run_json: dict | None,
+                    task: str) -> tuple[Decision, str | None]:
+    """A task's first plan: the learner's, or the one carried from an earlier run, read from
     that run's file; that file gone, the plan this run logged, not checked (and why, second)."""
     from runtime.learning.guard import Decision
-    from runtime.logs.plans import PLAIN_TASK, carried_plan_of, reload_carried
+    from runtime.logs.plans import carried_plan_of, reload_carried
 
     plans_from = (run_json or {}).get("plans_from")
-    where = carried_plan_of(plans_from, PLAIN_TASK) if isinstance(plans_from, dict) else None
+    where = carried_plan_of(plans_from, task) if isinstance(plans_from, dict) else None
     if where is None:
         return guard.first(), None
     assert isinstance(plans_from, dict)
     run_id = str(plans_from.get("run_id", ""))
-    plan = reload_carried(plans_from, PLAIN_TASK, desired)
+    plan = reload_carried(plans_from, task, desired)
     if plan is None:
         return (Decision(log.record.plan, "carried", where[1], from_run=run_id),
                 f"its plan was carried from {where[0]}, which is no longer there")
@@ -523,8 +538,9 @@ def main(args: argparse.Namespace) -> int:
     rows = []
     for log in trials:
         row = summary_for(log, config, run_id)
-        row.update(file=str(log.path), recovered=log.recovered)
+        row.update(task=log.task, file=str(log.path), recovered=log.recovered)
         rows.append(row)
+    tasks = list(dict.fromkeys(row["task"] for row in rows))
 
     verification = None
     if args.verify:
@@ -569,14 +585,21 @@ def main(args: argparse.Namespace) -> int:
         final["exit_code"] = exit_code
         print(orjson.dumps(final).decode())
     else:
-        print(f"run {run_id}: {len(rows)} trial(s) in {path}")
+        of = f" of {len(tasks)} tasks ({', '.join(tasks)})" if len(tasks) > 1 else ""
+        print(f"run {run_id}: {len(rows)} trial(s){of} in {path}")
         for r in recovered:
             print(f"note: {Path(r['file']).name} was never finished (killed run); "
                   f"recovered {r['ticks']} ticks from its complete chunks")
         for kept in run.interrupted if run is not None else []:
             print(f"note: {kept.path.name} holds the {kept.record.ticks_done} ticks of trial "
                   f"{kept.trial} recovered after a kill; the run resumed and re-ran it")
-        print(format_table(rows, joint_names, realtime=realtime))
+        if len(tasks) > 1:  # a cycle: each task's trials in a table of its own
+            for name in tasks:
+                own = [r for r in rows if r["task"] == name]
+                print(f"task {name}: {len(own)} trial(s)")
+                print(format_table(own, joint_names, realtime=realtime))
+        else:
+            print(format_table(rows, joint_names, realtime=realtime))
         if verification is not None:
             if verification.ok:
                 print(f"verify: ok, {len(verification.checked)} plan(s) recomputed bit for bit"

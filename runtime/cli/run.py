@@ -23,6 +23,7 @@ import orjson
 
 from drivers import get_driver
 from runtime.config import RunConfig, load_config
+from runtime.control.cycle import TaskRun
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
 from runtime.control.preflight import TaskRefused, preflight
@@ -37,7 +38,6 @@ from runtime.errors import (
 )
 from runtime.learning.guard import Decision
 from runtime.logs.folder import RunFolderLock
-from runtime.logs.plans import PLAIN_TASK
 from runtime.trial import ABSENT, TrialSummary
 
 if TYPE_CHECKING:
@@ -141,6 +141,7 @@ class Progress:
         self.stop: StopFlag | None = None
         self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
         self.trials = 0  # trials reported so far
+        self.cycle = False  # a cycle of several tasks: each trial's line names its task
         self.fault_told = False
         self._overruns_explained = False
 
@@ -187,13 +188,15 @@ class Progress:
         self.period_ms = 1e3 / config.loop.rate_hz
         self.overrun_budget = config.loop.overrun_budget
         self.tolerance_deg = config.learning.tolerance_deg
+        self.cycle = len(config.task_names) > 1
         clock = "real time" if self.realtime else "lockstep (no waiting)"
         status = ", ".join(config.status.listen or config.status.connect
                            ) if config.status.enabled else "off"
         resumed = f", resuming at trial {first_trial}" if first_trial else ""
+        cycle = f", cycle of {', '.join(config.cycle_order)}" if self.cycle else ""
         self._say(
             f"malc run {run_id}{resumed}: arm {config.arm.name} "
-            f"({len(self.joint_names)} joints: {', '.join(self.joint_names)}), "
+            f"({len(self.joint_names)} joints: {', '.join(self.joint_names)}){cycle}, "
             f"driver {config.driver.name}{f' on {bus}' if bus else ''}, {clock} at "
             f"{config.loop.rate_hz:g} Hz, "
             f"law {config.learning.law}, tolerance {self.tolerance_deg:g} deg; "
@@ -211,6 +214,9 @@ class Progress:
             for name, e in zip(names, summary.max_error, strict=True)
         )
         line = f"trial {summary.trial:3d}  max |e| deg: {errors}"
+        if self.cycle:  # the task and its own trial's index: each task converges on its own
+            line = (f"trial {summary.trial:3d}  {summary.task} {summary.task_trial}  "
+                    f"max |e| deg: {errors}")
         line += f"  (tolerance {self.tolerance_deg:g})"
         if summary.tool_error_mm not in (None, ABSENT):
             line += f"  tool path error {summary.tool_error_mm:.3f} mm"
@@ -322,19 +328,19 @@ def lock_and_resume(
     return run_log, next_trial, last
 
 
-def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) -> None:
-    """``run.json`` must describe the trials already logged: same learning parameters, joints
-    and ticks, so a resumed run learns on as the run did (not under defaults or an edited
-    configuration)."""
+def check_resume(run_log: RunLog, sequencer: Sequencer) -> None:
+    """``run.json`` must describe the trials already logged: same learning parameters, joints,
+    task (the cycle's at the trial's index) and ticks, so a resumed run learns on as the run
+    did (not under defaults or an edited configuration)."""
     config = sequencer.config
     source = f"{run_log.run_dir}/run.json"
     for log in [*run_log.trials, *run_log.interrupted]:
         expected = sequencer._metadata(log.trial)
+        desired = sequencer.tasks[expected["task"]].desired
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
-            if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run") or (
-                key not in log.metadata
-            ):
+            if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run",
+                       "task_trial") or key not in log.metadata:
                 continue
             if log.metadata[key] != value:
                 raise LogFileError(
@@ -347,6 +353,9 @@ def check_resume(run_log: RunLog, sequencer: Sequencer, desired: DesiredPath) ->
         ticks = log.layout.get("ticks")
         if ticks is not None and int(ticks) != desired.ticks:
             raise LogFileError(
+                f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
+                f"{desired.ticks} by run.json's task {expected['task']}"
+                if len(sequencer.tasks) > 1 else
                 f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
                 f"{desired.ticks} by run.json's task"
             )
@@ -404,25 +413,37 @@ def run_fields(
     return fields
 
 
-def resumed_start(run_log: RunLog, guard: Any, desired: DesiredPath) -> Decision | None:
-    """A resumed run's first decision when it was not the learner's first plan: the carried
-    plan, read again from the earlier run's file (``plans_from`` in ``run.json``)."""
+def resumed_decisions(
+    run_log: RunLog, sequencer: Sequencer, first_trial: int
+) -> dict[str, Decision]:
+    """Each task's next plan, decided as the run would have decided it: its guard's watch
+    replayed over its own logged trials (``LearningGuard.restore``). A plan keeps its learner's
+    own trial number (the first plan is trial 0, which the mac law's first update depends on);
+    the file index goes on from ``first_trial``. A task whose first plan was carried from an
+    earlier run and that has no complete trial yet reads that plan again from there."""
     from runtime.logs.plans import carried_plan_of, reload_carried
 
     plans_from = run_log.run_json.get("plans_from")
-    if not isinstance(plans_from, dict):
-        return None
-    where = carried_plan_of(plans_from, PLAIN_TASK)
-    if where is None:
-        return None
-    plan = reload_carried(plans_from, PLAIN_TASK, desired)
-    if plan is None:
-        if any(t.record.complete for t in run_log.trials):
-            return None  # a complete trial decides; the carried plan is not needed
-        raise LogFileError(f"{run_log.run_dir}: its first plan came from {where[0]}, which is "
-                           "no longer there, and no trial has completed: not resuming")
-    decision: Decision = guard.carried(plan, str(plans_from.get("run_id", "")), where[1])
-    return decision
+    decisions = {}
+    cycle = sequencer.cycle
+    for name, task in sequencer.tasks.items():
+        trials = [(t.trial, t.record) for t in run_log.trials if t.task == name]
+        start = None
+        where = carried_plan_of(plans_from, name) if isinstance(plans_from, dict) else None
+        if where is not None and not any(record.complete for _, record in trials):
+            assert isinstance(plans_from, dict)
+            plan = reload_carried(plans_from, name, task.desired)
+            if plan is None:
+                raise LogFileError(f"{run_log.run_dir}: task {name}'s first plan came from "
+                                   f"{where[0]}, which is no longer there, and no trial of it "
+                                   "has completed: not resuming")
+            start = task.guard.carried(plan, str(plans_from.get("run_id", "")), where[1])
+        # The plan is for the task's next trial from here on.
+        upcoming = next(k for k in range(first_trial, first_trial + len(cycle) + 1)
+                        if cycle.task_of(k) == name)
+        decisions[name] = task.guard.restore(trials, start,
+                                             upcoming if len(sequencer.tasks) > 1 else None)
+    return decisions
 
 
 def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
@@ -454,8 +475,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     progress.tolerance_deg = math.degrees(config.learning.tolerance)
 
     checked = preflight(config, gui=getattr(args, "gui", False))
-    desired, learner, guard, driver = (checked.desired, checked.learner, checked.guard,
-                                       checked.driver)
+    driver = checked.driver
+    paths = {name: task.desired for name, task in checked.tasks.items()}
     if config.logs.can_frames != "off":
         if not hasattr(driver, "frame_log"):
             raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
@@ -493,30 +514,29 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     sequencer = Sequencer(
         config,
         driver,
-        learner,
-        desired,
         loop=loop,
         run_id=run_id,
         on_trial=progress.trial,
         on_notice=progress.notice,
-        guard=guard,
+        tasks=[TaskRun(name, task.config, task.desired, task.learner, task.guard)
+               for name, task in checked.tasks.items()],
     )
     carried: dict[str, CarriedPlan] = {}
     if resume is not None:
-        check_resume(resume[0], sequencer, desired)
-        # The next plan is decided as the run would have decided it (the guard's watch replayed
-        # over the logged trials). It keeps the learner's own trial number (the first plan is
-        # trial 0, which the mac law's first update depends on); the file index goes on from
-        # ``first_trial``.
-        start = resumed_start(resume[0], guard, desired)
-        decision = guard.restore([(t.trial, t.record) for t in resume[0].trials], start)
+        check_resume(resume[0], sequencer)
+        decisions = resumed_decisions(resume[0], sequencer, first_trial)
     else:
-        carried = carry(args, config, {PLAIN_TASK: desired}, progress)
-        decision = guard.first() if PLAIN_TASK not in carried else guard.carried(
-            carried[PLAIN_TASK].plan, carried[PLAIN_TASK].run_id, carried[PLAIN_TASK].trial)
-    if decision.plan is None:
-        # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
-        raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
+        carried = carry(args, config, paths, progress)
+        decisions = {
+            name: task.guard.first() if name not in carried else task.guard.carried(
+                carried[name].plan, carried[name].run_id, carried[name].trial)
+            for name, task in sequencer.tasks.items()}
+    for name, decision in decisions.items():
+        if decision.plan is None:
+            # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
+            where = f"task {name}: " if len(decisions) > 1 else ""
+            raise TaskRefused(f"{where}plan refused before anything moved: {decision.reason}")
+        sequencer.tasks[name].take(decision)
 
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
     logger = None
@@ -556,12 +576,12 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                 driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
         if logger is not None and resume is None:
-            logger.record_run_fields(run_fields(config, {PLAIN_TASK: desired}, carried))
+            logger.record_run_fields(run_fields(config, paths, carried))
         sequencer.logger = logger
         sequencer.status = status
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
                        bus=getattr(driver, "bus_name", ""))
-        result = drive(driver, sequencer, decision, first_trial, args, progress)
+        result = drive(driver, sequencer, None, first_trial, args, progress)
     finally:
         for part in (logger, status):
             if part is not None:
@@ -578,10 +598,12 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
 
 
 def drive(
-    driver: Driver, sequencer: Sequencer, decision: Decision, first_trial: int,
+    driver: Driver, sequencer: Sequencer, decision: Decision | None, first_trial: int,
     args: argparse.Namespace, progress: Progress,
 ) -> RunResult:
     """Enable the driver, run the sequencer, disable: the part of a run where the arm moves.
+
+    ``decision`` is the first trial's plan; None: every task's is its ``TaskRun``'s already.
 
     The sequencer brakes the arm to rest on every path out of ``run``, exceptions included;
     an error that leaves it is then a fault (exit 3), said at once.
@@ -593,16 +615,14 @@ def drive(
             check_lockstep_buses(sequencer.config, driver)
             driver.enable()
             try:
-                assert decision.plan is not None
+                if decision is not None:
+                    assert decision.plan is not None
+                    sequencer.tasks[sequencer.cycle.task_of(first_trial)].take(decision)
                 result = sequencer.run(
-                    decision.plan,
                     first_trial=first_trial,
                     max_trials=args.trials,
                     trials_requested=args.trials is not None,
                     forever=args.forever,
-                    plan_source=decision.source,
-                    plan_from_trial=decision.from_trial,
-                    plan_from_run=decision.from_run,
                 )
             except (MalcError, OSError) as exc:
                 reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \

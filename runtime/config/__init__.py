@@ -6,6 +6,7 @@ tools every section (a driver's too) is declared with.
 
 from runtime.config.sections import ARM_NAME as ARM_NAME  # noqa: F401
 from runtime.config.sections import PER_JOINT as PER_JOINT
+from runtime.config.sections import PLAIN_TASK as PLAIN_TASK
 from runtime.config.sections import ROS_NAME as ROS_NAME
 from runtime.config.sections import ROS_NAMESPACE as ROS_NAMESPACE
 from runtime.config.sections import TEMPLATE_HEADER as TEMPLATE_HEADER

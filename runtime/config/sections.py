@@ -543,11 +543,20 @@ class Ros2Config:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """A whole run: the arm, its driver, the task, the loop, the model and the learning law."""
+    """A whole run: the arm, its driver, the task (or a cycle of tasks), the loop, the model and
+    the learning law."""
 
     arm: ArmConfig = field(default_factory=ArmConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    cycle: list[str] = spec(
+        [], help="the order the tasks of [tasks.<name>] play in, repeated; empty: the order "
+        "they are written in (a plain [task] is a cycle of one)",
+    )
+    tasks: dict[str, TaskConfig] = spec(
+        {}, help="a cycle's tasks by name, [tasks.<name>] tables each what [task] is; empty: the "
+        "one [task]",
+    )
     loop: LoopConfig = field(default_factory=LoopConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
@@ -566,6 +575,28 @@ class RunConfig:
     def period(self) -> float:
         """Control period in seconds."""
         return 1.0 / self.loop.rate_hz
+
+    @property
+    def cycle_order(self) -> list[str]:
+        """The tasks' names in the order they play, repeated run after run: the ``cycle``; for
+        a plain ``[task]``, ``[PLAIN_TASK]``. Trial ``k`` plays ``cycle_order[k % len]``."""
+        return list(self.cycle) if self.tasks else [PLAIN_TASK]
+
+    @property
+    def task_names(self) -> list[str]:
+        """Each task's name once, in the cycle's order of first appearance."""
+        return list(dict.fromkeys(self.cycle_order))
+
+    def task_config(self, name: str) -> RunConfig:
+        """This configuration with task ``name`` as its ``[task]`` and no cycle: what everything
+        that works on one task (its path, its learner, its checks) takes."""
+        if not self.tasks:
+            if name != PLAIN_TASK:
+                raise ConfigError(f"task {name!r}: the configuration has one task, {PLAIN_TASK!r}")
+            return self
+        if name not in self.tasks:
+            raise ConfigError(f"task {name!r}: not one of the cycle's ({', '.join(self.tasks)})")
+        return dataclasses.replace(self, task=self.tasks[name], cycle=[], tasks={})
 
     def replace(self, **changes: Any) -> RunConfig:
         """A validated copy with dotted keys changed: ``replace(**{"loop.clock": "lockstep"})``.
@@ -589,13 +620,18 @@ class RunConfig:
         return config_from_dict(data, source=source, prefix=False)
 
     def to_dict(self) -> dict[str, Any]:
-        """The configuration as a TOML document (what ``config_from_dict`` reads back)."""
-        data = {
+        """The configuration as a TOML document (what ``config_from_dict`` reads back): a
+        cycle's tasks under ``tasks`` (and no ``task``), or the one ``task``."""
+        data: dict[str, Any] = {
             f.name: dataclasses.asdict(getattr(self, f.name))
             for f in dataclasses.fields(self)
-            if f.name not in ("driver", "source")
+            if f.name not in ("driver", "source", "cycle", "tasks")
         }
         data["driver"] = self.driver.to_dict()
+        if self.tasks:
+            del data["task"]
+            data["cycle"] = list(self.cycle)
+            data["tasks"] = {name: dataclasses.asdict(task) for name, task in self.tasks.items()}
         return {"arm": data.pop("arm"), "driver": data.pop("driver"), **data}
 
     def to_toml(self) -> str:
@@ -604,8 +640,18 @@ class RunConfig:
         ``config_from_dict(tomllib.loads(text))`` gives this configuration back.
         """
         defaults = RunConfig()
-        body = to_toml(self, per_joint=PER_JOINT, defaults=defaults, exclude=("source", "driver"))
-        return TEMPLATE_HEADER.format(source=self.source) + body + "\n\n" + self._driver_toml()
+        exclude = ("source", "driver", "cycle", "tasks") + (("task",) if self.tasks else ())
+        body = to_toml(self, per_joint=PER_JOINT, defaults=defaults, exclude=exclude)
+        head = TEMPLATE_HEADER.format(source=self.source)
+        if self.tasks:  # a key of the document's root: before every table
+            cycle = next(f for f in dataclasses.fields(self) if f.name == "cycle")
+            head += f"# {describe(cycle, list[str])}\ncycle = {toml_value(self.cycle)}\n\n"
+            per_joint = {f"tasks.{name}.waypoints": PER_JOINT["task.waypoints"]
+                         for name in self.tasks}
+            body += "".join("\n\n" + to_toml(task, f"tasks.{name}", per_joint=per_joint,
+                                               defaults=TaskConfig())
+                            for name, task in self.tasks.items())
+        return head + body + "\n\n" + self._driver_toml()
 
     def _driver_toml(self) -> str:
         """``[driver]``: the name, the driver's own table documented by its settings type, the
@@ -658,6 +704,8 @@ TEMPLATE_HEADER = """\
 """
 
 ARM_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+PLAIN_TASK = "task"
+"""The name of a configuration's one ``[task]`` (a cycle of one), as files and status name it."""
 # ROS 2 names (design article "Topic and Service name mapping"): tokens of letters, digits and
 # underscores, none starting with a digit, no "__".
 ROS_NAME = re.compile(r"(?!.*__)[A-Za-z_][A-Za-z0-9_]{0,254}")
@@ -703,32 +751,10 @@ def validate(config: RunConfig) -> RunConfig:
     for j in range(n):
         if not limits.position_min[j] < limits.position_max[j]:
             raise ConfigError(f"arm.limits.position_min[{j}]: must be below position_max[{j}]")
-    if config.task.kind == "waypoints":
-        for i, point in enumerate(config.task.waypoints.points):
-            if len(point) != n:
-                raise ConfigError(
-                    f"task.waypoints.points[{i}]: needs one entry per joint ({n}), "
-                    f"got {len(point)}"
-                )
-        if len(config.task.waypoints.points) < 2:
-            raise ConfigError("task.waypoints.points: at least two waypoints are needed")
-    if config.task.kind == "cartesian":
-        cart = config.task.cartesian
-        if len(cart.start) != n:
-            raise ConfigError(
-                f"task.cartesian.start: needs one entry per joint ({n}), got {len(cart.start)}"
-            )
-        if not cart.tool_link:
-            raise ConfigError("task.cartesian.tool_link: a link of the arm's URDF is needed")
-        if cart.shape == "circle" and not any(cart.normal):
-            raise ConfigError("task.cartesian.normal: must not be zero")
-    if config.task.kind == "recorded":
-        recorded = config.task.recorded
-        if not recorded.file:
-            raise ConfigError("task.recorded.file: a recording (.csv or .mcap) is needed")
-        if not recorded.cutoff_hz < config.loop.rate_hz / 2:
-            raise ConfigError(f"task.recorded.cutoff_hz: must be below the Nyquist rate "
-                              f"{config.loop.rate_hz / 2:g} Hz, got {recorded.cutoff_hz:g}")
+    if config.tasks:
+        validate_cycle(config)
+    else:
+        validate_task(config, config.task, "task")
     if not ROS_NAMESPACE.fullmatch(config.ros2.namespace):
         raise ConfigError(f"ros2.namespace: {config.ros2.namespace[:40]!r} is not a ROS namespace "
                           "(empty, or /name/name...: letters, digits and _, not starting with a "
@@ -745,6 +771,65 @@ def validate(config: RunConfig) -> RunConfig:
     return config
 
 
+def validate_task(config: RunConfig, task: TaskConfig, where: str) -> None:
+    """The checks of one task (``where``: ``task``, or ``tasks.<name>``) against the arm."""
+    n = config.joints
+    if task.kind == "waypoints":
+        for key in PER_JOINT["task.waypoints"]:
+            if len(getattr(task.waypoints, key)) != n:
+                hint = ""
+                if n != RunConfig().joints and getattr(task.waypoints, key) == _default(
+                        "task.waypoints", key):
+                    hint = " or one for all (the default is the two-link arm's)"
+                raise ConfigError(f"{where}.waypoints.{key}: needs one entry per joint ({n})"
+                                  f"{hint}, got {len(getattr(task.waypoints, key))}")
+        for i, point in enumerate(task.waypoints.points):
+            if len(point) != n:
+                raise ConfigError(
+                    f"{where}.waypoints.points[{i}]: needs one entry per joint ({n}), "
+                    f"got {len(point)}"
+                )
+        if len(task.waypoints.points) < 2:
+            raise ConfigError(f"{where}.waypoints.points: at least two waypoints are needed")
+    if task.kind == "cartesian":
+        cart = task.cartesian
+        if len(cart.start) != n:
+            raise ConfigError(
+                f"{where}.cartesian.start: needs one entry per joint ({n}), got {len(cart.start)}"
+            )
+        if not cart.tool_link:
+            raise ConfigError(f"{where}.cartesian.tool_link: a link of the arm's URDF is needed")
+        if cart.shape == "circle" and not any(cart.normal):
+            raise ConfigError(f"{where}.cartesian.normal: must not be zero")
+    if task.kind == "recorded":
+        recorded = task.recorded
+        if not recorded.file:
+            raise ConfigError(f"{where}.recorded.file: a recording (.csv or .mcap) is needed")
+        if not recorded.cutoff_hz < config.loop.rate_hz / 2:
+            raise ConfigError(f"{where}.recorded.cutoff_hz: must be below the Nyquist rate "
+                              f"{config.loop.rate_hz / 2:g} Hz, got {recorded.cutoff_hz:g}")
+
+
+TASK_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
+def validate_cycle(config: RunConfig) -> None:
+    """A cycle's tasks: names fit for files and keys, every task in the cycle and every name in
+    the cycle a task, each task checked as ``[task]`` is."""
+    for name, task in config.tasks.items():
+        if not TASK_NAME.fullmatch(name) or name in (".", ".."):
+            raise ConfigError(f"tasks.{name[:40]}: a task's name is 1-64 letters, digits, '_', "
+                              "'-' or '.' (it names the task in files and status)")
+        validate_task(config, task, f"tasks.{name}")
+    for i, name in enumerate(config.cycle):
+        if name not in config.tasks:
+            raise ConfigError(f"cycle[{i}]: no task {name!r} (tasks: {', '.join(config.tasks)})")
+    idle = [name for name in config.tasks if name not in config.cycle]
+    if idle:
+        raise ConfigError(f"tasks.{idle[0]}: not in cycle ({', '.join(config.cycle)}): a task "
+                          "that never plays")
+
+
 def _default(section: str, key: str) -> Any:
     obj: Any = RunConfig()
     for part in section.split("."):
@@ -753,11 +838,10 @@ def _default(section: str, key: str) -> Any:
 
 
 def _selected(config: RunConfig, section: str) -> bool:
-    """Whether the run uses ``section``: the chosen task's sections only (the other drivers'
-    tables are not parsed at all, ``DriverConfig``)."""
-    if section == "task.waypoints":
-        return config.task.kind == "waypoints"
-    return True
+    """Whether the per-joint checks of ``validate`` look at ``section``: not a task's, which
+    ``validate_task`` checks for the task's own kind (the other drivers' tables are not parsed
+    at all, ``DriverConfig``)."""
+    return section != "task.waypoints"
 
 
 # -- a URDF arm's defaults, and scalars for per-joint lists -------------------------------------
@@ -849,9 +933,11 @@ def _expand_urdf_arm(data: dict[str, Any]) -> None:
         if isinstance(model["kind"], str) and model["kind"].startswith("urdf"):
             model.setdefault("urdf", name)
     # link names, checked against the file that has to carry them
+    tasks = data.get("tasks")
+    cycle = [f"tasks.{task}" for task in tasks] if isinstance(tasks, dict) else []
     links = (("driver.sim", "payload_link", sim.get("urdf") if sim else name),
              ("model", "payload_link", model.get("urdf") if model else name),
-             ("task.cartesian", "tool_link", name))
+             *((f"{task}.cartesian", "tool_link", name) for task in ["task", *cycle]))
     for where, key, file in links:
         table = _table(data, where)
         link = table.get(key) if table is not None else None
@@ -903,6 +989,12 @@ def _broadcast(data: dict[str, Any]) -> None:
                     for x in value
                 ):
                     table[key] = list(value)
+    tasks = data.get("tasks")
+    waypoints = defaults.task.waypoints
+    for task in tasks.values() if isinstance(tasks, dict) else ():
+        table = _table(task, "waypoints") if isinstance(task, dict) else None
+        for key in PER_JOINT["task.waypoints"] if table is not None else ():
+            _broadcast_key(table, key, getattr(waypoints, key), n)  # type: ignore[arg-type]
     driver = data.get("driver", {})
     if not isinstance(driver, dict):
         return  # parse_driver_section says what is wrong with it
@@ -1011,8 +1103,12 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
     hints = get_type_hints(RunConfig)
     sections: list[tuple[str, dict[str, Any], type[Any]]] = [
         (name, data[name], hints[name]) for name in hints
-        if name not in ("driver", "source") and isinstance(data.get(name), dict)
+        if name not in ("driver", "source", "tasks") and isinstance(data.get(name), dict)
     ]
+    tasks = data.get("tasks")
+    if isinstance(tasks, dict):  # a cycle's tasks, each a [task]
+        sections += [(f"tasks.{name}", table, TaskConfig) for name, table in tasks.items()
+                     if isinstance(table, dict)]
     driver = data.get("driver")
     if isinstance(driver, dict):
         for name, settings_type in _driver_tables(driver):
@@ -1037,6 +1133,24 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
                 raise ConfigError(f"{key}: no such file: {value} (relative to the config "
                                   f"file's folder, {base})")
             inner[key_path[-1]] = str(full)
+
+
+def _cycle_document(data: dict[str, Any]) -> None:
+    """A cycle's document: ``[tasks.<name>]`` tables and ``cycle`` (the tables' order when left
+    out), never beside a plain ``[task]``."""
+    tasks, cycle = data.get("tasks"), data.get("cycle")
+    if tasks is None:
+        if cycle is not None:
+            raise ConfigError("cycle: names tasks of [tasks.<name>] tables, and there are none "
+                              "(a plain [task] needs no cycle)")
+        return
+    if "task" in data:
+        raise ConfigError("task: give either one [task] or [tasks.<name>] tables (a cycle), not "
+                          "both")
+    if not isinstance(tasks, dict) or not tasks:
+        raise ConfigError("tasks: must be tables of tasks, [tasks.<name>], one at least")
+    if cycle is None or cycle == []:
+        data["cycle"] = list(tasks)
 
 
 def _resolve_plans_from(data: dict[str, Any], base: Path) -> None:
@@ -1073,6 +1187,7 @@ def config_from_dict(
         if "source" in data:
             raise ConfigError("source: unknown key")
         data = copy.deepcopy(data)
+        _cycle_document(data)
         if base is not None:
             resolve_paths(data, base)
             _resolve_plans_from(data, base)
@@ -1081,6 +1196,8 @@ def config_from_dict(
         rest = {k: v for k, v in data.items() if k != "driver"}
         driver = parse_driver_section(data.get("driver", {}))
         config = parse_section(RunConfig, rest, "")
+        if config.tasks:  # code that knows one task sees the cycle's first
+            config = dataclasses.replace(config, task=config.tasks[config.cycle[0]])
         return validate(dataclasses.replace(config, driver=driver, source=source))
     except ConfigError as exc:
         if not prefix:

@@ -4,9 +4,10 @@ checks first.
 ``check_task`` refuses a path (``runtime.paths.desired_path``) that leaves the
 position window, the speed limit, or (by the best model at hand, with the *modelled* parameters
 and gravity included when the arm moves in a vertical plane) the torque limit. ``preflight`` is
-all of what ``malc run`` and ``malc check`` check before anything moves, in one place: the task,
-the learner and its guard, the driver built from its own settings with its capabilities checked
-(``runtime.control.hardware.build_driver``), and the status endpoints.
+all of what ``malc run`` and ``malc check`` check before anything moves, in one place: every
+task of the cycle (its path, its learner and guard), the driver built from its own settings
+with its capabilities checked (``runtime.control.hardware.build_driver``), and the status
+endpoints.
 """
 
 from __future__ import annotations
@@ -76,14 +77,31 @@ def _in_recording(desired: DesiredPath, tick: int) -> str:
 
 
 @dataclass
+class TaskPreflight:
+    """One task as ``preflight`` checked and built it: its configuration (the run's with the
+    task as its ``[task]``), path, peak demands, learner and guard."""
+
+    name: str
+    config: RunConfig
+    desired: DesiredPath
+    demands: dict
+    learner: Learner
+    guard: LearningGuard
+
+
+@dataclass
 class Preflight:
-    """What ``preflight`` checked and built: nothing has moved, the driver is not open."""
+    """What ``preflight`` checked and built: nothing has moved, the driver is not open.
+
+    ``tasks`` are the cycle's tasks by name, in its order; ``desired``, ``demands``,
+    ``learner`` and ``guard`` are the first task's (a plain ``[task]``'s)."""
 
     desired: DesiredPath
     demands: dict
     learner: Learner
     guard: LearningGuard
     driver: Driver
+    tasks: dict[str, TaskPreflight]
 
 
 def check_status_endpoints(config: RunConfig) -> None:
@@ -104,10 +122,21 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     from runtime.learning import make_learner
     from runtime.learning.guard import make_guard
 
-    desired = desired_path(config)
-    demands = check_task(config, desired)
-    learner = make_learner(config, desired)
-    guard = make_guard(config, learner, desired, config.arm.joints)
-    driver = build_driver(config, gui=gui, start=desired.start.tolist())
+    tasks = {}
+    for name in config.task_names:
+        task = config.task_config(name)
+        try:
+            desired = desired_path(task)
+            demands = check_task(task, desired)
+            learner = make_learner(task, desired)
+        except BadInput as exc:
+            if len(config.task_names) == 1:
+                raise
+            raise type(exc)(f"task {name}: {exc}") from None
+        guard = make_guard(task, learner, desired, config.arm.joints)
+        tasks[name] = TaskPreflight(name, task, desired, demands, learner, guard)
+    first = tasks[config.cycle_order[0]]
+    # The simulated arm is placed where the cycle's first task starts.
+    driver = build_driver(config, gui=gui, start=first.desired.start.tolist())
     check_status_endpoints(config)
-    return Preflight(desired, demands, learner, guard, driver)
+    return Preflight(first.desired, first.demands, first.learner, first.guard, driver, tasks)

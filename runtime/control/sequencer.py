@@ -1,4 +1,5 @@
-"""The trial sequencer: reset, settle, play, log, learn, repeat until converged.
+"""The trial sequencer: reset, settle, play, log, learn, repeat until converged, for one task
+or a cycle of tasks played in turn, each with its own learner (``runtime.control.cycle``).
 
 One trial::
 
@@ -18,7 +19,6 @@ always finds the arm at rest.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import sys
 from collections import deque
@@ -30,6 +30,7 @@ import numpy as np
 
 from drivers.base import Driver, JointState
 from runtime.config import RunConfig
+from runtime.control.cycle import Cycle, TaskRun, continues
 from runtime.control.loop import Loop, StopFlag
 from runtime.control.player import Player
 from runtime.control.safety import SafetyMonitor
@@ -69,19 +70,21 @@ class RunResult:
 
 
 class Sequencer:
-    """Runs trials of one task on one driver with one learner.
+    """Runs the trials of a cycle of tasks (one task, or several in turn: ``runtime.control.
+    cycle``) on one driver, each task with its own learner.
 
-    ``logger`` and ``status`` follow ``runtime.logs.RunLogger`` and
-    ``runtime.status.StatusPublisher``; ``on_trial`` receives every trial's summary (progress
-    output). The driver must be open and enabled.
+    A single task is given as ``learner`` and ``desired`` (and ``guard``); a cycle as ``tasks``,
+    one ``TaskRun`` per task of ``config.cycle_order``. ``logger`` and ``status`` follow
+    ``runtime.logs.RunLogger`` and ``runtime.status.StatusPublisher``; ``on_trial`` receives
+    every trial's summary (progress output). The driver must be open and enabled.
     """
 
     def __init__(
         self,
         config: RunConfig,
         driver: Driver,
-        learner: Learner,
-        desired: DesiredPath,
+        learner: Learner | None = None,
+        desired: DesiredPath | None = None,
         *,
         loop: Loop,
         run_id: str,
@@ -90,11 +93,10 @@ class Sequencer:
         on_trial: Callable[[TrialSummary], None] | None = None,
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
+        tasks: Sequence[TaskRun] | None = None,
     ) -> None:
         self.config = config
         self.driver = driver
-        self.learner = learner
-        self.desired = desired
         self.run_id = run_id
         self.logger = logger
         self.status = status
@@ -115,15 +117,63 @@ class Sequencer:
             joint_names=driver.joint_names,
         )
         self.player = Player(config, driver, loop, self._notice)
-        self.settle = Settle(config, self.player, desired.start, self.reset_safety)
+        if tasks is None:
+            if learner is None or desired is None:
+                raise ValueError("Sequencer: a learner and a desired path, or tasks")
+            name = config.cycle_order[0]
+            # The learner behind its guards; a resumed run passes the one that decided its plan.
+            tasks = [TaskRun(name, config, desired, learner,
+                             guard or make_guard(config, learner, desired, driver.joint_names))]
+        self.tasks = {task.name: task for task in tasks}
+        self.cycle = Cycle(config.cycle_order if len(self.tasks) > 1 else list(self.tasks))
+        missing = [name for name in self.cycle.order if name not in self.tasks]
+        if missing:
+            raise ValueError(f"Sequencer: no TaskRun for task {missing[0]!r} of the cycle")
+        for task in self.tasks.values():
+            # Each task settles at its own start, its hold's integrator its own.
+            task.settle = Settle(task.config, self.player, task.desired.start, self.reset_safety)
+        self.current = self.tasks[self.cycle.order[0]]  # the task played or to be played
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
-        # The learner behind its guards; a resumed run passes the one that decided its plan.
-        self.guard = guard or make_guard(config, learner, desired, driver.joint_names)
-        # Where the plan being played came from (its trial summary says so).
-        self.plan_source: PlanSource = "first"
-        self.plan_from_trial: int | None = None
-        self.plan_from_run: str | None = None  # a carried plan's earlier run
+
+    # The task being played (or to be played first): what one task's callers knew as the
+    # sequencer's own.
+    @property
+    def learner(self) -> Learner:
+        return self.current.learner
+
+    @property
+    def desired(self) -> DesiredPath:
+        return self.current.desired
+
+    @property
+    def guard(self) -> LearningGuard:
+        return self.current.guard
+
+    @property
+    def settle(self) -> Settle:
+        assert self.current.settle is not None
+        return self.current.settle
+
+    @property
+    def plan_source(self) -> PlanSource:
+        """Where the plan being played came from (its trial summary says so)."""
+        return self.current.source
+
+    @property
+    def plan_from_trial(self) -> int | None:
+        return self.current.from_trial
+
+    @property
+    def plan_from_run(self) -> str | None:
+        """A carried plan's earlier run."""
+        return self.current.from_run
+
+    def _switch(self, trial: int) -> TaskRun:
+        """Make the task trial ``trial`` plays the current one: its settle, its stop's hold."""
+        self.current = self.tasks[self.cycle.task_of(trial)]
+        self.stopper.settle = self.settle
+        return self.current
 
     @property
     def loop(self) -> Loop:
@@ -145,12 +195,16 @@ class Sequencer:
     def _notice(self, text: str) -> None:
         self.on_notice(text)
 
-    @functools.cached_property
+    @property
     def _tool_error(self) -> Callable[[np.ndarray], float]:
-        """A Cartesian task's tool path error of a trial, mm (runtime.paths.cartesian)."""
-        from runtime.paths.cartesian import ToolPathError
+        """A Cartesian task's tool path error of a trial, mm (runtime.paths.cartesian), made
+        once per task."""
+        task = self.current
+        if task.tool_error is None:
+            from runtime.paths.cartesian import ToolPathError
 
-        return ToolPathError(self.config, self.desired)
+            task.tool_error = ToolPathError(task.config, task.desired)
+        return task.tool_error
 
     def _publish(
         self, state: str, summary: TrialSummary | None = None, **fields: object
@@ -164,6 +218,13 @@ class Sequencer:
         """Move to the start state and settle there (``Settle.reset``). None on success, else
         why it failed."""
         return self.settle.reset()
+
+    def _reset_after(self, previous: TaskRun | None) -> str | None:
+        """The reset before the current task's trial: where the task before it ended at this
+        one's start, no move, only the settle there (``runtime.control.cycle.continues``)."""
+        if previous is not None and continues(previous, self.current):
+            return self.settle.settle(np.asarray(self.config.reset.kp, float))
+        return self.reset()
 
     def brake_and_hold(self, why: str = "stop") -> Brake:
         """Bring the arm to rest and hold it there (``Stop.brake_and_hold``); its record."""
@@ -181,9 +242,14 @@ class Sequencer:
     # -- trials ----------------------------------------------------------------------------
 
     def _metadata(self, trial: int) -> dict[str, str]:
+        """Trial ``trial``'s ``malc.trial`` metadata: its task, the learning's parameters, and
+        where its plan came from (the current task's, when it is the one playing)."""
         lc = self.config.learning
+        task = self.tasks[self.cycle.task_of(trial)]
         return {
             "trial": str(trial),
+            "task": task.name,
+            "task_trial": str(self.cycle.task_trial(trial)),
             "law": lc.law,
             "s": repr(lc.s),
             "kp": repr(lc.kp),
@@ -198,9 +264,9 @@ class Sequencer:
             ),
             "rate_hz": repr(self.config.loop.rate_hz),
             "run_id": self.run_id,
-            "plan_source": self.plan_source,
-            "plan_from_trial": repr(self.plan_from_trial),
-            **({} if self.plan_from_run is None else {"plan_from_run": self.plan_from_run}),
+            "plan_source": task.source,
+            "plan_from_trial": repr(task.from_trial),
+            **({} if task.from_run is None else {"plan_from_run": task.from_run}),
         }
 
     def _learning_fields(self, record: Record) -> dict:
@@ -211,6 +277,8 @@ class Sequencer:
         saturated = saturated_ticks(record.tau, self.driver.limits.torque, ticks)
         ratio = watch.error_ratio() if record.complete else None
         return {
+            "task": self.current.name,
+            "task_trial": self.cycle.task_trial(self._trial),
             "plan_source": self.plan_source,
             "plan_from_trial": self.plan_from_trial,
             **({} if self.plan_from_run is None else {"plan_from_run": self.plan_from_run}),
@@ -234,6 +302,9 @@ class Sequencer:
             record = self.logger.begin_trial(trial, plan, self.desired, self._metadata(trial))
         else:
             record = Record.allocate(plan, self.desired)
+        # The telemetry names the trial by its index in the run and its task (the plan's own
+        # index is its learner's).
+        record.extra.update(trial=trial, task=self.current.name)
         self._publish("running")
         if self.status is not None:
             self.status.start_telemetry(record)
@@ -258,7 +329,7 @@ class Sequencer:
             typed.aborted = True
         if brake is not None:
             self._log_stop("trial", brake)
-        if self.config.task.kind == "cartesian":
+        if self.current.config.task.kind == "cartesian":
             typed.tool_error_mm = self._tool_error(record.q[: record.ticks_done])
         self.guard.observe(trial, record)
         summary = dataclasses.replace(typed, **self._learning_fields(record))
@@ -272,7 +343,7 @@ class Sequencer:
 
     def run(
         self,
-        plan: Plan,
+        plan: Plan | None = None,
         *,
         first_trial: int = 0,
         max_trials: int | None = None,
@@ -282,44 +353,58 @@ class Sequencer:
         plan_from_trial: int | None = None,
         plan_from_run: str | None = None,
     ) -> RunResult:
-        """Play trials from ``plan`` until converged, the trial budget, an abort or a signal.
+        """Play trials until every task has converged, the trial budget, an abort or a signal.
 
-        ``forever`` keeps learning after convergence, until a signal, an abort or, when
-        ``trials_requested``, ``max_trials``. ``plan_source``, ``plan_from_trial`` and
-        ``plan_from_run`` say where ``plan`` came from (a resumed run's next plan need not be its
-        learner's first; a carried plan is an earlier run's). Every
-        run ends through ``brake_and_hold`` (module docstring), also when an exception leaves
-        it, so the caller disables motors that are at rest.
+        ``plan`` is the first plan of the task trial ``first_trial`` plays (the only task, for
+        one), and ``plan_source``, ``plan_from_trial`` and ``plan_from_run`` say where it came
+        from (a resumed run's next plan need not be its learner's first; a carried plan is an
+        earlier run's); the other tasks' first plans are their ``TaskRun``'s (``take``).
+        ``max_trials`` is each task's budget of trials (``learning.max_trials``): with a cycle of
+        three tasks, ``max_trials`` cycles. ``forever`` keeps learning after convergence, until
+        a signal, an abort or, when ``trials_requested``, ``max_trials``. Every run ends through
+        ``brake_and_hold`` (module docstring), also when an exception leaves it, so the caller
+        disables motors that are at rest.
         """
-        self.plan_source, self.plan_from_trial = plan_source, plan_from_trial
-        self.plan_from_run = plan_from_run
+        if plan is not None:
+            self.tasks[self.cycle.task_of(first_trial)].take(
+                Decision(plan, plan_source, plan_from_trial, from_run=plan_from_run))
+        unplanned = [task.name for task in self.tasks.values() if task.plan is None]
+        if unplanned:
+            raise ValueError(f"Sequencer.run: no first plan for task {unplanned[0]!r}")
+        self._switch(first_trial)
         try:
-            return self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
+            return self._run_trials(first_trial, max_trials, trials_requested, forever)
         finally:
             self._end_of_run()
 
     def _run_trials(
         self,
-        plan: Plan,
         first_trial: int,
         max_trials: int | None,
         trials_requested: bool,
         forever: bool,
     ) -> RunResult:
+        """The trial policy, the same for every task: reset (to the task's start), play, learn
+        the task's next plan; the cycle's next task each time (``runtime.control.cycle``)."""
         limit = max_trials if max_trials is not None else self.config.learning.max_trials
+        unlimited = forever and max_trials is None
         summaries: deque[TrialSummary] = deque(maxlen=KEPT_SUMMARIES)
-        converged = False
+        converged = False  # every task's last trial converged
         trial = first_trial
         played = 0
+        previous: TaskRun | None = None  # the task of the trial before, in this run
         self._publish("idle")
-        while (forever and max_trials is None) or played < limit:
+        while True:
+            task = self._switch(trial)
+            if not unlimited and task.played >= limit:
+                break  # the task's budget is spent: the run ends at its turn
             if self.stop:
                 return self._stopped(summaries, converged, played)
             self._publish("resetting")
             self._trial = trial
             if self.logger is not None:
                 self.logger.frames_for_trial(trial)  # the raw CAN frames, if recorded
-            failure = self.reset()
+            failure = self._reset_after(previous)
             if failure is not None or self.stop:
                 self._log_stop("reset", self.brake_and_hold(failure or "stopped"))
             if self.stop:
@@ -329,9 +414,12 @@ class Sequencer:
                 self._record_fault("reset", failure)
                 self._publish("aborted", aborted=True, abort_reason=failure)
                 return RunResult(EXIT_SAFETY, played, False, summaries, failure)
-            record, summary = self.play_trial(plan, trial)
+            assert task.plan is not None
+            record, summary = self.play_trial(task.plan, trial)
             summaries.append(summary)
             played += 1
+            task.played += 1
+            previous = task
             self.on_trial(summary)
             if record.aborted:
                 self._record_fault("trial", record.abort_reason or "aborted")
@@ -339,25 +427,29 @@ class Sequencer:
                 return RunResult(EXIT_SAFETY, played, False, summaries, record.abort_reason)
             if record.interrupted or self.stop:
                 return self._stopped(summaries, converged, played)
-            converged = summary.converged
+            task.converged = summary.converged
+            converged = all(t.converged for t in self.tasks.values())
             if converged and not forever:
                 self._publish("converged", summary)
                 return RunResult(EXIT_OK, played, True, summaries)
-            if not (forever and max_trials is None) and played >= limit:
+            following = self.tasks[self.cycle.task_of(trial + 1)]
+            if not unlimited and following.played >= limit:
                 break  # no next trial: nothing to decide, nothing to log about it
+            if not unlimited and task.played >= limit:
+                trial += 1  # this task plays no more: its next plan would never be played
+                continue
             self._publish("learning", summary)
-            decision = self.guard.decide(trial, record)
+            next_trial = self.cycle.next_trial_of(trial)
+            decision = task.guard.decide(trial, record, next_trial)
             if decision.event is not None:
-                self._learning_event(trial + 1, decision, summary)
+                self._learning_event(next_trial, decision, summary)
             if decision.plan is None:
                 reason = decision.reason or "learning diverged"
-                self._trial = trial + 1
+                self._trial = next_trial
                 self._record_fault("learning", reason)
                 self._publish("aborted", summary, aborted=True, abort_reason=reason)
                 return RunResult(EXIT_SAFETY, played, converged, summaries, reason)
-            plan = decision.plan
-            self.plan_source, self.plan_from_trial = decision.source, decision.from_trial
-            self.plan_from_run = decision.from_run
+            task.take(decision)
             trial += 1
         code = EXIT_OK if trials_requested else EXIT_NOT_CONVERGED
         self._publish("stopped", summaries[-1] if summaries else None)
@@ -368,6 +460,7 @@ class Sequencer:
         last trial's ``summary``."""
         event = {
             "trial": trial,
+            "task": self.current.name,
             "event": decision.event,
             "plan_from_trial": decision.from_trial,
             "reason": decision.reason,

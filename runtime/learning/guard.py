@@ -265,8 +265,10 @@ class LearningGuard:
         if record.complete:
             self.watch.observe(trial, record.plan, float(np.max(record.max_error())))
 
-    def decide(self, trial: int, record: Record) -> Decision:
-        """The plan for trial ``trial + 1``, after the complete trial ``trial`` (``record``)."""
+    def decide(self, trial: int, record: Record, next_trial: int | None = None) -> Decision:
+        """The plan for trial ``next_trial`` (``trial + 1``: in a cycle of tasks the task's
+        next trial), after the complete trial ``trial`` (``record``)."""
+        following = trial + 1 if next_trial is None else next_trial
         watch = self.watch
         if watch.rollback_due:
             assert watch.best_plan is not None
@@ -280,26 +282,27 @@ class LearningGuard:
         if watch.in_deadband:
             return Decision(record.plan, "kept", trial)
         plan = self.learner.update(record)
-        violation = self.bounds.check(plan, trial + 1)
+        violation = self.bounds.check(plan, following)
         if violation is None:
             return Decision(plan, "learned", trial)
         if self.on_divergence == "fallback" and watch.best_plan is not None:
             return Decision(
                 watch.best_plan, "fallback", watch.best_trial, violation, "fallback",
-                f"{violation}; trial {trial + 1} plays trial {watch.best_trial}'s plan instead",
+                f"{violation}; trial {following} plays trial {watch.best_trial}'s plan instead",
             )
         return Decision(None, "learned", trial, violation, "stop", str(violation))
 
     def restore(
-        self, trials: Sequence[tuple[int, Record]], start: Decision | None = None
+        self, trials: Sequence[tuple[int, Record]], start: Decision | None = None,
+        next_trial: int | None = None,
     ) -> Decision:
         """The next plan of a run whose trials so far are ``trials`` (index, record), in order.
 
         Replays the watch over them as the run saw them (a rollback decided after a trial reset
         its count of worse trials then, so it does here); the last complete trial decides.
         ``start`` is the run's first decision when it was not the learner's first plan (a plan
-        carried from an earlier run): it stands while no trial has completed. Used by ``malc
-        run --resume``.
+        carried from an earlier run): it stands while no trial has completed. ``next_trial``
+        is the trial the decision is for (``decide``). Used by ``malc run --resume``.
         """
         complete = [(trial, record) for trial, record in trials if record.complete]
         if not complete:
@@ -309,7 +312,7 @@ class LearningGuard:
             if self.watch.rollback_due:
                 self.watch.worse = 0
         self.observe(*complete[-1])
-        return self.decide(*complete[-1])
+        return self.decide(*complete[-1], next_trial)
 
 
 def make_guard(

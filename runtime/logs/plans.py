@@ -35,14 +35,12 @@ from runtime.errors import BadInput, LogFileError
 from runtime.learning.basis import basis_difference, plan_basis
 from runtime.logs import channels as ch
 from runtime.logs.folder import read_regular
+from runtime.logs.reader import task_name
 from runtime.logs.writer import RUN_JSON, RUN_JSON_LIMIT
-from runtime.trial import ABSENT, DesiredPath, Plan, TrialSummary
+from runtime.trial import DesiredPath, Plan, TrialSummary
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
-
-PLAIN_TASK = "task"
-"""The name of a configuration's one ``[task]``, and of the task of a run that named none."""
 
 _FINISHED = re.compile(r"^trial-(\d{4,})\.mcap$")
 
@@ -71,14 +69,6 @@ class _Trial:
     trial: int
     task: str
     error: float
-
-
-def task_name(summary: TrialSummary | None, metadata: dict[str, str]) -> str:
-    """The task a logged trial played: its summary's, its metadata's, else the plain task."""
-    task = None if summary is None else getattr(summary, "task", ABSENT)
-    if isinstance(task, str):
-        return task
-    return metadata.get("task", PLAIN_TASK)
 
 
 def _run_document(run_dir: Path) -> dict[str, Any]:

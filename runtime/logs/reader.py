@@ -46,7 +46,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from runtime import __version__
-from runtime.config import RunConfig, config_from_dict
+from runtime.config import PLAIN_TASK, RunConfig, config_from_dict
 from runtime.errors import BadInput, LogFileError
 from runtime.logs import channels as ch
 from runtime.logs.folder import (
@@ -76,6 +76,14 @@ SPARE_MESSAGES = 16
 _CHUNK_RECORDS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)
 
 
+def task_name(summary: TrialSummary | None, metadata: dict[str, str]) -> str:
+    """The task a logged trial played, from its summary or its metadata (``TrialLog.task``)."""
+    task = None if summary is None else summary.task
+    if isinstance(task, str):
+        return task
+    return metadata.get("task", PLAIN_TASK)
+
+
 def is_recovered_name(name: str) -> bool:
     """True for a trial file that was never finished (``.part``, ``.interrupted[-K].mcap``)."""
     match = _TRIAL_FILE.match(name)
@@ -103,6 +111,12 @@ class TrialLog:
     recovered: bool
     layout: dict[str, str] = field(default_factory=dict)
     brake: dict | None = None  # the stop after the trial (``malc.brake``), if there was one
+
+    @property
+    def task(self) -> str:
+        """The task the trial played: its summary's ``task``, its ``malc.trial`` metadata's (a
+        file never finished), else the plain task of a run that named none."""
+        return task_name(self.summary, self.metadata)
 
 
 @dataclass

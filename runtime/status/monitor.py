@@ -5,8 +5,9 @@ default to every port of ``runtime.status.session.LOCAL_PORTS`` on 127.0.0.1 (on
 on this host, see ``runtime.status.session``); ports not up yet are retried, so arms started
 later appear. It never listens, so it can never take a daemon's port.
 
-What it shows per arm (``ArmView.row``): state, the last ended trial's index, maximum error per
-joint in degrees, converged, lateness p99 and overruns; alive or gone from the liveliness token
+What it shows per arm (``ArmView.row``): state, the task (of the last ended trial, or the one
+playing), the last ended trial's index, maximum error per joint in degrees, converged, lateness
+p99 and overruns; alive or gone from the liveliness token
 (a killed daemon is gone within milliseconds, a hung one within the 1 s lease); and the age of
 the last message. While a trial runs, telemetry adds its progress and the running maximum error.
 
@@ -61,7 +62,7 @@ LOSS_WINDOW_S = 0.5
 #: routers every few seconds at most).
 REJOIN_S = 10.0
 COLUMNS = (
-    ("ARM", 10), ("STATE", 14), ("TRIAL", 5), ("MAX ERR deg", 16), ("CONV", 4),
+    ("ARM", 10), ("STATE", 14), ("TASK", 8), ("TRIAL", 5), ("MAX ERR deg", 16), ("CONV", 4),
     ("P99 us", 8), ("OVERRUNS", 8), ("ALIVE", 5), ("AGE s", 6),
 )
 
@@ -89,6 +90,7 @@ class ArmView:
             "arm": self.arm,
             "alive": self.alive,
             "state": state,
+            "task": s.get("task"),
             "trial": s.get("trial"),
             "run_id": s.get("run_id"),
             "law": s.get("law"),
@@ -104,6 +106,7 @@ class ArmView:
         if state == "running" and t is not None and t.trial != s.get("trial"):
             row["running"] = {
                 "trial": t.trial,
+                "task": t.task or None,
                 "tick": t.tick,
                 "ticks": t.ticks,
                 "max_error_deg": _degrees(t.max_error),
@@ -393,9 +396,13 @@ def format_row(row: dict[str, Any]) -> str:
         state = f"running {100 * (running['tick'] + 1) // running['ticks']}%"
     if row["replay"]:
         state += " (replay)"
+    task = row.get("task")
+    if running and running.get("task"):
+        task = running["task"]  # the task playing now; its trial is still the last ended one's
     cells = [
         row["arm"],
         state,
+        _cell(task),
         _cell(row["trial"]),
         "-" if max_error is None else " ".join("-" if x is None else f"{x:.3f}" for x in max_error),
         {True: "yes", False: "no", None: "-"}[row["converged"]],

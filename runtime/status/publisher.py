@@ -8,7 +8,8 @@ payloads (DESIGN.md, Status):
   and the last ended trial's ``malc.TrialSummary`` fields (``trial``, ``max_error``, ...), which
   stay in every later status until the next trial ends.
 - ``telemetry``: while a trial runs, about ``telemetry_hz`` samples a second of its latest row
-  (``runtime.status.telemetry.Telemetry``): ``arm``, ``trial``, ``tick``, ``ticks``, ``t`` (s
+  (``runtime.status.telemetry.Telemetry``): ``arm``, ``trial``, ``task``, ``tick``, ``ticks``,
+  ``t`` (s
   into the trial), ``time_ns``, ``q``, ``qd``, ``tau``, ``q_desired``, ``error`` (``qD - q``,
   rad), and over the trial so far ``max_error`` (rad per joint), ``overruns`` and
   ``lateness_max_ns``.
@@ -271,7 +272,10 @@ class TelemetrySampler:
         i = k - 1
         return Telemetry.encode(
             arm=self.arm,
-            trial=r.plan.trial,
+            # The trial's index in the run and its task, as the sequencer puts them on the
+            # record (the plan's own index is its learner's count).
+            trial=int(r.extra.get("trial", r.plan.trial)),
+            task=str(r.extra.get("task", "")),
             tick=i,
             ticks=r.plan.ticks,
             t=float(r.plan.t[i]),

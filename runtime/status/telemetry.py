@@ -32,6 +32,8 @@ class Telemetry:
 
     arm: str = schema_field({"type": "string"}, "arm.name of the configuration")
     trial: int = schema_field(_COUNT, "trial index")
+    task: str = schema_field({"type": "string"}, "the task the trial plays (its cycle's name; "
+                             "absent from malc 0.2)", required=False, default="")
     tick: int = schema_field(_COUNT, "the latest tick played, from 0")
     ticks: int = schema_field(_COUNT, "ticks in the trial")
     t: float = schema_field({"type": "number"}, "plan time of the tick", unit="s")

@@ -15,6 +15,7 @@ from runtime.config import (
     PER_JOINT,
     DriverConfig,
     RunConfig,
+    TaskConfig,
     config_from_dict,
     load_config,
     packaged_configs,
@@ -53,7 +54,12 @@ def keys(cls: type, where: str = "") -> list[tuple[str, dataclasses.Field]]:
 def config_keys(config: RunConfig) -> set[tuple[str, str]]:
     """The keys a template of ``config`` has: the runtime's and its driver's table's."""
     driver = get_driver(config.driver.name)
-    found = {(where, f.name) for where, f in keys(RunConfig)}
+    found = {(where, f.name) for where, f in keys(RunConfig)} - {("", "cycle"), ("", "tasks")}
+    if config.tasks:  # a cycle: its order at the root, each task's table where [task] would be
+        found = {(where, key) for where, key in found if where.split(".")[0] != "task"}
+        found.add(("", "cycle"))
+        for name in config.tasks:
+            found |= {(where, f.name) for where, f in keys(TaskConfig, f"tasks.{name}")}
     if driver.settings_type is not None:
         table = f"driver.{driver.table_name()}"
         found |= {(where, f.name) for where, f in keys(driver.settings_type, table)}

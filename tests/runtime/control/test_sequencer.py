@@ -258,6 +258,9 @@ def test_every_trial_file_carries_the_learning_configuration(tmp_path):
         metadata = read_trial(tmp_path / "run" / f"trial-{trial:04d}.mcap").metadata
         assert metadata == {
             "trial": str(trial),
+            # A plain [task] is a cycle of one, named "task": each trial is its own task's.
+            "task": "task",
+            "task_trial": str(trial),
             "law": lc.law,
             "s": repr(lc.s),
             "kp": repr(lc.kp),
