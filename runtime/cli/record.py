@@ -161,7 +161,8 @@ def main(args: argparse.Namespace) -> int:
             here = player.current_state().q.copy()
             settle = Settle(config, player, here, SafetyMonitor(
                 limits, envelope=math.radians(config.safety.reset_envelope_deg),
-                torque_margin=config.safety.torque_margin, joint_names=driver.joint_names))
+                torque_margin=config.safety.torque_margin, joint_names=driver.joint_names),
+                model)
             brake = Stop(config, player, settle).brake_and_hold(
                 result.reason or "end of recording")
             driver.disable()

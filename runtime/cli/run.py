@@ -23,11 +23,11 @@ import orjson
 
 from drivers import get_driver
 from runtime.config import RunConfig, load_config
-from runtime.control.cycle import TaskRun
+from runtime.control.cycle import Cycle, TaskRun
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import LockstepClock, Loop, RealTimeClock, StopFlag
 from runtime.control.preflight import TaskRefused, preflight
-from runtime.control.sequencer import RunResult, Sequencer
+from runtime.control.sequencer import RunResult, Sequencer, trial_metadata
 from runtime.errors import (
     EXIT_INTERRUPTED,
     EXIT_SAFETY,
@@ -328,15 +328,16 @@ def lock_and_resume(
     return run_log, next_trial, last
 
 
-def check_resume(run_log: RunLog, sequencer: Sequencer) -> None:
+def check_resume(run_log: RunLog, config: RunConfig, run_id: str, tasks: dict[str, TaskRun],
+                 cycle: Cycle) -> None:
     """``run.json`` must describe the trials already logged: same learning parameters, joints,
     task (the cycle's at the trial's index) and ticks, so a resumed run learns on as the run
     did (not under defaults or an edited configuration)."""
-    config = sequencer.config
     source = f"{run_log.run_dir}/run.json"
     for log in [*run_log.trials, *run_log.interrupted]:
-        expected = sequencer._metadata(log.trial)
-        desired = sequencer.tasks[expected["task"]].desired
+        name = cycle.task_of(log.trial)
+        expected = trial_metadata(config, run_id, log.trial, task=name)
+        desired = tasks[name].desired
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
             if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run",
@@ -354,8 +355,8 @@ def check_resume(run_log: RunLog, sequencer: Sequencer) -> None:
         if ticks is not None and int(ticks) != desired.ticks:
             raise LogFileError(
                 f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
-                f"{desired.ticks} by run.json's task {expected['task']}"
-                if len(sequencer.tasks) > 1 else
+                f"{desired.ticks} by run.json's task {name}"
+                if len(tasks) > 1 else
                 f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
                 f"{desired.ticks} by run.json's task"
             )
@@ -414,7 +415,7 @@ def run_fields(
 
 
 def resumed_decisions(
-    run_log: RunLog, sequencer: Sequencer, first_trial: int
+    run_log: RunLog, tasks: dict[str, TaskRun], cycle: Cycle, first_trial: int
 ) -> dict[str, Decision]:
     """Each task's next plan, decided as the run would have decided it: its guard's watch
     replayed over its own logged trials (``LearningGuard.restore``). A plan keeps its learner's
@@ -425,8 +426,7 @@ def resumed_decisions(
 
     plans_from = run_log.run_json.get("plans_from")
     decisions = {}
-    cycle = sequencer.cycle
-    for name, task in sequencer.tasks.items():
+    for name, task in tasks.items():
         trials = [(t.trial, t.record) for t in run_log.trials if t.task == name]
         start = None
         where = carried_plan_of(plans_from, name) if isinstance(plans_from, dict) else None
@@ -442,7 +442,7 @@ def resumed_decisions(
         upcoming = next(k for k in range(first_trial, first_trial + len(cycle) + 1)
                         if cycle.task_of(k) == name)
         decisions[name] = task.guard.restore(trials, start,
-                                             upcoming if len(sequencer.tasks) > 1 else None)
+                                             upcoming if len(tasks) > 1 else None)
     return decisions
 
 
@@ -478,9 +478,9 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     driver = checked.driver
     paths = {name: task.desired for name, task in checked.tasks.items()}
     if config.logs.can_frames != "off":
-        if not hasattr(driver, "frame_log"):
+        if not driver.records_frames:
             raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
-                           "to record (the mit-can driver has)")
+                           "to record (the CAN drivers have)")
         if not config.logs.enabled:
             raise BadInput("logs.can_frames: needs logs.enabled (the frame logs go beside the "
                            "trial files)")
@@ -511,32 +511,26 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         stop=stop,
         hold_gains=hold_gains,
     )
-    sequencer = Sequencer(
-        config,
-        driver,
-        loop=loop,
-        run_id=run_id,
-        on_trial=progress.trial,
-        on_notice=progress.notice,
-        tasks=[TaskRun(name, task.config, task.desired, task.learner, task.guard)
-               for name, task in checked.tasks.items()],
-    )
+    # Each task's own learning state (runtime.control.cycle); the sequencer iterates them.
+    tasks = {name: TaskRun(name, task.config, task.desired, task.learner, task.guard)
+             for name, task in checked.tasks.items()}
+    cycle = Cycle(config.cycle_order)
     carried: dict[str, CarriedPlan] = {}
     if resume is not None:
-        check_resume(resume[0], sequencer)
-        decisions = resumed_decisions(resume[0], sequencer, first_trial)
+        check_resume(resume[0], config, run_id, tasks, cycle)
+        decisions = resumed_decisions(resume[0], tasks, cycle, first_trial)
     else:
         carried = carry(args, config, paths, progress)
         decisions = {
             name: task.guard.first() if name not in carried else task.guard.carried(
                 carried[name].plan, carried[name].run_id, carried[name].trial)
-            for name, task in sequencer.tasks.items()}
+            for name, task in tasks.items()}
     for name, decision in decisions.items():
         if decision.plan is None:
             # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
             where = f"task {name}: " if len(decisions) > 1 else ""
             raise TaskRefused(f"{where}plan refused before anything moved: {decision.reason}")
-        sequencer.tasks[name].take(decision)
+        tasks[name].take(decision)
 
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
     logger = None
@@ -573,15 +567,18 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
 
                 frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
                                   on_fault=lambda why: stop.set(why, fault=True))
-                driver.frame_log = frames  # type: ignore[attr-defined]  # it has one: checked above
+                driver.frame_log = frames  # records_frames: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
         if logger is not None and resume is None:
             logger.record_run_fields(run_fields(config, paths, carried))
-        sequencer.logger = logger
-        sequencer.status = status
+        sequencer = Sequencer(
+            config, driver, loop=loop, run_id=run_id, logger=logger, status=status,
+            on_trial=progress.trial, on_notice=progress.notice, model=checked.model,
+            tasks=list(tasks.values()),
+        )
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
-                       bus=getattr(driver, "bus_name", ""))
-        result = drive(driver, sequencer, None, first_trial, args, progress)
+                       bus=driver.bus_name)
+        result = drive(driver, sequencer, first_trial, args, progress)
     finally:
         for part in (logger, status):
             if part is not None:
@@ -598,12 +595,11 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
 
 
 def drive(
-    driver: Driver, sequencer: Sequencer, decision: Decision | None, first_trial: int,
-    args: argparse.Namespace, progress: Progress,
+    driver: Driver, sequencer: Sequencer, first_trial: int, args: argparse.Namespace,
+    progress: Progress,
 ) -> RunResult:
     """Enable the driver, run the sequencer, disable: the part of a run where the arm moves.
-
-    ``decision`` is the first trial's plan; None: every task's is its ``TaskRun``'s already.
+    Every task's first plan is its ``TaskRun``'s already.
 
     The sequencer brakes the arm to rest on every path out of ``run``, exceptions included;
     an error that leaves it is then a fault (exit 3), said at once.
@@ -615,9 +611,6 @@ def drive(
             check_lockstep_buses(sequencer.config, driver)
             driver.enable()
             try:
-                if decision is not None:
-                    assert decision.plan is not None
-                    sequencer.tasks[sequencer.cycle.task_of(first_trial)].take(decision)
                 result = sequencer.run(
                     first_trial=first_trial,
                     max_trials=args.trials,

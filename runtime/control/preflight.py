@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.arm.models import full_model
+from runtime.arm.models import FULL_MODELS, ArmModel, full_model, make_model
 from runtime.config import RunConfig
 from runtime.errors import BadInput
 from runtime.paths import desired_path
@@ -33,19 +33,24 @@ class TaskRefused(BadInput):
     """The task's path leaves the arm's limits; nothing has moved."""
 
 
-def torque_estimate(config: RunConfig, desired: DesiredPath) -> np.ndarray:
-    """The torques the path needs by the full model with the modelled parameters, N m."""
-    return full_model(config).inverse_dynamics(desired.q, desired.qd, desired.qdd)
+def torque_estimate(
+    config: RunConfig, desired: DesiredPath, model: ArmModel | None = None
+) -> np.ndarray:
+    """The torques the path needs by the full model with the modelled parameters (``model``,
+    or ``full_model(config)``), N m."""
+    model = model if model is not None else full_model(config)
+    return model.inverse_dynamics(desired.q, desired.qd, desired.qdd)
 
 
-def check_task(config: RunConfig, desired: DesiredPath) -> dict:
-    """Refuse a task whose path leaves the limits; return the peak demands per joint."""
+def check_task(config: RunConfig, desired: DesiredPath, model: ArmModel | None = None) -> dict:
+    """Refuse a task whose path leaves the limits; return the peak demands per joint.
+    ``model``: the arm with every term (``full_model(config)`` if not given)."""
     limits = config.arm.limits
     names = config.arm.joints
     t = desired.t
     q_lo, q_hi = np.asarray(limits.position_min), np.asarray(limits.position_max)
     qd_max, tau_max = np.asarray(limits.velocity), np.asarray(limits.torque)
-    tau = torque_estimate(config, desired)
+    tau = torque_estimate(config, desired, model)
     checks = (
         ("position", desired.q, q_lo, q_hi, "rad"),
         ("velocity", desired.qd, -qd_max, qd_max, "rad/s"),
@@ -94,13 +99,17 @@ class Preflight:
     """What ``preflight`` checked and built: nothing has moved, the driver is not open.
 
     ``tasks`` are the cycle's tasks by name, in its order; ``desired``, ``demands``,
-    ``learner`` and ``guard`` are the first task's (a plain ``[task]``'s)."""
+    ``learner`` and ``guard`` are the first task's (a plain ``[task]``'s). ``model`` is the arm
+    with every term (``full_model``), built once for the run's checks, its settles and its
+    stops, and the learners' own when the configured model is the full one.
+    """
 
     desired: DesiredPath
     demands: dict
     learner: Learner
     guard: LearningGuard
     driver: Driver
+    model: ArmModel
     tasks: dict[str, TaskPreflight]
 
 
@@ -122,13 +131,18 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     from runtime.learning import make_learner
     from runtime.learning.guard import make_guard
 
+    # Each model built once, for every task (the arm's, not a task's): the learners', and the
+    # full one (the same unless the config asks for an inertia-only model) for the checks, the
+    # settles and the stops.
+    learned = make_model(config)
+    model = learned if config.model.kind in FULL_MODELS else full_model(config)
     tasks = {}
     for name in config.task_names:
         task = config.task_config(name)
         try:
             desired = desired_path(task)
-            demands = check_task(task, desired)
-            learner = make_learner(task, desired)
+            demands = check_task(task, desired, model)
+            learner = make_learner(task, desired, model=learned)
         except BadInput as exc:
             if len(config.task_names) == 1:
                 raise
@@ -139,4 +153,5 @@ def preflight(config: RunConfig, *, gui: bool = False) -> Preflight:
     # The simulated arm is placed where the cycle's first task starts.
     driver = build_driver(config, gui=gui, start=first.desired.start.tolist())
     check_status_endpoints(config)
-    return Preflight(first.desired, first.demands, first.learner, first.guard, driver, tasks)
+    return Preflight(first.desired, first.demands, first.learner, first.guard, driver, model,
+                     tasks)

@@ -29,7 +29,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.base import Driver, JointState
-from runtime.config import RunConfig
+from runtime.arm.models import ArmModel, full_model
+from runtime.config import PLAIN_TASK, RunConfig
 from runtime.control.cycle import Cycle, TaskRun, continues
 from runtime.control.loop import Loop, StopFlag
 from runtime.control.player import Player
@@ -69,6 +70,39 @@ class RunResult:
         self.summaries = list(self.summaries)[-KEPT_SUMMARIES:]
 
 
+def trial_metadata(
+    config: RunConfig, run_id: str, trial: int, plan_source: str = "first",
+    plan_from_trial: int | None = None, plan_from_run: str | None = None,
+    task: str = PLAIN_TASK, task_trial: int | None = None,
+) -> dict[str, str]:
+    """A trial file's ``malc.trial`` metadata: the task it played (and its index among that
+    task's own trials, ``trial`` for a plain ``[task]``), the learning parameters it was played
+    under, and where its plan came from (``--resume`` checks a logged run against them)."""
+    lc = config.learning
+    return {
+        "trial": str(trial),
+        "task": task,
+        "task_trial": str(trial if task_trial is None else task_trial),
+        "law": lc.law,
+        "s": repr(lc.s),
+        "kp": repr(lc.kp),
+        "kd": repr(lc.kd),
+        "gamma_p": repr(lc.gamma_p),
+        "gamma_d": repr(lc.gamma_d),
+        "filter_hz": repr(lc.filter_hz),
+        "tolerance_rad": repr(lc.tolerance),
+        "model": config.model.kind,
+        "model_parameters": repr(
+            {"m1": config.model.m1, "m2": config.model.m2, "l": config.model.l}
+        ),
+        "rate_hz": repr(config.loop.rate_hz),
+        "run_id": run_id,
+        "plan_source": plan_source,
+        "plan_from_trial": repr(plan_from_trial),
+        **({} if plan_from_run is None else {"plan_from_run": plan_from_run}),
+    }
+
+
 class Sequencer:
     """Runs the trials of a cycle of tasks (one task, or several in turn: ``runtime.control.
     cycle``) on one driver, each task with its own learner.
@@ -93,6 +127,7 @@ class Sequencer:
         on_trial: Callable[[TrialSummary], None] | None = None,
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
+        model: ArmModel | None = None,
         tasks: Sequence[TaskRun] | None = None,
     ) -> None:
         self.config = config
@@ -129,9 +164,13 @@ class Sequencer:
         missing = [name for name in self.cycle.order if name not in self.tasks]
         if missing:
             raise ValueError(f"Sequencer: no TaskRun for task {missing[0]!r} of the cycle")
+        # The arm with every term, built once (a URDF model is a PyBullet client of its own),
+        # for every task's settle and the stops.
+        self.model = model if model is not None else full_model(config)
         for task in self.tasks.values():
             # Each task settles at its own start, its hold's integrator its own.
-            task.settle = Settle(task.config, self.player, task.desired.start, self.reset_safety)
+            task.settle = Settle(task.config, self.player, task.desired.start, self.reset_safety,
+                                 self.model)
         self.current = self.tasks[self.cycle.order[0]]  # the task played or to be played
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
@@ -241,34 +280,6 @@ class Sequencer:
 
     # -- trials ----------------------------------------------------------------------------
 
-    def _metadata(self, trial: int) -> dict[str, str]:
-        """Trial ``trial``'s ``malc.trial`` metadata: its task, the learning's parameters, and
-        where its plan came from (the current task's, when it is the one playing)."""
-        lc = self.config.learning
-        task = self.tasks[self.cycle.task_of(trial)]
-        return {
-            "trial": str(trial),
-            "task": task.name,
-            "task_trial": str(self.cycle.task_trial(trial)),
-            "law": lc.law,
-            "s": repr(lc.s),
-            "kp": repr(lc.kp),
-            "kd": repr(lc.kd),
-            "gamma_p": repr(lc.gamma_p),
-            "gamma_d": repr(lc.gamma_d),
-            "filter_hz": repr(lc.filter_hz),
-            "tolerance_rad": repr(lc.tolerance),
-            "model": self.config.model.kind,
-            "model_parameters": repr(
-                {"m1": self.config.model.m1, "m2": self.config.model.m2, "l": self.config.model.l}
-            ),
-            "rate_hz": repr(self.config.loop.rate_hz),
-            "run_id": self.run_id,
-            "plan_source": task.source,
-            "plan_from_trial": repr(task.from_trial),
-            **({} if task.from_run is None else {"plan_from_run": task.from_run}),
-        }
-
     def _learning_fields(self, record: Record) -> dict:
         """The trial summary's account of the plan and of the learning trend
         (runtime.learning.guard)."""
@@ -299,7 +310,10 @@ class Sequencer:
         # the log's /malc/command shows (a plan within the limit is unchanged).
         plan.clamp_feedforward(self.driver.limits.torque)
         if self.logger is not None:
-            record = self.logger.begin_trial(trial, plan, self.desired, self._metadata(trial))
+            metadata = trial_metadata(self.config, self.run_id, trial, self.plan_source,
+                                      self.plan_from_trial, self.plan_from_run,
+                                      self.current.name, self.cycle.task_trial(trial))
+            record = self.logger.begin_trial(trial, plan, self.desired, metadata)
         else:
             record = Record.allocate(plan, self.desired)
         # The telemetry names the trial by its index in the run and its task (the plan's own
