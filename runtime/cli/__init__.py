@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fast", action="store_true",
                      help="lockstep clock: no waiting, deterministic (loop.clock = lockstep)")
     run.add_argument("--trials", type=int, metavar="N",
-                     help="stop after N trials, exit 0 (default: learning.max_trials, exit 1)")
+                     help="stop after N trials (of each task, in a cycle of tasks), exit 0 "
+                     "(default: learning.max_trials, exit 1)")
     run.add_argument("--logs", metavar="DIR", help="folder for run logs (default: logs/)")
     run.add_argument("--resume", metavar="RUN_DIR",
                      help="continue a logged run from its last complete trial")

@@ -384,7 +384,8 @@ class LearningConfig:
         help="converged when max |e| is within this on every joint",
     )
     max_trials: int = spec(
-        30, min=1, max=100_000, help="trials before a run gives up (exit 1); --trials overrides"
+        30, min=1, max=100_000, help="trials (of each task, in a cycle) before a run gives up "
+        "(exit 1); --trials overrides"
     )
     max_drift_deg: float = spec(
         30.0, min=0.0, exclusive_min=True, unit="deg",

@@ -53,12 +53,12 @@ def test_once_json_sees_two_arms_at_once():
 
 def test_once_prints_a_table_for_people():
     port = free_port()
-    with daemon("arm1", port):
+    with daemon("arm1", port, {**SUMMARY, "task": "pick"}):
         result = run_malc("monitor", "--once", "--connect", loopback(port), timeout=30)
     assert result.returncode == 0, result.stderr
     header, row = result.stdout.splitlines()
-    assert header.split()[:3] == ["ARM", "STATE", "TRIAL"]
-    assert row.split()[:6] == ["arm1", "learning", "3", "0.573", "1.146", "no"]
+    assert header.split()[:4] == ["ARM", "STATE", "TASK", "TRIAL"]
+    assert row.split()[:7] == ["arm1", "learning", "pick", "3", "0.573", "1.146", "no"]
     assert "alive" in row
 
 
@@ -182,14 +182,16 @@ def test_telemetry_is_read_as_its_type_and_a_message_missing_a_field_is_heard_no
     picture.on_status("malc/a/status", json.dumps(
         {"arm": "a", "state": "running", "time_ns": now, "trial": 2}).encode())
     sample = Telemetry.encode(
-        arm="a", trial=3, tick=99, ticks=200, t=0.099, time_ns=now, q=[0.0], qd=[0.0],
+        arm="a", trial=3, task="place", tick=99, ticks=200, t=0.099, time_ns=now, q=[0.0],
+        qd=[0.0],
         tau=[0.0], q_desired=[0.0], error=[0.0], max_error=[0.01], overruns=0,
         lateness_max_ns=0)
     picture.on_telemetry("malc/a/telemetry", sample, now)
     (row,) = picture.rows(now)
-    assert row["running"] == {"trial": 3, "tick": 99, "ticks": 200,
+    assert row["running"] == {"trial": 3, "task": "place", "tick": 99, "ticks": 200,
                               "max_error_deg": [0.573]}
-    assert "running 50%" in format_row(row)
+    # The task playing now, though the last ended trial (its row's) was another's.
+    assert format_row(row).split()[1:4] == ["running", "50%", "place"]
     partial = json.loads(sample)
     del partial["ticks"]  # not malc's telemetry: the progress it shows stays the last good one
     partial["tick"] = 150
@@ -207,7 +209,7 @@ def test_a_trial_aborted_before_its_first_tick_shows_its_unknown_error_as_a_dash
          "max_error": [None, 0.01]}).encode())
     (row,) = picture.rows(now)
     assert row["max_error_deg"] == [None, 0.573]
-    assert format_row(row).split()[3:5] == ["-", "0.573"]
+    assert format_row(row).split()[4:6] == ["-", "0.573"]
 
 
 def test_main_monitor_once_in_process_counts_arms():

@@ -1,0 +1,200 @@
+"""A cycle of tasks in one run, in-process on the lockstep sim: each task learns from its own
+trials only, converges on its own, and the arm moves between tasks only where one ends away from
+the next one's start (observed at the simulated arm, not from the record)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from runtime.config import PLAIN_TASK, config_from_dict, load_config
+from runtime.control.cycle import Cycle, TaskRun, continues
+from runtime.control.loop import LockstepClock, Loop
+from runtime.control.preflight import preflight
+from runtime.control.sequencer import Sequencer
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+
+PERIOD_NS = 1_000_000
+
+# The horizontal two-link arm (quick resets), three paths of their own lengths: "out" ends
+# where "back" begins, "back" ends at home but "swing" starts away from it (a reset move), and
+# "swing" ends where "out" begins.
+CELL = """
+cycle = ["out", "back", "swing"]
+
+[arm]
+plane = "horizontal"
+
+[tasks.out]
+kind = "waypoints"
+[tasks.out.waypoints]
+points = [[0.0, 0.0], [0.8, -0.6]]
+velocity = 2.0
+acceleration = 8.0
+jerk = 80.0
+
+[tasks.back]
+kind = "waypoints"
+[tasks.back.waypoints]
+points = [[0.8, -0.6], [0.4, 0.2], [0.0, 0.0]]
+velocity = 2.0
+acceleration = 8.0
+jerk = 80.0
+
+[tasks.swing]
+kind = "waypoints"
+[tasks.swing.waypoints]
+points = [[0.3, 0.9], [-0.2, 0.4], [0.0, 0.0]]
+velocity = 2.0
+acceleration = 8.0
+jerk = 80.0
+
+[learning]
+kp = [400.0, 150.0]
+kd = [30.0, 10.0]
+tolerance_deg = 0.5
+"""
+
+
+def cell(**changes: object):
+    config = config_from_dict(tomllib.loads(CELL), source="cell")
+    return config.replace(**changes) if changes else config
+
+
+class Cell:
+    """A cycle's sequencer as ``malc run`` wires it (preflight, one TaskRun per task), with the
+    simulated arm's every sensed position kept and the ticks where each trial began and ended."""
+
+    def __init__(self, config) -> None:
+        checked = preflight(config)
+        self.driver = checked.driver
+        self.tasks = [TaskRun(name, task.config, task.desired, task.learner, task.guard)
+                      for name, task in checked.tasks.items()]
+        for task in self.tasks:
+            task.take(task.guard.first())
+        self.q: list[np.ndarray] = []
+        self.began: list[int] = []
+        self.ended: list[int] = []
+        self.summaries: list = []
+        self.published: list[tuple[str, str | None]] = []  # (state, its summary's task)
+        self.telemetry: list[tuple[int, str]] = []  # (trial, task) of each trial's telemetry
+        self.config, self.model = config, checked.model
+
+    def run(self, **kwargs: object):
+        with self.driver as driver:
+            driver.enable()
+            read = driver.read_into
+
+            def sensed(q, qd, tau):
+                read(q, qd, tau)
+                self.q.append(q.copy())
+
+            driver.read_into = sensed  # type: ignore[method-assign]  # the plant's every reading
+            loop = Loop(driver, LockstepClock(start_ns=0), PERIOD_NS,
+                        hold_gains=(np.asarray(self.config.reset.kp, float),
+                                    np.asarray(self.config.reset.kd, float)))
+            seq = Sequencer(self.config, driver, loop=loop, run_id="cell", tasks=self.tasks,
+                            model=self.model, status=self, on_trial=self._ended,
+                            on_notice=lambda text: None)
+            return seq.run(**kwargs)
+
+    def _ended(self, summary) -> None:
+        self.summaries.append(summary)
+        self.ended.append(len(self.q))
+
+    # where the status publisher stands: "running" is said as a trial begins
+    def publish_state(self, state, summary=None, **fields) -> None:
+        if state == "running":
+            self.began.append(len(self.q))
+        self.published.append((state, None if summary is None else summary.task))
+
+    def start_telemetry(self, record) -> None:
+        self.telemetry.append((record.extra["trial"], record.extra["task"]))
+
+    def stop_telemetry(self) -> None:
+        pass
+
+
+def worst(summary) -> float:
+    return max(summary.max_error)
+
+
+def test_trial_k_plays_the_cycles_task_k_mod_len_and_counts_each_tasks_own_trials():
+    cycle = Cycle(["pick", "place", "pick", "return"])
+    assert [cycle.task_of(k) for k in range(6)] == ["pick", "place", "pick", "return", "pick",
+                                                   "place"]
+    # pick's own trials are 0, 2, 4, 6, ...: trial 4 is its third
+    assert [cycle.task_trial(k) for k in (0, 2, 4, 6)] == [0, 1, 2, 3]
+    assert [cycle.task_trial(k) for k in (1, 5)] == [0, 1]
+    assert cycle.next_trial_of(2) == 4 and cycle.next_trial_of(3) == 7
+    with pytest.raises(ValueError):
+        Cycle([])
+
+
+def test_a_plain_task_is_a_cycle_of_one_named_task():
+    config = load_config("default")
+    assert config.cycle_order == [PLAIN_TASK] and config.task_names == [PLAIN_TASK]
+    assert config.task_config(PLAIN_TASK) is config
+    assert config.to_dict().get("tasks") is None and "cycle" not in config.to_dict()
+
+
+def test_each_task_learns_from_its_own_trials_only_and_the_budget_is_each_tasks():
+    config = cell(**{"learning.tolerance_deg": 1e-6})  # never converges: the budget ends it
+    run = Cell(config)
+    result = run.run(max_trials=3)
+    assert result.exit_code == EXIT_NOT_CONVERGED and result.trials == 9
+    summaries = run.summaries
+    assert [s.task for s in summaries] == ["out", "back", "swing"] * 3
+    assert [s.task_trial for s in summaries] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    # The status after each trial, and the telemetry during it, name the task.
+    learning = [task for state, task in run.published if state == "learning"]
+    assert learning == [s.task for s in summaries[:6]]  # the last three are learned no more
+    assert run.telemetry == [(s.trial, s.task) for s in summaries]
+    # A task's plan is learned from its own last trial, three trials back, not the one before.
+    assert [s.plan_source for s in summaries[:3]] == ["first"] * 3
+    assert [s.plan_from_trial for s in summaries[3:]] == [0, 1, 2, 3, 4, 5]
+    # Each task's own path: its ticks, and its error falls under its own learning.
+    ticks = {s.task: s.ticks for s in summaries}
+    assert len(set(ticks.values())) == 3
+    for name in ("out", "back", "swing"):
+        own = [s for s in summaries if s.task == name]
+        assert {s.ticks for s in own} == {ticks[name]}
+        assert worst(own[-1]) < worst(own[0]) / 3, name
+
+
+def test_the_run_converges_when_every_task_has_not_at_the_first_task_that_does():
+    run = Cell(cell())
+    result = run.run()
+    assert result.exit_code == EXIT_OK and result.converged
+    summaries = run.summaries
+    last = {s.task: s for s in summaries}
+    assert all(s.converged for s in last.values())
+    # At no earlier trial had every task's last trial converged.
+    seen: dict[str, bool] = {}
+    for s in summaries[:-1]:
+        seen[s.task] = s.converged
+        assert not (len(seen) == 3 and all(seen.values()))
+    assert len(summaries) >= 3
+
+
+def test_the_arm_moves_between_tasks_only_where_one_ends_away_from_the_next_ones_start():
+    config = cell(**{"learning.tolerance_deg": 1e-6})
+    run = Cell(config)
+    run.run(max_trials=2)
+    tasks = {task.name: task for task in run.tasks}
+    assert continues(tasks["out"], tasks["back"]) and continues(tasks["swing"], tasks["out"])
+    assert not continues(tasks["back"], tasks["swing"])
+    names = [s.task for s in run.summaries]
+    for k in range(1, len(names)):
+        between = np.array(run.q[run.ended[k - 1]:run.began[k]])
+        start = tasks[names[k]].desired.start
+        # Every reset ends settled at the next task's start.
+        assert np.max(np.abs(between[-1] - start)) < math.radians(2 * config.reset.settle_deg)
+        travel = np.max(np.abs(between - between[0]), axis=0)
+        if names[k] == "swing":  # from home to its start at [0.3, 0.9]: the reset's move
+            assert travel[1] > 0.8, travel
+        else:  # where the task before ended: it only settles, within its tracking error
+            assert np.max(travel) < math.radians(3), (names[k], travel)
