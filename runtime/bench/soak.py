@@ -13,11 +13,16 @@ the trial summaries back:
 - the reference's largest distance from the desired path;
 - rollbacks and fallbacks (``runtime.learning.guard``), and how the run ended (aborts).
 
+A cycle of tasks (``iiwa-cycle``: pick, place, return) is counted per task, each in its own
+trials: ``--soak-trials N`` is N trials of each task, N cycles; its row is its slowest task's
+and its largest error, each task's row below it.
+
 The cases: the packaged run configs as they are, and the default arm against plants its model
 does not describe: the arm's masses 30 % above and below Table I's true values, joint friction,
 a 0.5 kg payload at the tip, and position-sensor noise of 2e-4 rad. The packaged 7-joint arms
-are cases too, run only when named (``malc bench --soak --soak-case iiwa --soak-trials 200``):
-at a thousand trials each would take about an hour.
+are cases too, run only when named (``malc bench --soak --soak-case iiwa --soak-trials 200``,
+``--soak-case iiwa-cycle --soak-trials 100``): at a thousand trials each would take about an
+hour.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from typing import Any
 
 import orjson
 
-from runtime.config import RunConfig, load_config, packaged_configs
+from runtime.config import PLAIN_TASK, RunConfig, load_config, packaged_configs
 
 SETTLED_AFTER = 12
 """The worst error is taken over the trials after this one."""
@@ -145,13 +150,50 @@ def run_case(case: SoakCase, trials: int, folder: Path) -> dict[str, Any]:
 
 
 def summarise(summaries: list[dict[str, Any]], torque_limit: list[float]) -> dict[str, Any]:
-    """The soak's figures from a run's trial summaries (module docstring)."""
+    """The soak's figures from a run's trial summaries (module docstring). A cycle of tasks is
+    counted per task, in each task's own trials (``task_trial``): its figures under ``tasks``,
+    and the case's the worst of them (the slowest task to converge, the largest error)."""
+    by_task: dict[str, list[dict[str, Any]]] = {}
+    for s in summaries:
+        by_task.setdefault(s.get("task", PLAIN_TASK), []).append(s)
+    if len(by_task) <= 1:
+        return _figures(summaries, torque_limit)
+    tasks = {name: _figures(own, torque_limit) for name, own in by_task.items()}
+    figures = list(tasks.values())
+
+    def slowest(key: str) -> int | None:
+        counts = [f[key] for f in figures]
+        return None if None in counts else max(counts)
+
+    def largest(key: str) -> float | None:
+        values = [f[key] for f in figures if f[key] is not None]
+        return max(values) if values else None
+
+    return {
+        "trials": len(summaries),
+        "trials_to_1deg": slowest("trials_to_1deg"),
+        "trials_to_0.1deg": slowest("trials_to_0.1deg"),
+        "worst_after_deg": largest("worst_after_deg"),
+        "last_deg": largest("last_deg"),
+        "peak_feedforward_of_limit": largest("peak_feedforward_of_limit"),
+        "saturated_trials": sum(f["saturated_trials"] for f in figures),
+        "max_drift_deg": largest("max_drift_deg"),
+        "rollbacks": sum(f["rollbacks"] for f in figures),
+        "fallbacks": sum(f["fallbacks"] for f in figures),
+        "aborted": any(f["aborted"] for f in figures),
+        "tasks": tasks,
+    }
+
+
+def _figures(summaries: list[dict[str, Any]], torque_limit: list[float]) -> dict[str, Any]:
+    """One task's figures, its trials counted as its own (``task_trial``; for a plain
+    ``[task]``, ``trial``)."""
     worst = [max(s["max_error"]) for s in summaries]
 
     def first_under(degrees: float) -> int | None:
         limit = math.radians(degrees)
-        return next((s["trial"] for s, w in zip(summaries, worst, strict=True) if w < limit),
-                    None)
+        return next((s.get("task_trial", s["trial"])
+                     for s, w in zip(summaries, worst, strict=True) if w < limit), None)
 
     settled = worst[SETTLED_AFTER + 1 :]
     feedforward = [max(f / t for f, t in zip(s["peak_feedforward"], torque_limit, strict=True))
@@ -210,18 +252,24 @@ def format_soak(results: list[dict[str, Any]]) -> str:
 
     head = (f"{'case':<16}{'trials':>7}{'to 1 deg':>9}{'to 0.1':>8}{'worst after 12':>15}"
             f"{'last':>8}{'peak ff/limit':>14}{'sat.':>6}{'drift':>8}{'roll/fall':>10}  end")
-    lines = [head]
-    for r in results:
-        end = "ok" if r["exit_code"] == 0 else f"exit {r['exit_code']}: {r['reason'] or r['error']}"
-        lines.append(
-            f"{r['case']:<16}{r['trials']:>7}{cell(r['trials_to_1deg']):>9}"
+    def row(name: str, r: dict[str, Any], end: str) -> str:
+        return (
+            f"{name:<16}{r['trials']:>7}{cell(r['trials_to_1deg']):>9}"
             f"{cell(r['trials_to_0.1deg']):>8}{cell(r['worst_after_deg'], '{:.4f}'):>15}"
             f"{cell(r['last_deg'], '{:.4f}'):>8}"
             f"{cell(r['peak_feedforward_of_limit'], '{:.2f}'):>14}"
             f"{r['saturated_trials']:>6}{cell(r['max_drift_deg'], '{:.2f}'):>8}"
             f"{r['rollbacks']:>5}/{r['fallbacks']:<4}  {end}"
         )
+
+    lines = [head]
+    for r in results:
+        end = "ok" if r["exit_code"] == 0 else f"exit {r['exit_code']}: {r['reason'] or r['error']}"
+        lines.append(row(r["case"], r, end))
+        for name, task in r.get("tasks", {}).items():  # a cycle: each task's own trials
+            lines.append(row(f"  {name}", task, "task"))
     lines.append("  errors in degrees (max |e| over the joints); peak ff/limit: the plan's largest "
                  "feedforward over the joint's torque limit; drift: the reference's largest "
-                 "distance from the desired path, deg")
+                 "distance from the desired path, deg; a cycle's tasks below it, trials counted "
+                 "in each task's own")
     return "\n".join(lines)

@@ -289,7 +289,8 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
                                       "masses+30%", "masses-30%", "friction", "payload",
                                       "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
-    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-circle", "panda"]
+    assert sorted(seven) == ["iiwa", "iiwa-can-emulated", "iiwa-cia402-emulated", "iiwa-circle",
+                             "iiwa-cycle", "panda"]
     assert [case.name for case in cases_named(["panda", "default", "panda"])] == ["panda",
                                                                                   "default"]
     result = malc("bench", "--soak", "--soak-case", "no-such", "--soak-trials", "1")
