@@ -15,7 +15,8 @@ from, and whether its last trial converged. The trial policy is the same for eve
 sequencer plays the cycle's next task each time and keeps the others' state as it was.
 
 Between two tasks the arm moves to the next one's start with the reset's ruckig move, unless
-one ends where the next begins (``continues``): then it only settles there.
+one ends where the next begins (``continues``: within ``reset.settle_deg``, the closeness a
+trial's start asks for, so the settle alone gets there): then it only settles there.
 """
 
 from __future__ import annotations
@@ -33,11 +34,6 @@ if TYPE_CHECKING:
     from runtime.control.settle import Settle
     from runtime.learning import Learner
     from runtime.trial import DesiredPath, Plan
-
-CONTINUES_RAD = 1e-9
-"""A task begins where the last one ended when their positions differ by less than this (rad):
-the same waypoint written twice."""
-
 
 @dataclass
 class TaskRun:
@@ -98,7 +94,9 @@ class Cycle:
         return trial + step
 
 
-def continues(previous: TaskRun, following: TaskRun) -> bool:
-    """Whether ``following`` begins where ``previous`` ends: then no reset move between them."""
+def continues(previous: TaskRun, following: TaskRun, within_rad: float) -> bool:
+    """Whether ``following`` begins where ``previous`` ends, every joint within ``within_rad``
+    (the same waypoint written twice; a recorded path's end, at rest within a micro-radian of
+    its file's): then no reset move between them, only the settle at ``following``'s start."""
     return previous is not following and bool(
-        np.all(np.abs(previous.desired.q[-1] - following.desired.start) <= CONTINUES_RAD))
+        np.all(np.abs(previous.desired.q[-1] - following.desired.start) <= within_rad))

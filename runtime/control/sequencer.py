@@ -261,7 +261,8 @@ class Sequencer:
     def _reset_after(self, previous: TaskRun | None) -> str | None:
         """The reset before the current task's trial: where the task before it ended at this
         one's start, no move, only the settle there (``runtime.control.cycle.continues``)."""
-        if previous is not None and continues(previous, self.current):
+        within = math.radians(self.config.reset.settle_deg)
+        if previous is not None and continues(previous, self.current, within):
             return self.settle.settle(np.asarray(self.config.reset.kp, float))
         return self.reset()
 

@@ -185,8 +185,10 @@ def test_the_arm_moves_between_tasks_only_where_one_ends_away_from_the_next_ones
     run = Cell(config)
     run.run(max_trials=2)
     tasks = {task.name: task for task in run.tasks}
-    assert continues(tasks["out"], tasks["back"]) and continues(tasks["swing"], tasks["out"])
-    assert not continues(tasks["back"], tasks["swing"])
+    within = math.radians(config.reset.settle_deg)
+    assert continues(tasks["out"], tasks["back"], within)
+    assert continues(tasks["swing"], tasks["out"], within)
+    assert not continues(tasks["back"], tasks["swing"], within)
     names = [s.task for s in run.summaries]
     for k in range(1, len(names)):
         between = np.array(run.q[run.ended[k - 1]:run.began[k]])
@@ -198,3 +200,32 @@ def test_the_arm_moves_between_tasks_only_where_one_ends_away_from_the_next_ones
             assert travel[1] > 0.8, travel
         else:  # where the task before ended: it only settles, within its tracking error
             assert np.max(travel) < math.radians(3), (names[k], travel)
+
+
+def test_a_cycles_recorded_task_finds_its_file_beside_the_config(tmp_path, monkeypatch):
+    from runtime.config import load_config as load
+    from runtime.paths import desired_path
+
+    back = desired_path(cell().task_config("back"))
+    folder = tmp_path / "cell"
+    folder.mkdir()
+    rows = ["time,shoulder,elbow"] + [f"{t!r},{q[0]!r},{q[1]!r}" for t, q in
+                                      zip(back.t[::4].tolist(), back.q[::4].tolist(), strict=True)]
+    (folder / "back.csv").write_text("\n".join(rows) + "\n")
+    text = CELL.replace('[tasks.back]\nkind = "waypoints"\n[tasks.back.waypoints]\n'
+                        'points = [[0.8, -0.6], [0.4, 0.2], [0.0, 0.0]]',
+                        '[tasks.back]\nkind = "recorded"\n[tasks.back.recorded]\n'
+                        'file = "back.csv"\ncutoff_hz = 30.0\n[tasks.back.waypoints]')
+    (folder / "cell.toml").write_text(text)
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    config = load(str(folder / "cell.toml"))
+    assert config.tasks["back"].recorded.file == str(folder / "back.csv")
+    recorded = desired_path(config.task_config("back"))
+    # The demonstrated path is the waypoints' one, smoothed: the same start and end.
+    assert np.allclose(recorded.start, back.start, atol=1e-6)
+    assert np.allclose(recorded.q[-1], back.q[-1], atol=1e-6)
+    # It begins where "out" ends (a micro-radian off, the smoothing's): no reset move before it.
+    out, demo = (TaskRun(n, config, desired_path(config.task_config(n)), None, None)  # type: ignore[arg-type]
+                 for n in ("out", "back"))
+    assert 0 < np.max(np.abs(out.desired.q[-1] - demo.desired.start)) < 1e-5
+    assert continues(out, demo, math.radians(config.reset.settle_deg))
