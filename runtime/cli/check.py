@@ -3,11 +3,12 @@
 For a linear-plant document (a ``[linear_plant]`` table, e.g. the packaged ``paper-example-1``)
 it prints the estimate of the paper's condition (14), ``rho = ||I - L PM S||`` on the lifted
 system, and whether it is below 1. For a run configuration it validates every section, samples
-the task and checks it against the arm's limits (exactly what ``malc run`` does before the arm
-moves), builds the learner's first plan and checks it against the plan bounds
-(``runtime.learning.guard``), and builds the law's lifted learning map on the arm as the drivers
-drive it (``runtime.learning.convergence``): its spectral radius (does the law converge, bounded for
-ever?) and its norm (does every trial shrink the correction?).
+the task (each task of a cycle, each reported on its own) and checks it against the arm's
+limits (exactly what ``malc run`` does before the arm moves), builds the learner's first plan
+and checks it against the plan bounds (``runtime.learning.guard``), and builds the law's lifted
+learning map on the arm as the drivers drive it (``runtime.learning.convergence``): its
+spectral radius (does the law converge, bounded for ever?) and its norm (does every trial
+shrink the correction?).
 
 It also builds the driver from the config without opening it (so the mit-can driver's checks
 of motor ids, models and protocol ranges run) and checks the status endpoints.
@@ -21,12 +22,16 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import orjson
 
 from runtime.config import config_from_dict, document_folder, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+
+if TYPE_CHECKING:
+    from runtime.control.preflight import TaskPreflight
 
 
 def main(args: argparse.Namespace) -> int:
@@ -39,44 +44,30 @@ def main(args: argparse.Namespace) -> int:
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
 
     config = config_from_dict(data, source=source, base=document_folder(source))
-    from runtime.control.preflight import TaskRefused, preflight
-    from runtime.learning.convergence import check_arm, format_arm_check
+    from runtime.control.preflight import preflight
+    from runtime.learning.convergence import format_arm_check
 
-    # What ``malc run`` checks before it opens anything, by the same function: the task, the
-    # learner and its first plan, the driver's own settings and capabilities, the endpoints.
+    # What ``malc run`` checks before it opens anything, by the same function: every task, its
+    # learner and first plan, the driver's own settings and capabilities, the endpoints.
     checked = preflight(config)
-    desired, demands, learner = checked.desired, checked.demands, checked.learner
-    first = checked.guard.first()
-    if first.plan is None:
-        raise TaskRefused(f"plan refused before anything moved: {first.reason}")
-    plan = first.plan
+    cycle = len(checked.tasks) > 1
+    tasks = {name: _task_report(task, cycle, args.compare) for name, task in checked.tasks.items()}
     report = {
         "config": source,
         "valid": True,
         "arm": config.arm.name,
         "driver": config.driver.name,
         "plane": config.arm.plane,
-        "task": config.task.kind,
-        "duration_s": float(desired.t[-1]),
-        "ticks": desired.ticks,
         "law": config.learning.law,
         "model": config.model.kind,
         "tolerance_deg": config.learning.tolerance_deg,
-        **demands,
         "torque_limit": list(config.arm.limits.torque),
-        "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
-        "learning_map": check_arm(config, desired, learner, compare=args.compare),
+        # the first task's (a plain [task]'s) figures at the top, as they always were
+        **tasks[config.cycle_order[0]],
     }
-    from runtime.paths.recorded import RecordedPath
-
-    if isinstance(desired, RecordedPath):
-        report["recording"] = {
-            "file": desired.source, "samples": desired.samples,
-            "sample_rate_hz": desired.sample_rate_hz,
-            "cutoff_hz": config.task.recorded.cutoff_hz,
-            "largest_change_deg": math.degrees(desired.change),
-        }
-    converges = report["learning_map"]["converges"] is not False
+    if cycle:
+        report.update(cycle=config.cycle_order, tasks=tasks)
+    converges = all(task["learning_map"]["converges"] is not False for task in tasks.values())
     if args.json:
         print(orjson.dumps(report).decode())
         return EXIT_OK if converges else EXIT_NOT_CONVERGED
@@ -90,23 +81,57 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"  arm {config.arm.name} ({config.arm.plane} plane), driver {config.driver.name}, "
         f"{config.loop.rate_hz:g} Hz {config.loop.clock}"
+        + (f"; a cycle of {', '.join(config.cycle_order)}" if cycle else "")
     )
-    print(
-        f"  task {config.task.kind}: {desired.t[-1]:.3f} s, {desired.ticks} ticks; "
-        f"law {config.learning.law}, model {config.model.kind}, "
-        f"tolerance {config.learning.tolerance_deg:g} deg"
-    )
-    if "recording" in report:
-        rec = report["recording"]
-        print(f"  recorded in {rec['file']}: {rec['samples']} samples at "
-              f"{rec['sample_rate_hz']:.4g} Hz, smoothed at {rec['cutoff_hz']:g} Hz (the "
-              f"smoothing moved a position by {rec['largest_change_deg']:.3g} deg at most)")
-    print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
-    print(row("peak velocity", demands["peak_velocity"], "rad/s"))
-    print(row("peak torque (model)", demands["peak_torque"], "N m"))
-    print(row("torque limit", list(config.arm.limits.torque), "N m"))
-    print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
-    print("  the task and the first plan are within the arm's limits; nothing moved")
-    for line in format_arm_check(report["learning_map"]):
-        print(line)
+    for name, task in tasks.items():
+        which = f"task {name} ({task['task']})" if cycle else f"task {task['task']}"
+        print(
+            f"  {which}: {task['duration_s']:.3f} s, {task['ticks']} ticks; "
+            f"law {config.learning.law}, model {config.model.kind}, "
+            f"tolerance {config.learning.tolerance_deg:g} deg"
+        )
+        if "recording" in task:
+            rec = task["recording"]
+            print(f"  recorded in {rec['file']}: {rec['samples']} samples at "
+                  f"{rec['sample_rate_hz']:.4g} Hz, smoothed at {rec['cutoff_hz']:g} Hz (the "
+                  f"smoothing moved a position by {rec['largest_change_deg']:.3g} deg at most)")
+        print(row("peak position", task["peak_position"], "deg", 180 / math.pi))
+        print(row("peak velocity", task["peak_velocity"], "rad/s"))
+        print(row("peak torque (model)", task["peak_torque"], "N m"))
+        print(row("torque limit", list(config.arm.limits.torque), "N m"))
+        print(row("first plan peak tau_ff", task["first_plan_peak_tau_ff"], "N m"))
+        print(f"  the task{' ' + name if cycle else ''} and the first plan are within the arm's "
+              "limits; nothing moved")
+        for line in format_arm_check(task["learning_map"]):
+            print(line)
     return EXIT_OK if converges else EXIT_NOT_CONVERGED
+
+
+def _task_report(task: TaskPreflight, cycle: bool, compare: bool) -> dict[str, Any]:
+    """One task's part of the report: its path's length and demands, its first plan's peak,
+    its law's learning map (``check_arm``), and what a recorded path's file held."""
+    from runtime.control.preflight import TaskRefused
+    from runtime.learning.convergence import check_arm
+    from runtime.paths.recorded import RecordedPath
+
+    first = task.guard.first()
+    if first.plan is None:
+        where = f"task {task.name}: " if cycle else ""
+        raise TaskRefused(f"{where}plan refused before anything moved: {first.reason}")
+    config, desired = task.config, task.desired
+    report = {
+        "task": config.task.kind,
+        "duration_s": float(desired.t[-1]),
+        "ticks": desired.ticks,
+        **task.demands,
+        "first_plan_peak_tau_ff": np.abs(first.plan.tau_ff).max(axis=0).tolist(),
+        "learning_map": check_arm(config, desired, task.learner, compare=compare),
+    }
+    if isinstance(desired, RecordedPath):
+        report["recording"] = {
+            "file": desired.source, "samples": desired.samples,
+            "sample_rate_hz": desired.sample_rate_hz,
+            "cutoff_hz": config.task.recorded.cutoff_hz,
+            "largest_change_deg": math.degrees(desired.change),
+        }
+    return report

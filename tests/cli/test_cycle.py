@@ -214,3 +214,14 @@ def test_plans_from_carries_every_task_its_own_best_plan(two_cycles, config, tmp
     assert refused.returncode == 2, refused.stderr
     (line,) = refused.stderr.strip().splitlines()
     assert "task out" in line
+
+
+def test_check_reports_every_task_of_the_cycle(config):
+    done = run_malc("check", str(config), "--json")
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert report["cycle"] == TASKS and list(report["tasks"]) == TASKS
+    ticks = [report["tasks"][name]["ticks"] for name in TASKS]
+    assert len(set(ticks)) == 3 and report["ticks"] == ticks[0]  # the first task's at the top
+    for name in TASKS:
+        assert report["tasks"][name]["learning_map"]["converges"] is True, name
