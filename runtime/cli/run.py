@@ -341,7 +341,7 @@ def check_resume(run_log: RunLog, config: RunConfig, run_id: str, tasks: dict[st
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
             if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run",
-                       "task_trial") or key not in log.metadata:
+                       "task_trial", "hold_bias") or key not in log.metadata:
                 continue
             if log.metadata[key] != value:
                 raise LogFileError(
@@ -421,13 +421,22 @@ def resumed_decisions(
     replayed over its own logged trials (``LearningGuard.restore``). A plan keeps its learner's
     own trial number (the first plan is trial 0, which the mac law's first update depends on);
     the file index goes on from ``first_trial``. A task whose first plan was carried from an
-    earlier run and that has no complete trial yet reads that plan again from there."""
-    from runtime.logs.plans import carried_plan_of, reload_carried
+    earlier run and that has no complete trial yet reads that plan again from there. Each
+    task's settle starts from the hold torque its last logged trial started from."""
+    from runtime.logs.plans import (
+        carried_plan_of,
+        logged_hold_bias,
+        reload_carried,
+        reload_hold_bias,
+    )
 
     plans_from = run_log.run_json.get("plans_from")
     decisions = {}
     for name, task in tasks.items():
-        trials = [(t.trial, t.record) for t in run_log.trials if t.task == name]
+        own = [t for t in run_log.trials if t.task == name]
+        trials = [(t.trial, t.record) for t in own]
+        if own:
+            task.hold_bias = logged_hold_bias(own[-1].metadata, len(task.desired.start))
         start = None
         where = carried_plan_of(plans_from, name) if isinstance(plans_from, dict) else None
         if where is not None and not any(record.complete for _, record in trials):
@@ -438,6 +447,8 @@ def resumed_decisions(
                                    f"{where[0]}, which is no longer there, and no trial of it "
                                    "has completed: not resuming")
             start = task.guard.carried(plan, str(plans_from.get("run_id", "")), where[1])
+            if not own:  # its settle, too, starts where the carried trial's had got to
+                task.hold_bias = reload_hold_bias(plans_from, name, len(task.desired.start))
         # The plan is for the task's next trial from here on.
         upcoming = next(k for k in range(first_trial, first_trial + len(cycle) + 1)
                         if cycle.task_of(k) == name)
@@ -525,6 +536,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
             name: task.guard.first() if name not in carried else task.guard.carried(
                 carried[name].plan, carried[name].run_id, carried[name].trial)
             for name, task in tasks.items()}
+        for name, plan in carried.items():  # and where its settle had got to at its start
+            tasks[name].hold_bias = plan.hold_bias
     for name, decision in decisions.items():
         if decision.plan is None:
             # Nothing has moved: a first plan out of bounds is the task's or the model's fault.

@@ -10,8 +10,10 @@ name comes twice in the cycle, every time it comes).
 Each task is a ``TaskRun``: its configuration (the run's, with the task as its ``[task]``), its
 desired path, learner and guard (``runtime.learning.guard``: its watch, best trial and
 rollbacks see only its own trials), its settle at its own start (``runtime.control.settle``: the
-hold's integrator learns the start it holds), the plan it plays next and where that came
-from, and whether its last trial converged. The trial policy is the same for every task; the
+hold's integrator learns the start it holds; a carried or resumed task's begins at the hold
+torque its logged trial started from, so the start is as precise from trial 0 as the plan is
+learned), the plan it plays next and where that came from, and whether its last trial
+converged. The trial policy is the same for every task; the
 sequencer plays the cycle's next task each time and keeps the others' state as it was.
 
 Between two tasks the arm moves to the next one's start with the reset's ruckig move, unless
@@ -48,6 +50,9 @@ class TaskRun:
     source: PlanSource = "first"
     from_trial: int | None = None
     from_run: str | None = None
+    # The settle's hold torque at its start to begin from (carried from an earlier run, or a
+    # resumed run's own): what its integrator had learned; None: the model's holding torque.
+    hold_bias: np.ndarray | None = None
     played: int = 0  # trials of this task this run (this invocation) has played
     converged: bool = False  # its last trial converged
     settle: Settle | None = None  # the sequencer's, made once it has a player

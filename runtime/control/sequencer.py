@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+import orjson
 
 from drivers.base import Driver, JointState
 from runtime.arm.models import ArmModel, full_model
@@ -73,11 +74,13 @@ class RunResult:
 def trial_metadata(
     config: RunConfig, run_id: str, trial: int, plan_source: str = "first",
     plan_from_trial: int | None = None, plan_from_run: str | None = None,
-    task: str = PLAIN_TASK, task_trial: int | None = None,
+    task: str = PLAIN_TASK, task_trial: int | None = None, hold_bias: np.ndarray | None = None,
 ) -> dict[str, str]:
     """A trial file's ``malc.trial`` metadata: the task it played (and its index among that
     task's own trials, ``trial`` for a plain ``[task]``), the learning parameters it was played
-    under, and where its plan came from (``--resume`` checks a logged run against them)."""
+    under, where its plan came from (``--resume`` checks a logged run against them), and the
+    settle's hold torque at its start (``hold_bias``, N m as JSON: what a carried or resumed
+    task's settle starts from)."""
     lc = config.learning
     return {
         "trial": str(trial),
@@ -100,6 +103,7 @@ def trial_metadata(
         "plan_source": plan_source,
         "plan_from_trial": repr(plan_from_trial),
         **({} if plan_from_run is None else {"plan_from_run": plan_from_run}),
+        **({} if hold_bias is None else {"hold_bias": orjson.dumps(hold_bias.tolist()).decode()}),
     }
 
 
@@ -171,6 +175,8 @@ class Sequencer:
             # Each task settles at its own start, its hold's integrator its own.
             task.settle = Settle(task.config, self.player, task.desired.start, self.reset_safety,
                                  self.model)
+            if task.hold_bias is not None:  # what an earlier run's settle had learned there
+                task.settle.hold_bias = task.hold_bias.copy()
         self.current = self.tasks[self.cycle.order[0]]  # the task played or to be played
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
@@ -313,7 +319,8 @@ class Sequencer:
         if self.logger is not None:
             metadata = trial_metadata(self.config, self.run_id, trial, self.plan_source,
                                       self.plan_from_trial, self.plan_from_run,
-                                      self.current.name, self.cycle.task_trial(trial))
+                                      self.current.name, self.cycle.task_trial(trial),
+                                      self.settle.hold_bias)
             record = self.logger.begin_trial(trial, plan, self.desired, metadata)
         else:
             record = Record.allocate(plan, self.desired)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import orjson
 
 from runtime.errors import BadInput, LogFileError
@@ -41,6 +42,7 @@ from runtime.trial import DesiredPath, Plan, TrialSummary
 
 if TYPE_CHECKING:
     from runtime.config import RunConfig
+    from runtime.logs.reader import TrialLog
 
 _FINISHED = re.compile(r"^trial-(\d{4,})\.mcap$")
 
@@ -48,7 +50,9 @@ _FINISHED = re.compile(r"^trial-(\d{4,})\.mcap$")
 @dataclass(frozen=True)
 class CarriedPlan:
     """The plan a task of this run starts from: trial ``trial`` (file ``file``) of the earlier
-    run ``run_id`` in ``run_dir``, whose worst joint's error was ``error`` (rad)."""
+    run ``run_id`` in ``run_dir``, whose worst joint's error was ``error`` (rad), and the hold
+    torque that trial's settle had learned at the task's start (``hold_bias``, N m; None for a
+    file of malc 0.2, which did not log it)."""
 
     task: str
     plan: Plan
@@ -57,6 +61,7 @@ class CarriedPlan:
     trial: int
     file: str
     error: float
+    hold_bias: np.ndarray | None = None
 
     def describe(self) -> dict[str, Any]:
         """What ``run.json`` keeps of it."""
@@ -193,9 +198,21 @@ def carry_plans(
                       qd_ref=plan.qd_ref.copy(), tau_ff=plan.tau_ff.copy(),
                       kp=plan.kp.copy(), kd=plan.kd.copy()),
             run_id=run_id, run_dir=source, trial=trial.trial, file=trial.path.name,
-            error=trial.error,
+            error=trial.error, hold_bias=logged_hold_bias(log.metadata, len(desired.start)),
         )
     return carried
+
+
+def logged_hold_bias(metadata: dict[str, str], joints: int) -> np.ndarray | None:
+    """The settle's hold torque a trial started from, as its ``malc.trial`` metadata logs it
+    (``hold_bias``), or None when it is not there or not one finite number per joint."""
+    try:
+        values = np.asarray(orjson.loads(metadata.get("hold_bias", "null")), float)
+    except (orjson.JSONDecodeError, TypeError, ValueError):
+        return None
+    if values.shape != (joints,) or not np.all(np.isfinite(values)):
+        return None
+    return values
 
 
 def carried_plan_of(plans_from: dict[str, Any], task: str) -> tuple[Path, int] | None:
@@ -211,11 +228,25 @@ def carried_plan_of(plans_from: dict[str, Any], task: str) -> tuple[Path, int] |
 def reload_carried(plans_from: dict[str, Any], task: str, desired: DesiredPath) -> Plan | None:
     """The carried plan of ``task`` read again from the earlier run's file (``--resume``,
     ``replay --verify``), or None when that file is no longer there."""
+    carried = _reload(plans_from, task)
+    if carried is None:
+        return None
+    plan = carried.record.plan
+    return Plan(trial=plan.trial, t=desired.t, q_ref=plan.q_ref.copy(), qd_ref=plan.qd_ref.copy(),
+                tau_ff=plan.tau_ff.copy(), kp=plan.kp.copy(), kd=plan.kd.copy())
+
+
+def reload_hold_bias(plans_from: dict[str, Any], task: str, joints: int) -> np.ndarray | None:
+    """The hold torque the carried plan's trial started from, read again from the earlier
+    run's file (``--resume`` of a task none of whose trials completed), or None."""
+    carried = _reload(plans_from, task)
+    return None if carried is None else logged_hold_bias(carried.metadata, joints)
+
+
+def _reload(plans_from: dict[str, Any], task: str) -> TrialLog | None:
     from runtime.logs.reader import read_trial
 
     where = carried_plan_of(plans_from, task)
     if where is None or not os.path.isfile(where[0]):
         return None
-    plan = read_trial(where[0]).record.plan
-    return Plan(trial=plan.trial, t=desired.t, q_ref=plan.q_ref.copy(), qd_ref=plan.qd_ref.copy(),
-                tau_ff=plan.tau_ff.copy(), kp=plan.kp.copy(), kd=plan.kd.copy())
+    return read_trial(where[0])

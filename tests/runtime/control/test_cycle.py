@@ -229,3 +229,21 @@ def test_a_cycles_recorded_task_finds_its_file_beside_the_config(tmp_path, monke
                  for n in ("out", "back"))
     assert 0 < np.max(np.abs(out.desired.q[-1] - demo.desired.start)) < 1e-5
     assert continues(out, demo, math.radians(config.reset.settle_deg))
+
+
+def test_a_carried_tasks_settle_starts_from_the_hold_torque_its_earlier_run_had_learned():
+    config = cell(**{"arm.plane": "vertical"})  # gravity: a hold torque that matters
+    run = Cell(config)
+    learned = np.array([3.5, -1.25])
+    run.tasks[1].hold_bias = learned  # "back", as --plans-from and --resume set it
+    with run.driver as driver:
+        loop = Loop(driver, LockstepClock(start_ns=0), PERIOD_NS,
+                    hold_gains=(np.asarray(config.reset.kp, float),
+                                np.asarray(config.reset.kd, float)))
+        seq = Sequencer(config, driver, loop=loop, run_id="cell", tasks=run.tasks,
+                        model=run.model, on_notice=lambda text: None)
+    settles = {name: task.settle for name, task in seq.tasks.items()}
+    np.testing.assert_array_equal(settles["back"].hold_bias, learned)
+    assert settles["back"].hold_bias is not learned  # its own copy, to integrate on
+    # the others start from the model's holding torque at their own start
+    np.testing.assert_array_equal(settles["out"].hold_bias, settles["out"].model_hold)

@@ -256,6 +256,9 @@ def test_every_trial_file_carries_the_learning_configuration(tmp_path):
     lc, model = cfg.learning, cfg.model
     for trial in (0, 1):
         metadata = read_trial(tmp_path / "run" / f"trial-{trial:04d}.mcap").metadata
+        # The settle's hold torque at the start, N m per joint: what a carried run starts from.
+        hold_bias = orjson.loads(metadata.pop("hold_bias"))
+        assert len(hold_bias) == 2 and all(math.isfinite(x) for x in hold_bias)
         assert metadata == {
             "trial": str(trial),
             # A plain [task] is a cycle of one, named "task": each trial is its own task's.
