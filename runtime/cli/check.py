@@ -13,6 +13,10 @@ shrink the correction?).
 It also builds the driver from the config without opening it (so the mit-can driver's checks
 of motor ids, models and protocol ranges run) and checks the status endpoints.
 
+``--limits`` stops before the learning map: the config, the task and the first plan against the
+arm's limits (a URDF arm's from its URDF), in a second or two rather than the map's tens of
+seconds.
+
 Exit 0 when the config is valid and its law converges (for a linear plant, ``rho < 1``), 1 when
 it does not (for a linear plant, when ``S`` does not contract), 2 for bad input, a task out of
 the limits or a first plan out of bounds.
@@ -28,7 +32,7 @@ import numpy as np
 import orjson
 
 from runtime.config import config_from_dict, document_folder, read_config_document
-from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK
+from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
 
 if TYPE_CHECKING:
     from runtime.control.preflight import TaskPreflight
@@ -39,6 +43,8 @@ def main(args: argparse.Namespace) -> int:
     from runtime.paper.condition import check_linear_plant, format_check, is_linear_plant
 
     if is_linear_plant(data):
+        if getattr(args, "limits", False):
+            raise BadInput(f"--limits: {source} is a linear plant, it has no arm limits")
         report = check_linear_plant(data, source)
         print(orjson.dumps(report).decode() if args.json else format_check(report))
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
@@ -51,7 +57,9 @@ def main(args: argparse.Namespace) -> int:
     # learner and first plan, the driver's own settings and capabilities, the endpoints.
     checked = preflight(config)
     cycle = len(checked.tasks) > 1
-    tasks = {name: _task_report(task, cycle, args.compare) for name, task in checked.tasks.items()}
+    estimate = not getattr(args, "limits", False)  # --limits: the limits only, no learning map
+    tasks = {name: _task_report(task, cycle, args.compare, estimate)
+             for name, task in checked.tasks.items()}
     report = {
         "config": source,
         "valid": True,
@@ -67,7 +75,8 @@ def main(args: argparse.Namespace) -> int:
     }
     if cycle:
         report.update(cycle=config.cycle_order, tasks=tasks)
-    converges = all(task["learning_map"]["converges"] is not False for task in tasks.values())
+    converges = all(task["learning_map"] is None or task["learning_map"]["converges"] is not False
+                    for task in tasks.values())
     if args.json:
         print(orjson.dumps(report).decode())
         return EXIT_OK if converges else EXIT_NOT_CONVERGED
@@ -83,6 +92,7 @@ def main(args: argparse.Namespace) -> int:
         f"{config.loop.rate_hz:g} Hz {config.loop.clock}"
         + (f"; a cycle of {', '.join(config.cycle_order)}" if cycle else "")
     )
+    limits = config.arm.limits
     for name, task in tasks.items():
         which = f"task {name} ({task['task']})" if cycle else f"task {task['task']}"
         print(
@@ -95,21 +105,28 @@ def main(args: argparse.Namespace) -> int:
             print(f"  recorded in {rec['file']}: {rec['samples']} samples at "
                   f"{rec['sample_rate_hz']:.4g} Hz, smoothed at {rec['cutoff_hz']:g} Hz (the "
                   f"smoothing moved a position by {rec['largest_change_deg']:.3g} deg at most)")
+        print(row("position min", list(limits.position_min), "deg", 180 / math.pi))
+        print(row("position max", list(limits.position_max), "deg", 180 / math.pi))
         print(row("peak position", task["peak_position"], "deg", 180 / math.pi))
+        print(row("velocity limit", list(limits.velocity), "rad/s"))
         print(row("peak velocity", task["peak_velocity"], "rad/s"))
         print(row("peak torque (model)", task["peak_torque"], "N m"))
         print(row("torque limit", list(config.arm.limits.torque), "N m"))
         print(row("first plan peak tau_ff", task["first_plan_peak_tau_ff"], "N m"))
         print(f"  the task{' ' + name if cycle else ''} and the first plan are within the arm's "
               "limits; nothing moved")
+        if task["learning_map"] is None:
+            continue
         for line in format_arm_check(task["learning_map"]):
             print(line)
     return EXIT_OK if converges else EXIT_NOT_CONVERGED
 
 
-def _task_report(task: TaskPreflight, cycle: bool, compare: bool) -> dict[str, Any]:
+def _task_report(task: TaskPreflight, cycle: bool, compare: bool, estimate: bool
+                 ) -> dict[str, Any]:
     """One task's part of the report: its path's length and demands, its first plan's peak,
-    its law's learning map (``check_arm``), and what a recorded path's file held."""
+    its law's learning map (``check_arm``; None without ``estimate``), and what a recorded
+    path's file held."""
     from runtime.control.preflight import TaskRefused
     from runtime.learning.convergence import check_arm
     from runtime.paths.recorded import RecordedPath
@@ -125,7 +142,8 @@ def _task_report(task: TaskPreflight, cycle: bool, compare: bool) -> dict[str, A
         "ticks": desired.ticks,
         **task.demands,
         "first_plan_peak_tau_ff": np.abs(first.plan.tau_ff).max(axis=0).tolist(),
-        "learning_map": check_arm(config, desired, task.learner, compare=compare),
+        "learning_map": check_arm(config, desired, task.learner, compare=compare)
+        if estimate else None,
     }
     if isinstance(desired, RecordedPath):
         report["recording"] = {
