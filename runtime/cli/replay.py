@@ -297,13 +297,14 @@ def _same_law(document: dict | None, flag: str, path: Path) -> None:
 
 def _described(decision: Decision) -> str:
     """What a decided plan is, for a mismatch message."""
+    if decision.source == "carried":  # only a carried decision names its run
+        return f"trial {decision.from_trial} of run {decision.from_run}'s plan (carried)"
     return {
         "first": "the learner's first plan",
         "learned": f"the update of trial {decision.from_trial}",
         "kept": f"trial {decision.from_trial}'s plan, kept (deadband)",
         "rollback": f"trial {decision.from_trial}'s plan (rollback)",
         "fallback": f"trial {decision.from_trial}'s plan (fallback for a refused plan)",
-        "carried": f"trial {decision.from_trial} of run {decision.from_run}'s plan (carried)",
     }[decision.source]
 
 

@@ -170,10 +170,11 @@ def test_the_path_keys_are_declared_where_the_sections_are():
     from drivers.sim.config import SimConfig
     from runtime.config import RunConfig
 
-    assert path_keys(SimConfig) == [("urdf",)]
+    assert path_keys(SimConfig) == [("urdf",), ("hand",)]  # the scripted hand of malc record
     assert ("eds",) in path_keys(Cia402Config)  # one drive file per joint
-    assert path_keys(RunConfig) == [("arm", "urdf"), ("model", "urdf"),
-                                    ("status", "zenoh_config")]
+    # a recorded task's file (a cycle's tasks are [task]s: resolve_paths takes each as one)
+    assert path_keys(RunConfig) == [("arm", "urdf"), ("task", "recorded", "file"),
+                                    ("model", "urdf"), ("status", "zenoh_config")]
 
 
 # -- limits a unit mistake would produce ------------------------------------------------------
