@@ -23,7 +23,6 @@ import signal
 import sys
 import textwrap
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -55,16 +54,14 @@ exit 0 after --duration, 130 on Ctrl-C/SIGTERM (the file complete), 2 for bad in
 """
 
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    """Declare ``malc record`` and its arguments on the CLI's subparsers."""
-    parser: argparse.ArgumentParser = sub.add_parser(
-        "record", help="hold the arm free while a person moves it, write the motion",
-        description=textwrap.fill(
-            "Hold CONFIG's arm with zero stiffness and its gravity compensated, so that a person "
-            "can move it by hand, and write every tick's joint positions to OUT: a demonstrated "
-            "path for task.kind = \"recorded\".", width=80),
-        epilog=EPILOG,
-    )
+DESCRIPTION = textwrap.fill(
+    "Hold CONFIG's arm with zero stiffness and its gravity compensated, so that a person can "
+    "move it by hand, and write every tick's joint positions to OUT: a demonstrated path for "
+    "task.kind = \"recorded\".", width=80)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``malc record``'s arguments."""
     parser.add_argument("config", metavar="CONFIG", help="TOML file or packaged config name")
     parser.add_argument("out", metavar="OUT", help="the recording to write: a .csv or .mcap")
     parser.add_argument("--duration", type=float, metavar="S",
@@ -76,7 +73,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     parser.add_argument("--fast", action="store_true",
                         help="lockstep clock (a scripted hand only; needs --duration)")
     parser.add_argument("--gui", action="store_true", help="open the PyBullet window (sim)")
-    return parser
 
 
 def configure(args: argparse.Namespace) -> RunConfig:
