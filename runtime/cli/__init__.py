@@ -31,6 +31,14 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"malc: error: {message}\n")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # argparse drops a "--" value as the end of options, so ``--resume=--`` would give an
+        # empty list to an option that takes one value, and be ignored: refused instead.
+        if action.option_strings and action.nargs is None and arg_strings in (["--"], []):
+            self.error(f"{'/'.join(action.option_strings)}: expected one value, got "
+                       f"{' '.join(arg_strings) or 'none'}")
+        return super()._get_values(action, arg_strings)
+
 
 EXIT_CODES = """\
 exit codes:
@@ -124,7 +132,21 @@ def interrupted_early() -> bool:
     return bool(_interrupts)
 
 
+#: Kept blocked while a command's modules are imported (``runtime.__main__`` says why).
+STARTUP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+def take_signals() -> None:
+    """Unblock SIGINT and SIGTERM: the command's handlers are in. A signal pending since start-up
+    is handled now, by them."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STARTUP_SIGNALS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    # Blocked while the command's modules are imported, then unblocked: by ``_main`` for most
+    # commands, by the command itself for one that takes signals over (``TAKES_SIGNALS``: its
+    # own handlers, after its imports), so a Ctrl-C never raises inside an import.
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, STARTUP_SIGNALS)
     try:
         # Ctrl-C and SIGTERM are a KeyboardInterrupt from here on, so every command ends on
         # either with exit 130 (commands that move an arm install their own handlers); before,
@@ -142,6 +164,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # An import that Ctrl-C cut fails with another error (ImportError, RuntimeError).
         print("malc: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        # As the caller had them (blocked under ``runtime.__main__``, which ends the process).
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -152,8 +177,8 @@ def _main(argv: Sequence[str] | None) -> int:
         if getattr(args, name, None) == "":
             parser.error(f"{name.replace('_', '-')}: must not be empty")
     module = command_module(args.command)
-    if _interrupts:
-        raise KeyboardInterrupt
+    if not getattr(module, "TAKES_SIGNALS", False):
+        take_signals()
     try:
         code = int(module.main(args))
         sys.stdout.flush()  # here, where a closed stdout is caught, not at the interpreter's exit

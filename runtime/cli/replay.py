@@ -261,8 +261,16 @@ def verify(trials: list[TrialLog], config: RunConfig,
     # The plan each task's next trial must have (the sequencer and ``--resume`` never learn
     # from an aborted or incomplete trial).
     decisions: dict[str, Decision | None] = dict.fromkeys(guards)
+    previous: int | None = None
     for log in trials:
         k = log.trial
+        started = any(d is not None for d in decisions.values())
+        if started and previous is not None and k > previous + 1:
+            # The plan of trial k was learned from the one missing before it: not a mismatch.
+            raise BadInput(f"--verify: trial {previous + 1} missing (no readable trial file of "
+                           f"it in {log.path.parent}): the trials from {k} on cannot be "
+                           "recomputed")
+        previous = k
         name = log.task if log.task in guards else cycle.task_of(k)
         guard, desired = guards[name], paths[name]
         decision = decisions[name]

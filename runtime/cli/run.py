@@ -24,7 +24,7 @@ import orjson
 
 from drivers import get_driver
 from drivers.base import DriverState
-from runtime.cli import EXIT_CODES
+from runtime.cli import EXIT_CODES, take_signals
 from runtime.config import RunConfig, load_config, packaged_configs
 from runtime.control.cycle import Cycle, TaskRun
 from runtime.control.hardware import check_lockstep_buses
@@ -355,6 +355,7 @@ class Progress:
                 "log_dir": log_dir,
                 "exit_code": exit_code,
                 "reason": reason if exit_code else None,
+                "release": _release(result.release),
             }
             self._write(sys.stdout, orjson.dumps(line).decode() + "\n")
             if exit_code == EXIT_SAFETY:
@@ -380,8 +381,23 @@ class Progress:
         return exit_code
 
 
+def _release(last: Brake | None) -> dict[str, Any] | None:
+    """How the arm was let go, for the final line: at rest or not, and each joint's speed then
+    (rad/s; null for a joint no longer measured), the joints lost to a fault."""
+    if last is None:
+        return None
+    return {"at_rest": last.at_rest, "joints": last.joints, "speed": last.speed_released,
+            "lost_joints": last.lost_joints, "unmeasured_joints": last.unmeasured_joints}
+
+
 def _trials(n: int) -> str:
     return f"{n} trial" if n == 1 else f"{n} trials"
+
+
+#: ``runtime.cli`` leaves SIGINT and SIGTERM blocked for this command until its own handlers
+#: are in (``install_signal_handlers``): the driver's and the status's modules are imported
+#: before that, and a Ctrl-C must not raise inside an import (``runtime.__main__``).
+TAKES_SIGNALS = True
 
 
 def install_signal_handlers(stop: StopFlag) -> None:
@@ -391,6 +407,7 @@ def install_signal_handlers(stop: StopFlag) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    take_signals()  # a signal pending since start-up stops the run now, through the stop
 
 
 def acknowledge(name: str, count: int) -> None:
@@ -404,8 +421,8 @@ def acknowledge(name: str, count: int) -> None:
     elif count < ESCALATE_AT_SIGNALS:
         text = f"counted ({count}): the brake goes on to rest"
     elif count == ESCALATE_AT_SIGNALS:
-        text = (f"counted ({count}): immediate damped stop; the arm is no longer held against "
-                "gravity")
+        text = (f"counted ({count}): immediate damped stop, holding the arm's weight without "
+                "stiffness")
     else:
         text = f"counted ({count}): the damped stop goes on, to rest or its time bound"
     try:
@@ -773,18 +790,21 @@ def drive(
                 reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \
                     else f"{exc.filename}: {exc.strerror}"
                 progress.fault(reason)
-                result = RunResult(EXIT_SAFETY, progress.trials, False, [], reason)
+                result = RunResult(EXIT_SAFETY, progress.trials, False, [], reason,
+                                   release=sequencer.last_stop)
             if result.exit_code == EXIT_SAFETY:
                 progress.fault(result.reason)
             driver.disable()
     except DriverFault as exc:
         progress.fault(str(exc))
         if result is None:
-            result = RunResult(EXIT_SAFETY, progress.trials, False, [], str(exc))
+            result = RunResult(EXIT_SAFETY, progress.trials, False, [], str(exc),
+                               release=sequencer.last_stop)
         elif result.exit_code != EXIT_SAFETY:
             # The run itself ended well and its trials stand (converged or not); the fault in
-            # letting the motors go is the run's exit code and reason.
+            # letting the motors go is the run's exit code and reason. How the last stop let
+            # the arm go stays in the final line.
             result = RunResult(EXIT_SAFETY, result.trials, result.converged, result.summaries,
-                               str(exc))
+                               str(exc), release=result.release)
         # else: the run had already stopped for a fault; its first reason is kept.
     return result

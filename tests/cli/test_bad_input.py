@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,6 +32,9 @@ def write(tmp_path, text: str, name: str = "bad.toml") -> str:
     ("[model]\nl = 1e308\n", "model.l: must be <= 100.0"),
     ('[logs]\ndir = "a\\u0000b"\n', "logs.dir: must not contain a NUL byte"),
     ('[arm]\nname = "arm\\u0000"\n', "arm.name: must not contain a NUL byte"),
+    ('[arm]\nurdf = "a\\u0000b"\n', "arm.urdf: must not contain a NUL byte"),
+    ('[arm]\njoints = ["", "elbow"]\n', "arm.joints[0]: a joint name must not be empty"),
+    ('[model]\nkind = "urdf"\nurdf = "a\\u0000b"\n', "model.urdf: must not contain a NUL byte"),
     ("[reset]\nsettle_timeout = 1e308\n", "reset.settle_timeout: must be <= 3600.0"),
     ("[safety]\ndamping_kd = [5.0]\n", "safety.damping_kd: needs one entry per joint (2)"),
     ("[safety]\nbrake_timeout = 0\n", "safety.brake_timeout: must be > 0.0"),
@@ -41,6 +45,7 @@ def test_values_that_gave_tracebacks_are_one_line(malc, tmp_path, text, message)
         assert result.returncode == 2, result.stderr
         assert message in result.stderr and "Traceback" not in result.stderr
         assert len(result.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "l").exists()  # no run folder left behind
 
 
 def test_damping_beyond_what_the_protocol_carries_is_refused(malc, tmp_path):
@@ -72,17 +77,34 @@ def test_monitor_refuses_a_timeout_it_would_wait_forever_for(malc, value):
     assert result.returncode == 2 and "--timeout: must be a number of seconds" in result.stderr
 
 
-@pytest.mark.parametrize("delay", [0.15, 0.25, 0.35, 0.5])
-def test_ctrl_c_while_malc_starts_exits_130_without_a_traceback(tmp_path, delay):
-    # Past Python's own start-up (a few tens of ms), malc handles SIGINT from its first line.
+def _sigint_blocked(pid: int) -> bool:
+    """Whether process ``pid`` blocks SIGINT (``/proc/PID/status``, ``SigBlk``)."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    blocked = next(line for line in text.splitlines() if line.startswith("SigBlk:"))
+    return bool(int(blocked.split()[1], 16) & 1 << (signal.SIGINT - 1))
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.1, 0.25, 0.5])
+def test_ctrl_c_while_malc_imports_exits_130_without_a_traceback_or_a_crash(tmp_path, delay):
+    # ``python -m runtime``: Python's own start-up is the launcher's business (test_launcher);
+    # from malc's first line, which blocks SIGINT, a Ctrl-C during its imports (numpy, orjson,
+    # PyBullet, ...) waits for its handler: a KeyboardInterrupt raised inside orjson's module
+    # initialisation once killed malc with SIGSEGV. Sent ``delay`` s after that first line.
     process = subprocess.Popen(
         [sys.executable, "-m", "runtime", "run", "--fast", "--no-status", "--trials", "1",
          "--logs", str(tmp_path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not _sigint_blocked(process.pid):
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.001)
     time.sleep(delay)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
-    assert "Traceback" not in stderr, stderr
-    assert process.returncode in (130, 0), stderr  # 0: it had finished already
+    assert "Traceback" not in stderr and "Fatal Python error" not in stderr, stderr
+    assert process.returncode in (130, 0), (process.returncode, stderr)  # 0: finished already
 
 
 @pytest.mark.parametrize("late", [signal.SIGINT, signal.SIGTERM])
@@ -153,3 +175,44 @@ def test_a_daemon_keeps_a_bounded_number_of_summaries():
     assert len(result.summaries) == KEPT_SUMMARIES
     assert [s.trial for s in result.summaries] == list(range(30, trials))
     assert np.all(np.isfinite(result.summaries[-1].max_error))
+
+
+def _single_valued_options() -> list[tuple[str, str]]:
+    """Every (command, option) of the CLI that takes exactly one value."""
+    import argparse
+
+    from runtime.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return [(name, option.option_strings[-1])
+            for name, command in sub.choices.items() for option in command._actions
+            if option.option_strings and option.nargs is None]
+
+
+@pytest.mark.parametrize(("command", "option"), _single_valued_options())
+def test_every_single_valued_option_refuses_a_list_value(command, option, capsys):
+    # argparse reads ``--opt=--`` as an empty list; an option that takes one value refuses it.
+    from runtime.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args([command, f"{option}=--"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == f"malc: error: {option}: expected one value, got --\n"
+
+
+def test_run_resume_with_an_empty_list_starts_nothing(tmp_path):
+    # It used to start a new real-time run of the default arm.
+    done = subprocess.run([sys.executable, "-m", "runtime", "run", "--resume=--"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 2 and done.stderr == (
+        "malc: error: --resume: expected one value, got --\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("option", [["--soak-case", "planar"], ["--soak-trials", "3"]])
+def test_bench_soak_options_without_soak_are_refused(malc, option):
+    # They were ignored, and the whole bench (minutes of it) run instead.
+    result = malc("bench", *option, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr == f"malc: error: {option[0]}: only with --soak\n"
