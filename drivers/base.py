@@ -155,6 +155,13 @@ class DriverCapabilities:
     drive; 1 for ``cia402-can`` (the TPDOs of SYNC k carry the state at k, the torque computed
     from it goes out before SYNC k + 1 and acts from k + 1 to k + 2).
 
+    ``hand_guiding``: the driver can hold the arm with zero stiffness while a feedforward
+    torque compensates gravity (``kp = 0``, the torque the model says holds the arm at the
+    measured position), so that a person can move it by hand (``malc record``). The MIT
+    motors can (their command with ``kp = kd = 0`` is pure torque), so can CiA 402 drives in
+    cyclic synchronous torque and the simulated arm; a driver says so, it is False unless it
+    does.
+
     What the readings resolve, per joint at the joint (through its gear): ``velocity_resolution``
     (rad/s) and ``position_resolution`` (rad), one count of the field that carries each; 0 where
     the reading is exact (a simulation), and empty for a driver that does not say (taken as 0).
@@ -171,13 +178,16 @@ class DriverCapabilities:
     reason: str = "the driver cannot carry it"
     control_delay_periods: int = 0
     law_at_drive: bool = True
+    hand_guiding: bool = False
     velocity_resolution: tuple[float, ...] = ()
     position_resolution: tuple[float, ...] = ()
 
     @classmethod
-    def unbounded(cls, joints: int, carrier: str = "the driver") -> DriverCapabilities:
+    def unbounded(
+        cls, joints: int, carrier: str = "the driver", *, hand_guiding: bool = False
+    ) -> DriverCapabilities:
         inf = (math.inf,) * joints
-        return cls(inf, inf, inf, (carrier,) * joints)
+        return cls(inf, inf, inf, (carrier,) * joints, hand_guiding=hand_guiding)
 
     def velocity_step(self, joint: int) -> float:
         """One count of joint ``joint``'s velocity reading, rad/s (0: exact or not said)."""

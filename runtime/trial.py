@@ -242,6 +242,17 @@ class TrialSummary:
         {"type": "integer", "minimum": 0},
         "trial index, 0 for the trial under the first plan (u_0)",
     )
+    task: str = _field(
+        {"type": "string"},
+        "the task the trial played: a name of the configuration's cycle, \"task\" for a plain "
+        "[task]; absent in files of malc 0.2",
+        required=False,
+    )
+    task_trial: int = _field(
+        {"type": "integer", "minimum": 0},
+        "the trial's index among its task's own trials (in a cycle of one, trial)",
+        required=False,
+    )
     law: str = _field(
         {"type": "string"},
         "learning law: mac, norm-optimal, arimoto-d or arimoto-pd",
@@ -301,10 +312,12 @@ class TrialSummary:
         "motor replies that did not arrive within the tick (mit-can)",
     )
     plan_source: str = _field(
-        {"type": "string", "enum": ["first", "learned", "kept", "rollback", "fallback"]},
+        {"type": "string",
+         "enum": ["first", "learned", "kept", "rollback", "fallback", "carried"]},
         "where the trial's plan came from: the learner's first plan, the update of trial "
         "plan_from_trial, kept (deadband), the best plan after worse trials (rollback) or in "
-        "place of a refused plan (fallback)",
+        "place of a refused plan (fallback), or the best plan of an earlier run, trial "
+        "plan_from_trial of run plan_from_run (carried)",
         required=False,
     )
     plan_from_trial: int | None = _field(
@@ -316,6 +329,11 @@ class TrialSummary:
         {"type": ["array", "null"], "items": {"type": "number"}},
         "per joint, the fraction of the configured learning gain the plan was learned with "
         "(the guard lowers it); null for a plan not learned",
+        required=False,
+    )
+    plan_from_run: str | None = _field(
+        {"type": ["string", "null"]},
+        "a carried plan's earlier run (its run_id); absent for the other sources",
         required=False,
     )
     saturated: bool = _field(

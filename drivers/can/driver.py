@@ -410,6 +410,8 @@ class MitCanDriver(Driver):
                 for m, g in zip(self.settings.models, gear, strict=True)
             ),
             reason="the protocol cannot send it (the motor models are driver.mit_can.models)",
+            # kp = kd = 0 and a gravity feedforward: the motor applies the torque alone.
+            hand_guiding=True,
             # A reply's fields at the joint: one motor count through the gear.
             velocity_resolution=tuple(
                 float(r.velocity_step() / g) for r, g in zip(self.ranges, gear, strict=True)),

@@ -72,6 +72,7 @@ COMMANDS = {
     "foxglove-layout": "print the Foxglove layout for an arm",
     "dbc": "print a DBC of the arm's CAN motors",
     "bench": "measure the loop, logging, status and CAN paths",
+    "record": "hold the arm free while a person moves it, write the motion",
 }
 """Every command and its line in ``malc --help``. Each is the module ``runtime.cli.<command>``
 (``-`` as ``_``), which declares its own arguments: ``DESCRIPTION``, ``EPILOG`` and
@@ -112,7 +113,8 @@ def command_named(argv: Sequence[str]) -> list[str]:
     return [word] if word in COMMANDS else []
 
 
-PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures")
+PATH_LIKE = ("config", "path", "driver", "logs", "resume", "drive", "plots", "figures", "out",
+             "plans_from")
 
 
 _interrupts: list[int] = []

@@ -4,8 +4,9 @@ For a linear-plant document (a ``[linear_plant]`` table, e.g. the packaged ``pap
 it prints the estimate of the paper's condition (14), ``rho = ||I - L PM S||`` on the lifted
 system, and whether it is below 1. For a run configuration it checks what ``malc run`` checks
 before the arm moves (``runtime.control.preflight``: every section, the task against the arm's
-limits, every hold's discrete-time stability, the learner's first plan against the plan bounds, the
-driver's own settings, the status endpoints), then predicts the run
+limits (each task of a cycle, each reported on its own), every hold's discrete-time stability,
+the learner's first plan against the plan bounds, the driver's own settings, the status
+endpoints), then predicts the run
 (``runtime.control.prediction``): its trials on the arm as the driver drives it, the error's rate
 per trial, the torque against the limit, and the learning map's spectral radius
 (``runtime/learning/CHECK.md``). ``--limits`` stops after the checks.
@@ -19,12 +20,16 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import orjson
 
 from runtime.config import config_from_dict, document_folder, read_config_document
 from runtime.errors import EXIT_NOT_CONVERGED, EXIT_OK, BadInput
+
+if TYPE_CHECKING:
+    from runtime.control.preflight import Preflight, TaskPreflight
 
 DESCRIPTION = """\
 Validate a config, sample its task and check it against the arm's limits and
@@ -67,46 +72,34 @@ def main(args: argparse.Namespace) -> int:
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
 
     config = config_from_dict(data, source=source, base=document_folder(source))
-    from runtime.control.preflight import TaskRefused, preflight
+    from runtime.control.preflight import preflight
 
-    # What ``malc run`` checks before it opens anything, by the same function: the task, the
-    # holds, the learner and its first plan, the driver's settings and capabilities, endpoints.
+    # What ``malc run`` checks before it opens anything, by the same function: every task, the
+    # holds, the learners and their first plans, the driver's settings and capabilities, the
+    # endpoints.
     checked = preflight(config)
-    desired, demands, learner = checked.desired, checked.demands, checked.learner
-    first = checked.guard.first()
-    if first.plan is None:
-        raise TaskRefused(f"plan refused before anything moved: {first.reason}")
-    plan = first.plan
+    cycle = len(checked.tasks) > 1
+    predict = not getattr(args, "limits", False)  # --limits: the checks only, no prediction
+    tasks = {name: _task_report(checked, task, cycle, args.compare, predict)
+             for name, task in checked.tasks.items()}
     report = {
         "config": source,
         "valid": True,
         "arm": config.arm.name,
         "driver": config.driver.name,
         "plane": config.arm.plane,
-        "task": config.task.kind,
-        "duration_s": float(desired.t[-1]),
-        "ticks": desired.ticks,
         "law": config.learning.law,
         "model": config.model.kind,
         "tolerance_deg": config.learning.tolerance_deg,
-        **demands,
         "torque_limit": list(config.arm.limits.torque),
-        "first_plan_peak_tau_ff": np.abs(plan.tau_ff).max(axis=0).tolist(),
+        # the first task's (a plain [task]'s) figures at the top, as they always were
+        **tasks[config.cycle_order[0]],
         "holds": checked.holds.to_dict(),
-        "prediction": None,
     }
-    if not getattr(args, "limits", False):
-        from runtime.control.prediction import check_arm
-        from runtime.learning.guard import make_guard
-
-        names = config.arm.joints
-        report["prediction"] = check_arm(
-            config, desired, learner, lambda: make_guard(config, learner, desired, names),
-            compare=args.compare, plant=checked.plant, model=checked.model,
-            capabilities=checked.driver.capabilities(),
-        )
-    prediction = report["prediction"]
-    converges = prediction is None or prediction["converges"]
+    if cycle:
+        report.update(cycle=config.cycle_order, tasks=tasks)
+    converges = all(task["prediction"] is None or task["prediction"]["converges"]
+                    for task in tasks.values())
     code = EXIT_OK if converges else EXIT_NOT_CONVERGED
     if args.json:
         print(orjson.dumps(report, option=orjson.OPT_SERIALIZE_NUMPY).decode())
@@ -121,30 +114,83 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"  arm {config.arm.name} ({config.arm.plane} plane), driver {config.driver.name}, "
         f"{config.loop.rate_hz:g} Hz {config.loop.clock}"
-    )
-    print(
-        f"  task {config.task.kind}: {desired.t[-1]:.3f} s, {desired.ticks} ticks; "
-        f"law {config.learning.law}, model {config.model.kind}, "
-        f"tolerance {config.learning.tolerance_deg:g} deg"
+        + (f"; a cycle of {', '.join(config.cycle_order)}" if cycle else "")
     )
     limits = config.arm.limits
-    print(row("position min", list(limits.position_min), "deg", 180 / math.pi))
-    print(row("position max", list(limits.position_max), "deg", 180 / math.pi))
-    print(row("peak position", demands["peak_position"], "deg", 180 / math.pi))
-    print(row("velocity limit", list(limits.velocity), "rad/s"))
-    print(row("peak velocity", demands["peak_velocity"], "rad/s"))
-    print(row("peak torque (model)", demands["peak_torque"], "N m"))
-    print(row("torque limit", list(config.arm.limits.torque), "N m"))
-    print(row("first plan peak tau_ff", report["first_plan_peak_tau_ff"], "N m"))
-    print("  the task and the first plan are within the arm's limits; nothing moved")
-    for line in _hold_lines(report["holds"], names):
-        print(line)
-    if prediction is not None:
+    for name, task in tasks.items():
+        which = f"task {name} ({task['task']})" if cycle else f"task {task['task']}"
+        print(
+            f"  {which}: {task['duration_s']:.3f} s, {task['ticks']} ticks; "
+            f"law {config.learning.law}, model {config.model.kind}, "
+            f"tolerance {config.learning.tolerance_deg:g} deg"
+        )
+        if "recording" in task:
+            rec = task["recording"]
+            print(f"  recorded in {rec['file']}: {rec['samples']} samples at "
+                  f"{rec['sample_rate_hz']:.4g} Hz, smoothed at {rec['cutoff_hz']:g} Hz (the "
+                  f"smoothing moved a position by {rec['largest_change_deg']:.3g} deg at most)")
+        print(row("position min", list(limits.position_min), "deg", 180 / math.pi))
+        print(row("position max", list(limits.position_max), "deg", 180 / math.pi))
+        print(row("peak position", task["peak_position"], "deg", 180 / math.pi))
+        print(row("velocity limit", list(limits.velocity), "rad/s"))
+        print(row("peak velocity", task["peak_velocity"], "rad/s"))
+        print(row("peak torque (model)", task["peak_torque"], "N m"))
+        print(row("torque limit", list(config.arm.limits.torque), "N m"))
+        print(row("first plan peak tau_ff", task["first_plan_peak_tau_ff"], "N m"))
+        print(f"  the task{' ' + name if cycle else ''} and the first plan are within the arm's "
+              "limits; nothing moved")
+        if name == config.cycle_order[0]:
+            for line in _hold_lines(report["holds"], names):
+                print(line)
+        if task["prediction"] is None:
+            continue
         from runtime.control.prediction import format_arm_check
 
-        for line in format_arm_check(prediction, config.learning.tolerance_deg):
+        for line in format_arm_check(task["prediction"], config.learning.tolerance_deg):
             print(line)
     return code
+
+
+def _task_report(checked: Preflight, task: TaskPreflight, cycle: bool, compare: bool,
+                 predict: bool) -> dict[str, Any]:
+    """One task's part of the report: its path's length and demands, its first plan's peak,
+    the run's prediction on it (``runtime.control.prediction.check_arm``; None without
+    ``predict``), and what a recorded path's file held."""
+    from runtime.control.preflight import TaskRefused
+    from runtime.learning.guard import make_guard
+    from runtime.paths.recorded import RecordedPath
+
+    first = task.guard.first()
+    if first.plan is None:
+        where = f"task {task.name}: " if cycle else ""
+        raise TaskRefused(f"{where}plan refused before anything moved: {first.reason}")
+    config, desired, learner = task.config, task.desired, task.learner
+    prediction = None
+    if predict:
+        from runtime.control.prediction import check_arm
+
+        names = config.arm.joints
+        prediction = check_arm(
+            config, desired, learner, lambda: make_guard(config, learner, desired, names),
+            compare=compare, plant=checked.plant, model=checked.model,
+            capabilities=checked.driver.capabilities(),
+        )
+    report = {
+        "task": config.task.kind,
+        "duration_s": float(desired.t[-1]),
+        "ticks": desired.ticks,
+        **task.demands,
+        "first_plan_peak_tau_ff": np.abs(first.plan.tau_ff).max(axis=0).tolist(),
+        "prediction": prediction,
+    }
+    if isinstance(desired, RecordedPath):
+        report["recording"] = {
+            "file": desired.source, "samples": desired.samples,
+            "sample_rate_hz": desired.sample_rate_hz,
+            "cutoff_hz": config.task.recorded.cutoff_hz,
+            "largest_change_deg": math.degrees(desired.change),
+        }
+    return report
 
 
 def _hold_lines(holds: dict, names: list[str]) -> list[str]:

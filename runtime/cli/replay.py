@@ -3,15 +3,16 @@
 
 PATH is a run folder (``run.json`` and ``trial-NNNN.mcap`` files), one trial file, or a folder of
 runs such as ``logs`` (then the run written last is replayed, and stderr says which). By default
-a table of the trials: position error per joint (degrees), converged, aborted and why, overruns,
-loop lateness. Unfinished ``.part`` files (a killed run) are read up to their last complete chunk
-and marked as recovered.
+a table of the trials (a table per task for a cycle of tasks): position error per joint
+(degrees), converged, aborted and why, overruns, loop lateness. Unfinished ``.part`` files (a
+killed run) are read up to their last complete chunk and marked as recovered.
 
-- ``--verify`` recomputes every learning update from the logs: trial 0's plan must be the
-  learner's first plan, and trial k's plan the update of the last complete trial before it, on
-  every tick played: bit for bit, or within ``VERIFY_TOLERANCE`` of each field's scale (another
-  machine's BLAS kernel rounds differently), and it says which. Exit 1 naming the first trial,
-  field and tick outside the tolerance.
+- ``--verify`` recomputes every learning update from the logs, each task's with its own learner:
+  a task's first trial's plan must be the learner's first plan (or the plan carried from an
+  earlier run), and each later trial's plan the update of the last complete trial of the same
+  task before it, on every tick played: bit for bit, or within ``VERIFY_TOLERANCE`` of each
+  field's scale (another machine's BLAS kernel rounds differently), and it says which. Exit 1
+  naming the first trial, field and tick outside the tolerance.
 - ``--drive DRIVER`` plays each logged plan through the driver in lockstep from the logged start
   state and reports how far the new trajectory is from the logged one (degrees).
 - ``--plots DIR`` writes PNG figures; ``--publish`` republishes the run's status over Zenoh.
@@ -179,7 +180,8 @@ def load(path: Path) -> tuple[RunLog | None, list[TrialLog], dict | None, RunCon
 
 
 def summary_for(trial: TrialLog, config: RunConfig | None, run_id: str) -> dict[str, Any]:
-    """The logged ``malc.TrialSummary``, or one computed from the record for a recovered file."""
+    """The logged ``malc.TrialSummary``, or one computed from the record for a recovered file
+    (its task from its metadata)."""
     if trial.summary is not None:
         return trial.summary.to_dict()
     tolerance = config.learning.tolerance if config is not None else float(
@@ -280,7 +282,8 @@ def plan_difference(logged: Plan, expected: Plan) -> tuple[str, int, float] | No
 
 
 def verify(trials: list[TrialLog], config: RunConfig,
-           interrupted: list[TrialLog] | None = None) -> Verification:
+           interrupted: list[TrialLog] | None = None,
+           run_json: dict | None = None) -> Verification:
     """Recompute every trial's plan from the logs and compare it (played ticks): bit for bit,
     or within ``VERIFY_TOLERANCE``.
 
@@ -289,8 +292,11 @@ def verify(trials: list[TrialLog], config: RunConfig,
     trial, or, where the run kept, rolled back or fell back, the plan it says it played; a
     trial summary's ``plan_source`` must agree. ``interrupted`` (trials kept after a kill and
     re-run under the same number) must have played the same plan as their re-run, up to where
-    they stopped.
+    they stopped. A run whose first plan was carried from an earlier run (``run_json``'s
+    ``plans_from``) must have played that run's logged plan: it is compared with the earlier
+    run's trial file where that is still there, and skipped (but learned on) where it is not.
     """
+    from runtime.control.cycle import Cycle
     from runtime.learning import RecordNotLearnable, make_learner
     from runtime.learning.guard import make_guard
     from runtime.paths import desired_path
@@ -298,31 +304,45 @@ def verify(trials: list[TrialLog], config: RunConfig,
     result = Verification()
     if not trials:
         return result
-    # The learner is built as ``malc run`` builds it, from the configured task: a logged
-    # desired path is only complete for the ticks its trial played.
-    desired = desired_path(config)
-    guard = make_guard(config, make_learner(config, desired), desired, config.arm.joints)
+    # Each task is learned on its own (``runtime.control.cycle``): its own learner and guard,
+    # built as ``malc run`` builds them, from the configured task (a logged desired path is
+    # only complete for the ticks its trial played), replayed over its own trials.
+    cycle = Cycle(config.cycle_order)
+    guards, paths = {}, {}
+    for name in config.task_names:
+        task = config.task_config(name)
+        paths[name] = desired_path(task)
+        guards[name] = make_guard(task, make_learner(task, paths[name]), paths[name],
+                                  config.arm.joints)
     present = {t.trial for t in trials}
-    # The plan the next trial must have (the sequencer and ``--resume`` never learn from an
-    # aborted or incomplete trial).
-    decision = None
+    # The plan each task's next trial must have (the sequencer and ``--resume`` never learn
+    # from an aborted or incomplete trial).
+    decisions: dict[str, Decision | None] = dict.fromkeys(guards)
     previous: int | None = None
     for log in trials:
         k = log.trial
-        if decision is not None and previous is not None and k > previous + 1:
+        started = any(d is not None for d in decisions.values())
+        if started and previous is not None and k > previous + 1:
             # The plan of trial k was learned from the one missing before it: not a mismatch.
             raise BadInput(f"--verify: trial {previous + 1} missing (no readable trial file of "
                            f"it in {log.path.parent}): the trials from {k} on cannot be "
                            "recomputed")
         previous = k
-        if decision is None and all(i in present for i in range(k)):
-            decision = guard.first()
+        name = log.task if log.task in guards else cycle.task_of(k)
+        guard, desired = guards[name], paths[name]
+        decision = decisions[name]
+        if decision is None and all(i in present for i in range(k)
+                                    if cycle.task_of(i) == name):
+            decision, unchecked = _first_decision(guard, log, desired, run_json, name)
+            if unchecked:
+                result.skipped[k] = unchecked
         if decision is None:
             result.skipped[k] = "earlier trials are not in the log"
         elif decision.plan is not None:
             expected = decision.plan
             source = _described(decision)
-            result.checked.append(k)
+            if k not in result.skipped:
+                result.checked.append(k)
             logged_source = None if log.summary is None else log.summary.plan_source
             if logged_source is not ABSENT and logged_source is not None \
                     and logged_source != decision.source:
@@ -347,10 +367,31 @@ def verify(trials: list[TrialLog], config: RunConfig,
         if decision is not None and log.record.complete:
             guard.observe(k, log.record)
             try:
-                decision = guard.decide(k, log.record)
+                decision = guard.decide(k, log.record, cycle.next_trial_of(k))
             except RecordNotLearnable:
                 pass
+        decisions[name] = decision
     return result
+
+
+def _first_decision(guard: Any, log: TrialLog, desired: Any, run_json: dict | None,
+                    task: str) -> tuple[Decision, str | None]:
+    """A task's first plan: the learner's, or the one carried from an earlier run, read from
+    that run's file; that file gone, the plan this run logged, not checked (and why, second)."""
+    from runtime.learning.guard import Decision
+    from runtime.logs.plans import carried_plan_of, reload_carried
+
+    plans_from = (run_json or {}).get("plans_from")
+    where = carried_plan_of(plans_from, task) if isinstance(plans_from, dict) else None
+    if where is None:
+        return guard.first(), None
+    assert isinstance(plans_from, dict)
+    run_id = str(plans_from.get("run_id", ""))
+    plan = reload_carried(plans_from, task, desired)
+    if plan is None:
+        return (Decision(log.record.plan, "carried", where[1], from_run=run_id),
+                f"its plan was carried from {where[0]}, which is no longer there")
+    return guard.carried(plan, run_id, where[1]), None
 
 
 LAW_VERSION = "0.2"
@@ -383,6 +424,8 @@ def _verified(verification: Verification) -> str:
 
 def _described(decision: Decision) -> str:
     """What a decided plan is, for a mismatch message."""
+    if decision.source == "carried":  # only a carried decision names its run
+        return f"trial {decision.from_trial} of run {decision.from_run}'s plan (carried)"
     return {
         "first": "the learner's first plan",
         "learned": f"the update of trial {decision.from_trial}",
@@ -640,14 +683,15 @@ def main(args: argparse.Namespace) -> int:
     rows = []
     for log in trials:
         row = summary_for(log, config, run_id)
-        row.update(file=str(log.path), recovered=log.recovered)
+        row.update(task=log.task, file=str(log.path), recovered=log.recovered)
         rows.append(row)
+    tasks = list(dict.fromkeys(row["task"] for row in rows))
 
     verification = None
     if args.verify:
         _same_law(document, "--verify", path)
         verification = verify(trials, _needs_config(config, "--verify", path),
-                              run.interrupted if run is not None else None)
+                              run.interrupted if run is not None else None, document)
     if args.drive:
         deviation = drive(trials, _needs_config(config, "--drive", path), args.drive)
         for row in rows:
@@ -693,14 +737,21 @@ def main(args: argparse.Namespace) -> int:
         final["exit_code"] = exit_code
         print(orjson.dumps(final).decode())
     else:
-        print(f"run {run_id}: {len(rows)} trial(s) in {path}")
+        of = f" of {len(tasks)} tasks ({', '.join(tasks)})" if len(tasks) > 1 else ""
+        print(f"run {run_id}: {len(rows)} trial(s){of} in {path}")
         for r in recovered:
             print(f"note: {Path(r['file']).name} was never finished (killed run); "
                   f"recovered {r['ticks']} ticks from its complete chunks")
         for kept in run.interrupted if run is not None else []:
             print(f"note: {kept.path.name} holds the {kept.record.ticks_done} ticks of trial "
                   f"{kept.trial} recovered after a kill; the run resumed and re-ran it")
-        print(format_table(rows, joint_names, realtime=realtime))
+        if len(tasks) > 1:  # a cycle: each task's trials in a table of its own
+            for name in tasks:
+                own = [r for r in rows if r["task"] == name]
+                print(f"task {name}: {len(own)} trial(s)")
+                print(format_table(own, joint_names, realtime=realtime))
+        else:
+            print(format_table(rows, joint_names, realtime=realtime))
         if verification is not None:
             if verification.ok:
                 print(f"verify: ok, {_verified(verification)}"

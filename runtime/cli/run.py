@@ -26,6 +26,7 @@ from drivers import get_driver
 from drivers.base import DriverState
 from runtime.cli import EXIT_CODES, take_signals
 from runtime.config import RunConfig, load_config, packaged_configs
+from runtime.control.cycle import Cycle, TaskRun
 from runtime.control.hardware import check_lockstep_buses
 from runtime.control.loop import (
     ESCALATE_AT_SIGNALS,
@@ -50,6 +51,7 @@ from runtime.trial import ABSENT, Brake, TrialSummary
 
 if TYPE_CHECKING:
     from drivers.base import Driver
+    from runtime.logs.plans import CarriedPlan
     from runtime.logs.reader import RunLog, TrialLog
     from runtime.trial import DesiredPath
 
@@ -73,6 +75,7 @@ examples:
   malc run paper-example-2 --fast        the paper's own setting: 18 trials (17 updates)
   malc run my-arm.toml --forever --json  a daemon: keep learning until SIGTERM
   malc run --resume logs/<run_id>        continue a stopped or killed run
+  malc run my-arm.toml --plans-from logs start from what the newest run learned
 
 """ + EXIT_CODES
 
@@ -98,12 +101,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast", action="store_true",
                         help="lockstep clock: no waiting, deterministic (loop.clock = lockstep)")
     parser.add_argument("--trials", type=int, metavar="N",
-                        help="stop after N trials, exit 0 (default: learning.max_trials, exit 1)")
+                        help="stop after N trials (of each task, in a cycle of tasks), exit 0 "
+                        "(default: learning.max_trials, exit 1)")
     parser.add_argument("--logs", metavar="DIR", help="folder for run logs (default: logs/)")
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue a logged run from its last complete trial")
     parser.add_argument("--forever", action="store_true",
                         help="keep learning after convergence, until a signal or --trials")
+    parser.add_argument("--plans-from", metavar="RUN",
+                        help="start each task from the best plan of an earlier run of the same "
+                        "arm and task: a run folder, or a folder of runs (its newest with every "
+                        "task); overrides learning.plans_from")
     parser.add_argument("--no-status", action="store_true",
                         help="no Zenoh status (frees the status port, tcp/127.0.0.1:7447)")
     parser.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT",
@@ -218,6 +226,7 @@ class Progress:
         self.stop: StopFlag | None = None
         self.closed: str | None = None  # "stdout" or "stderr" once its reader has gone
         self.trials = 0  # trials reported so far
+        self.cycle = False  # a cycle of several tasks: each trial's line names its task
         self.stops: list[Brake] = []  # the sequencer's account of each stop (Sequencer.stops)
         self.fault_told = False
         self._overruns_explained = False
@@ -266,13 +275,15 @@ class Progress:
         self.period_ms = 1e3 / config.loop.rate_hz
         self.overrun_budget = config.loop.overrun_budget
         self.tolerance_deg = config.learning.tolerance_deg
+        self.cycle = len(config.task_names) > 1
         clock = "real time" if self.realtime else "lockstep (no waiting)"
         status = ", ".join(config.status.listen or config.status.connect
                            ) if config.status.enabled else "off"
         resumed = f", resuming at trial {first_trial}" if first_trial else ""
+        cycle = f", cycle of {', '.join(config.cycle_order)}" if self.cycle else ""
         self._say(
             f"malc run {run_id}{resumed}: arm {config.arm.name} "
-            f"({len(self.joint_names)} joints: {', '.join(self.joint_names)}), "
+            f"({len(self.joint_names)} joints: {', '.join(self.joint_names)}){cycle}, "
             f"driver {config.driver.name}{f' on {bus}' if bus else ''}, {clock} at "
             f"{config.loop.rate_hz:g} Hz, "
             f"law {config.learning.law}, tolerance {self.tolerance_deg:g} deg; "
@@ -290,6 +301,9 @@ class Progress:
             for name, e in zip(names, summary.max_error, strict=True)
         )
         line = f"trial {summary.trial:3d}  max |e| deg: {errors}"
+        if self.cycle:  # the task and its own trial's index: each task converges on its own
+            line = (f"trial {summary.trial:3d}  {summary.task} {summary.task_trial}  "
+                    f"max |e| deg: {errors}")
         line += f"  (tolerance {self.tolerance_deg:g})"
         if summary.tool_error_mm not in (None, ABSENT):
             line += f"  tool path error {summary.tool_error_mm:.3f} mm"
@@ -459,18 +473,20 @@ def lock_and_resume(
     return run_log, next_trial, last
 
 
-def check_resume(run_log: RunLog, config: RunConfig, run_id: str, desired: DesiredPath) -> None:
-    """``run.json`` must describe the trials already logged: same learning parameters, joints
-    and ticks, so a resumed run learns on as the run did (not under defaults or an edited
-    configuration)."""
+def check_resume(run_log: RunLog, config: RunConfig, run_id: str, tasks: dict[str, TaskRun],
+                 cycle: Cycle) -> None:
+    """``run.json`` must describe the trials already logged: same learning parameters, joints,
+    task (the cycle's at the trial's index) and ticks, so a resumed run learns on as the run
+    did (not under defaults or an edited configuration)."""
     source = f"{run_log.run_dir}/run.json"
     for log in [*run_log.trials, *run_log.interrupted]:
-        expected = trial_metadata(config, run_id, log.trial)
+        name = cycle.task_of(log.trial)
+        expected = trial_metadata(config, run_id, log.trial, task=name)
+        desired = tasks[name].desired
         for key, value in expected.items():
             # Which plan a trial played is its own, not the configuration's.
-            if key in ("trial", "run_id", "plan_source", "plan_from_trial") or (
-                key not in log.metadata
-            ):
+            if key in ("trial", "run_id", "plan_source", "plan_from_trial", "plan_from_run",
+                       "task_trial", "hold_bias") or key not in log.metadata:
                 continue
             if log.metadata[key] != value:
                 raise LogFileError(
@@ -484,8 +500,106 @@ def check_resume(run_log: RunLog, config: RunConfig, run_id: str, desired: Desir
         if ticks is not None and int(ticks) != desired.ticks:
             raise LogFileError(
                 f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
+                f"{desired.ticks} by run.json's task {name}"
+                if len(tasks) > 1 else
+                f"{source} does not match {log.path.name}: {ticks} ticks in the trial, "
                 f"{desired.ticks} by run.json's task"
             )
+
+
+def carry(
+    args: argparse.Namespace, config: RunConfig, paths: dict[str, DesiredPath],
+    progress: Progress,
+) -> dict[str, CarriedPlan]:
+    """The plans this run's tasks start from, carried from an earlier run (``--plans-from``,
+    else ``learning.plans_from``; ``runtime.logs.plans``); empty: the learner's first plans."""
+    from runtime.logs.plans import carry_plans, newest_run, source_run
+
+    given = getattr(args, "plans_from", None)
+    flag = "--plans-from" if given else "learning.plans_from:"
+    where = given or config.learning.plans_from
+    if not where:
+        return {}
+    names = list(paths)
+    if where == "newest" and not given:
+        folder = Path(config.logs.dir).expanduser()
+        source = newest_run(folder, config.arm.name, names) if folder.is_dir() else None
+        if source is None:
+            progress.notice(f"learning.plans_from: no earlier run of arm {config.arm.name} in "
+                            f"{folder} with a complete trial of every task: starting from the "
+                            "first plans")
+            return {}
+    else:
+        source = source_run(Path(where).expanduser(), config.arm.name, names, flag)
+    carried = carry_plans(source, config, paths, flag)
+    for plan in carried.values():
+        progress.notice(
+            f"{'task ' + plan.task + ': ' if len(carried) > 1 else ''}starting from the plan of "
+            f"trial {plan.trial} of run {plan.run_id} ({plan.file}: max |e| "
+            f"{math.degrees(plan.error):.4g} deg)")
+    return carried
+
+
+def run_fields(
+    config: RunConfig, paths: dict[str, DesiredPath], carried: dict[str, CarriedPlan]
+) -> dict[str, Any]:
+    """What ``run.json`` says of the run's tasks: each one's plan basis and its hash
+    (``runtime.learning.basis``), and where the first plans came from (``plans_from``)."""
+    from runtime.learning.basis import basis_hash, plan_basis
+
+    tasks = {}
+    for name, desired in paths.items():
+        basis = plan_basis(config, desired)
+        tasks[name] = {"plan_basis": basis, "plan_hash": basis_hash(basis)}
+    fields: dict[str, Any] = {"tasks": tasks}
+    if carried:
+        first = next(iter(carried.values()))
+        fields["plans_from"] = {"run": str(first.run_dir.resolve()), "run_id": first.run_id,
+                                "tasks": {n: c.describe() for n, c in carried.items()}}
+    return fields
+
+
+def resumed_decisions(
+    run_log: RunLog, tasks: dict[str, TaskRun], cycle: Cycle, first_trial: int
+) -> dict[str, Decision]:
+    """Each task's next plan, decided as the run would have decided it: its guard's watch
+    replayed over its own logged trials (``LearningGuard.restore``). A plan keeps its learner's
+    own trial number (the first plan is trial 0, which the mac law's first update depends on);
+    the file index goes on from ``first_trial``. A task whose first plan was carried from an
+    earlier run and that has no complete trial yet reads that plan again from there. Each
+    task's settle starts from the hold torque its last logged trial started from."""
+    from runtime.logs.plans import (
+        carried_plan_of,
+        logged_hold_bias,
+        reload_carried,
+        reload_hold_bias,
+    )
+
+    plans_from = run_log.run_json.get("plans_from")
+    decisions = {}
+    for name, task in tasks.items():
+        own = [t for t in run_log.trials if t.task == name]
+        trials = [(t.trial, t.record) for t in own]
+        if own:
+            task.hold_bias = logged_hold_bias(own[-1].metadata, len(task.desired.start))
+        start = None
+        where = carried_plan_of(plans_from, name) if isinstance(plans_from, dict) else None
+        if where is not None and not any(record.complete for _, record in trials):
+            assert isinstance(plans_from, dict)
+            plan = reload_carried(plans_from, name, task.desired)
+            if plan is None:
+                raise LogFileError(f"{run_log.run_dir}: task {name}'s first plan came from "
+                                   f"{where[0]}, which is no longer there, and no trial of it "
+                                   "has completed: not resuming")
+            start = task.guard.carried(plan, str(plans_from.get("run_id", "")), where[1])
+            if not own:  # its settle, too, starts where the carried trial's had got to
+                task.hold_bias = reload_hold_bias(plans_from, name, len(task.desired.start))
+        # The plan is for the task's next trial from here on.
+        upcoming = next(k for k in range(first_trial, first_trial + len(cycle) + 1)
+                        if cycle.task_of(k) == name)
+        decisions[name] = task.guard.restore(trials, start,
+                                             upcoming if len(tasks) > 1 else None)
+    return decisions
 
 
 def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
@@ -495,7 +609,9 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         raise BadInput(f"--trials: must be at least 1, got {args.trials}")
     if args.resume:
         given = [flag for flag, value in (("CONFIG", args.config), ("--driver", args.driver),
-                                          ("--logs", args.logs)) if value]
+                                          ("--logs", args.logs),
+                                          ("--plans-from", getattr(args, "plans_from", None)))
+                 if value]
         if given:
             raise BadInput(
                 f"--resume continues a run with its logged configuration and folder; "
@@ -515,8 +631,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     progress.tolerance_deg = math.degrees(config.learning.tolerance)
 
     checked = preflight(config, gui=getattr(args, "gui", False))
-    desired, learner, guard, driver = (checked.desired, checked.learner, checked.guard,
-                                       checked.driver)
+    driver = checked.driver
+    paths = {name: task.desired for name, task in checked.tasks.items()}
     if config.logs.can_frames != "off":
         if not driver.records_frames:
             raise BadInput(f"logs.can_frames: driver {config.driver.name!r} has no CAN bus "
@@ -551,18 +667,28 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         stop=stop,
         hold_gains=hold_gains,
     )
+    # Each task's own learning state (runtime.control.cycle); the sequencer iterates them.
+    tasks = {name: TaskRun(name, task.config, task.desired, task.learner, task.guard)
+             for name, task in checked.tasks.items()}
+    cycle = Cycle(config.cycle_order)
+    carried: dict[str, CarriedPlan] = {}
     if resume is not None:
-        check_resume(resume[0], config, run_id, desired)
-        # The next plan is decided as the run would have decided it (the guard's watch replayed
-        # over the logged trials). It keeps the learner's own trial number (the first plan is
-        # trial 0, which the mac law's first update depends on); the file index goes on from
-        # ``first_trial``.
-        decision = guard.restore([(t.trial, t.record) for t in resume[0].trials])
+        check_resume(resume[0], config, run_id, tasks, cycle)
+        decisions = resumed_decisions(resume[0], tasks, cycle, first_trial)
     else:
-        decision = guard.first()
-    if decision.plan is None:
-        # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
-        raise TaskRefused(f"plan refused before anything moved: {decision.reason}")
+        carried = carry(args, config, paths, progress)
+        decisions = {
+            name: task.guard.first() if name not in carried else task.guard.carried(
+                carried[name].plan, carried[name].run_id, carried[name].trial)
+            for name, task in tasks.items()}
+        for name, plan in carried.items():  # and where its settle had got to at its start
+            tasks[name].hold_bias = plan.hold_bias
+    for name, decision in decisions.items():
+        if decision.plan is None:
+            # Nothing has moved: a first plan out of bounds is the task's or the model's fault.
+            where = f"task {name}: " if len(decisions) > 1 else ""
+            raise TaskRefused(f"{where}plan refused before anything moved: {decision.reason}")
+        tasks[name].take(decision)
 
     install_signal_handlers(stop)  # a signal from here on stops the run cleanly (exit 130)
     open_driver(driver, progress)
@@ -606,15 +732,17 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                                   on_fault=lambda why: stop.set(why, fault=True))
                 driver.frame_log = frames  # records_frames: checked above
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
+        if logger is not None and resume is None:
+            logger.record_run_fields(run_fields(config, paths, carried))
         sequencer = Sequencer(
-            config, driver, learner, desired, loop=loop, run_id=run_id, logger=logger,
-            status=status, on_trial=progress.trial, on_notice=progress.notice, guard=guard,
-            model=checked.model,
+            config, driver, loop=loop, run_id=run_id, logger=logger, status=status,
+            on_trial=progress.trial, on_notice=progress.notice, model=checked.model,
+            tasks=list(tasks.values()),
         )
         progress.stops = sequencer.stops
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
                        bus=driver.bus_name)
-        result = drive(driver, sequencer, decision, first_trial, args, progress)
+        result = drive(driver, sequencer, first_trial, args, progress)
         if live is not None:
             progress.notice(f"foxglove: watched by {live.watchers()}" if live.clients else
                             f"foxglove: no client connected during the run (connect the app to "
@@ -654,10 +782,11 @@ def open_driver(driver: Driver, progress: Progress) -> None:
 
 
 def drive(
-    driver: Driver, sequencer: Sequencer, decision: Decision, first_trial: int,
-    args: argparse.Namespace, progress: Progress,
+    driver: Driver, sequencer: Sequencer, first_trial: int, args: argparse.Namespace,
+    progress: Progress,
 ) -> RunResult:
     """Enable the driver, run the sequencer, disable: the part of a run where the arm moves.
+    Every task's first plan is its ``TaskRun``'s already.
 
     The sequencer brakes the arm to rest on every path out of ``run``, exceptions included;
     an error that leaves it is then a fault (exit 3), said at once.
@@ -669,15 +798,11 @@ def drive(
             check_lockstep_buses(sequencer.config, driver)
             driver.enable()
             try:
-                assert decision.plan is not None
                 result = sequencer.run(
-                    decision.plan,
                     first_trial=first_trial,
                     max_trials=args.trials,
                     trials_requested=args.trials is not None,
                     forever=args.forever,
-                    plan_source=decision.source,
-                    plan_from_trial=decision.from_trial,
                 )
             except (MalcError, OSError) as exc:
                 reason = str(exc) if not isinstance(exc, OSError) or exc.filename is None \

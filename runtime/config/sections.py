@@ -260,13 +260,38 @@ class CartesianConfig:
 
 
 @dataclass(frozen=True)
-class TaskConfig:
-    """The desired path xD: ``paper`` (eq. 23 on every joint), ``waypoints`` (a ruckig path) or
-    ``cartesian`` (a tool path through inverse kinematics)."""
+class RecordedConfig:
+    """A demonstrated path: joint positions against time from a CSV or an MCAP file, resampled to
+    the loop's rate and smoothed (``runtime/paths/recorded.py``), at rest at both ends.
 
-    kind: Literal["paper", "waypoints", "cartesian"] = spec(
+    The smoothing is a zero-phase Butterworth low-pass (4th order, run forwards and backwards)
+    at ``cutoff_hz``: it keeps the motion and takes out what the feedforward must not follow
+    (sensor noise, a hand's tremor at 8-12 Hz, the corners of a sparse recording).
+    """
+
+    file: str = spec(
+        "", path=True, help="the recording: a .csv (a time column in s, then one column per "
+        "joint, rad, named by arm.joints) or an .mcap (joint states); a path relative to this file",
+    )
+    topic: str = spec(
+        "/joint_states", help="mcap: the topic of the joint states (foxglove.JointStates or "
+        "sensor_msgs/msg/JointState)",
+    )
+    cutoff_hz: float = spec(
+        5.0, min=0.0, exclusive_min=True, max=100.0, unit="Hz",
+        help="the smoothing's cut-off: the path keeps what moves slower than this",
+    )
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """The desired path xD: ``paper`` (eq. 23 on every joint), ``waypoints`` (a ruckig path),
+    ``cartesian`` (a tool path through inverse kinematics) or ``recorded`` (a demonstrated
+    path from a file)."""
+
+    kind: Literal["paper", "waypoints", "cartesian", "recorded"] = spec(
         "paper", help="paper: eq. 23, 0 to 47.7 deg on every joint; waypoints: "
-        "[task.waypoints]; cartesian: [task.cartesian]",
+        "[task.waypoints]; cartesian: [task.cartesian]; recorded: [task.recorded]",
     )
     duration: float = spec(
         1.0, min=0.0, exclusive_min=True, max=600.0, unit="s",
@@ -275,6 +300,7 @@ class TaskConfig:
     )
     waypoints: WaypointsConfig = field(default_factory=WaypointsConfig)
     cartesian: CartesianConfig = field(default_factory=CartesianConfig)
+    recorded: RecordedConfig = field(default_factory=RecordedConfig)
 
 
 @dataclass(frozen=True)
@@ -399,7 +425,8 @@ class LearningConfig:
         help="converged when max |e| is within this on every joint",
     )
     max_trials: int = spec(
-        30, min=1, max=100_000, help="trials before a run gives up (exit 1); --trials overrides"
+        30, min=1, max=100_000, help="trials (of each task, in a cycle) before a run gives up "
+        "(exit 1); --trials overrides"
     )
     max_drift_deg: float = spec(
         30.0, min=0.0, exclusive_min=True, unit="deg",
@@ -430,6 +457,11 @@ class LearningConfig:
         0.0, min=0.0, max=1.0,
         help="keep the plan while max |e| is within this fraction of the tolerance; 0: learn "
         "every trial",
+    )
+    plans_from: str = spec(
+        "", help="start each task from the best plan of an earlier run of this arm and task: a "
+        "run folder, or a folder of runs (its newest with every task), relative to this file; "
+        "\"newest\": the newest under logs.dir, if any; empty: the first plans (--plans-from)",
     )
 
     @property
@@ -570,11 +602,20 @@ class Ros2Config:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """A whole run: the arm, its driver, the task, the loop, the model and the learning law."""
+    """A whole run: the arm, its driver, the task (or a cycle of tasks), the loop, the model and
+    the learning law."""
 
     arm: ArmConfig = field(default_factory=ArmConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    cycle: list[str] = spec(
+        [], help="the order the tasks of [tasks.<name>] play in, repeated; empty: the order "
+        "they are written in (a plain [task] is a cycle of one)",
+    )
+    tasks: dict[str, TaskConfig] = spec(
+        {}, help="a cycle's tasks by name, [tasks.<name>] tables each what [task] is; empty: the "
+        "one [task]",
+    )
     loop: LoopConfig = field(default_factory=LoopConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
@@ -593,6 +634,28 @@ class RunConfig:
     def period(self) -> float:
         """Control period in seconds."""
         return 1.0 / self.loop.rate_hz
+
+    @property
+    def cycle_order(self) -> list[str]:
+        """The tasks' names in the order they play, repeated run after run: the ``cycle``; for
+        a plain ``[task]``, ``[PLAIN_TASK]``. Trial ``k`` plays ``cycle_order[k % len]``."""
+        return list(self.cycle) if self.tasks else [PLAIN_TASK]
+
+    @property
+    def task_names(self) -> list[str]:
+        """Each task's name once, in the cycle's order of first appearance."""
+        return list(dict.fromkeys(self.cycle_order))
+
+    def task_config(self, name: str) -> RunConfig:
+        """This configuration with task ``name`` as its ``[task]`` and no cycle: what everything
+        that works on one task (its path, its learner, its checks) takes."""
+        if not self.tasks:
+            if name != PLAIN_TASK:
+                raise ConfigError(f"task {name!r}: the configuration has one task, {PLAIN_TASK!r}")
+            return self
+        if name not in self.tasks:
+            raise ConfigError(f"task {name!r}: not one of the cycle's ({', '.join(self.tasks)})")
+        return dataclasses.replace(self, task=self.tasks[name], cycle=[], tasks={})
 
     def replace(self, **changes: Any) -> RunConfig:
         """A validated copy with dotted keys changed: ``replace(**{"loop.clock": "lockstep"})``.
@@ -616,13 +679,18 @@ class RunConfig:
         return config_from_dict(data, source=source, prefix=False)
 
     def to_dict(self) -> dict[str, Any]:
-        """The configuration as a TOML document (what ``config_from_dict`` reads back)."""
-        data = {
+        """The configuration as a TOML document (what ``config_from_dict`` reads back): a
+        cycle's tasks under ``tasks`` (and no ``task``), or the one ``task``."""
+        data: dict[str, Any] = {
             f.name: dataclasses.asdict(getattr(self, f.name))
             for f in dataclasses.fields(self)
-            if f.name not in ("driver", "source")
+            if f.name not in ("driver", "source", "cycle", "tasks")
         }
         data["driver"] = self.driver.to_dict()
+        if self.tasks:
+            del data["task"]
+            data["cycle"] = list(self.cycle)
+            data["tasks"] = {name: dataclasses.asdict(task) for name, task in self.tasks.items()}
         return {"arm": data.pop("arm"), "driver": data.pop("driver"), **data}
 
     def to_toml(self) -> str:
@@ -631,8 +699,18 @@ class RunConfig:
         ``config_from_dict(tomllib.loads(text))`` gives this configuration back.
         """
         defaults = RunConfig()
-        body = to_toml(self, per_joint=PER_JOINT, defaults=defaults, exclude=("source", "driver"))
-        return TEMPLATE_HEADER.format(source=self.source) + body + "\n\n" + self._driver_toml()
+        exclude = ("source", "driver", "cycle", "tasks") + (("task",) if self.tasks else ())
+        body = to_toml(self, per_joint=PER_JOINT, defaults=defaults, exclude=exclude)
+        head = TEMPLATE_HEADER.format(source=self.source)
+        if self.tasks:  # a key of the document's root: before every table
+            cycle = next(f for f in dataclasses.fields(self) if f.name == "cycle")
+            head += f"# {describe(cycle, list[str])}\ncycle = {toml_value(self.cycle)}\n\n"
+            per_joint = {f"tasks.{name}.waypoints": PER_JOINT["task.waypoints"]
+                         for name in self.tasks}
+            body += "".join("\n\n" + to_toml(task, f"tasks.{name}", per_joint=per_joint,
+                                               defaults=TaskConfig())
+                            for name, task in self.tasks.items())
+        return head + body + "\n\n" + self._driver_toml()
 
     def _driver_toml(self) -> str:
         """``[driver]``: the name, the driver's own table documented by its settings type, the
@@ -684,8 +762,8 @@ TEMPLATE_HEADER = """\
 # A file needs only the keys it changes; the others take malc's defaults. Units are SI (rad,
 # rad/s, N m, s) unless the comment says otherwise. "one per joint": one entry per arm.joints.
 # Only the driver section that driver.name picks is used. A relative file path (arm.urdf,
-# model.urdf, driver.sim.urdf, status.zenoh_config, a drive's eds) is relative to the folder of
-# the file that names it.
+# model.urdf, driver.sim.urdf, status.zenoh_config, a drive's eds, a recorded task's file) is
+# relative to the folder of the file that names it.
 #
 #   malc check FILE    validate this file and its task against the limits; nothing moves
 #   malc run FILE      run it
@@ -693,6 +771,8 @@ TEMPLATE_HEADER = """\
 """
 
 ARM_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+PLAIN_TASK = "task"
+"""The name of a configuration's one ``[task]`` (a cycle of one), as files and status name it."""
 # ROS 2 names (design article "Topic and Service name mapping"): tokens of letters, digits and
 # underscores, none starting with a digit, no "__".
 ROS_NAME = re.compile(r"(?!.*__)[A-Za-z_][A-Za-z0-9_]{0,254}")
@@ -743,25 +823,10 @@ def validate(config: RunConfig) -> RunConfig:
         if not limits.position_min[j] < limits.position_max[j]:
             raise ConfigError(f"arm.limits.position_min[{j}]: must be below position_max[{j}]")
     check_position_units(config)
-    if config.task.kind == "waypoints":
-        for i, point in enumerate(config.task.waypoints.points):
-            if len(point) != n:
-                raise ConfigError(
-                    f"task.waypoints.points[{i}]: needs one entry per joint ({n}), "
-                    f"got {len(point)}"
-                )
-        if len(config.task.waypoints.points) < 2:
-            raise ConfigError("task.waypoints.points: at least two waypoints are needed")
-    if config.task.kind == "cartesian":
-        cart = config.task.cartesian
-        if len(cart.start) != n:
-            raise ConfigError(
-                f"task.cartesian.start: needs one entry per joint ({n}), got {len(cart.start)}"
-            )
-        if not cart.tool_link:
-            raise ConfigError("task.cartesian.tool_link: a link of the arm's URDF is needed")
-        if cart.shape == "circle" and not any(cart.normal):
-            raise ConfigError("task.cartesian.normal: must not be zero")
+    if config.tasks:
+        validate_cycle(config)
+    else:
+        validate_task(config, config.task, "task")
     if not ROS_NAMESPACE.fullmatch(config.ros2.namespace):
         raise ConfigError(f"ros2.namespace: {config.ros2.namespace[:40]!r} is not a ROS namespace "
                           "(empty, or /name/name...: letters, digits and _, not starting with a "
@@ -776,6 +841,65 @@ def validate(config: RunConfig) -> RunConfig:
         raise ConfigError(f"model.urdf: a URDF path is needed for model.kind = "
                           f"{config.model.kind!r} (or set arm.urdf)")
     return config
+
+
+def validate_task(config: RunConfig, task: TaskConfig, where: str) -> None:
+    """The checks of one task (``where``: ``task``, or ``tasks.<name>``) against the arm."""
+    n = config.joints
+    if task.kind == "waypoints":
+        for key in PER_JOINT["task.waypoints"]:
+            if len(getattr(task.waypoints, key)) != n:
+                hint = ""
+                if n != RunConfig().joints and getattr(task.waypoints, key) == _default(
+                        "task.waypoints", key):
+                    hint = " or one for all (the default is the two-link arm's)"
+                raise ConfigError(f"{where}.waypoints.{key}: needs one entry per joint ({n})"
+                                  f"{hint}, got {len(getattr(task.waypoints, key))}")
+        for i, point in enumerate(task.waypoints.points):
+            if len(point) != n:
+                raise ConfigError(
+                    f"{where}.waypoints.points[{i}]: needs one entry per joint ({n}), "
+                    f"got {len(point)}"
+                )
+        if len(task.waypoints.points) < 2:
+            raise ConfigError(f"{where}.waypoints.points: at least two waypoints are needed")
+    if task.kind == "cartesian":
+        cart = task.cartesian
+        if len(cart.start) != n:
+            raise ConfigError(
+                f"{where}.cartesian.start: needs one entry per joint ({n}), got {len(cart.start)}"
+            )
+        if not cart.tool_link:
+            raise ConfigError(f"{where}.cartesian.tool_link: a link of the arm's URDF is needed")
+        if cart.shape == "circle" and not any(cart.normal):
+            raise ConfigError(f"{where}.cartesian.normal: must not be zero")
+    if task.kind == "recorded":
+        recorded = task.recorded
+        if not recorded.file:
+            raise ConfigError(f"{where}.recorded.file: a recording (.csv or .mcap) is needed")
+        if not recorded.cutoff_hz < config.loop.rate_hz / 2:
+            raise ConfigError(f"{where}.recorded.cutoff_hz: must be below the Nyquist rate "
+                              f"{config.loop.rate_hz / 2:g} Hz, got {recorded.cutoff_hz:g}")
+
+
+TASK_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
+def validate_cycle(config: RunConfig) -> None:
+    """A cycle's tasks: names fit for files and keys, every task in the cycle and every name in
+    the cycle a task, each task checked as ``[task]`` is."""
+    for name, task in config.tasks.items():
+        if not TASK_NAME.fullmatch(name) or name in (".", ".."):
+            raise ConfigError(f"tasks.{name[:40]}: a task's name is 1-64 letters, digits, '_', "
+                              "'-' or '.' (it names the task in files and status)")
+        validate_task(config, task, f"tasks.{name}")
+    for i, name in enumerate(config.cycle):
+        if name not in config.tasks:
+            raise ConfigError(f"cycle[{i}]: no task {name!r} (tasks: {', '.join(config.tasks)})")
+    idle = [name for name in config.tasks if name not in config.cycle]
+    if idle:
+        raise ConfigError(f"tasks.{idle[0]}: not in cycle ({', '.join(config.cycle)}): a task "
+                          "that never plays")
 
 
 TURN = 2 * math.pi
@@ -836,11 +960,10 @@ def _default(section: str, key: str) -> Any:
 
 
 def _selected(config: RunConfig, section: str) -> bool:
-    """Whether the run uses ``section``: the chosen task's sections only (the other drivers'
-    tables are not parsed at all, ``DriverConfig``)."""
-    if section == "task.waypoints":
-        return config.task.kind == "waypoints"
-    return True
+    """Whether the per-joint checks of ``validate`` look at ``section``: not a task's, which
+    ``validate_task`` checks for the task's own kind (the other drivers' tables are not parsed
+    at all, ``DriverConfig``)."""
+    return section != "task.waypoints"
 
 
 # -- a URDF arm's defaults, and scalars for per-joint lists -------------------------------------
@@ -935,9 +1058,11 @@ def _expand_urdf_arm(data: dict[str, Any]) -> None:
         if isinstance(model["kind"], str) and model["kind"].startswith("urdf"):
             model.setdefault("urdf", name)
     # link names, checked against the file that has to carry them
+    tasks = data.get("tasks")
+    cycle = [f"tasks.{task}" for task in tasks] if isinstance(tasks, dict) else []
     links = (("driver.sim", "payload_link", sim.get("urdf") if sim else name),
              ("model", "payload_link", model.get("urdf") if model else name),
-             ("task.cartesian", "tool_link", name))
+             *((f"{task}.cartesian", "tool_link", name) for task in ["task", *cycle]))
     for where, key, file in links:
         table = _table(data, where)
         link = table.get(key) if table is not None else None
@@ -989,6 +1114,12 @@ def _broadcast(data: dict[str, Any]) -> None:
                     for x in value
                 ):
                     table[key] = list(value)
+    tasks = data.get("tasks")
+    waypoints = defaults.task.waypoints
+    for task in tasks.values() if isinstance(tasks, dict) else ():
+        table = _table(task, "waypoints") if isinstance(task, dict) else None
+        for key in PER_JOINT["task.waypoints"] if table is not None else ():
+            _broadcast_key(table, key, getattr(waypoints, key), n)  # type: ignore[arg-type]
     driver = data.get("driver", {})
     if not isinstance(driver, dict):
         return  # parse_driver_section says what is wrong with it
@@ -1097,8 +1228,12 @@ def resolve_paths(data: dict[str, Any], base: Path) -> None:
     hints = get_type_hints(RunConfig)
     sections: list[tuple[str, dict[str, Any], type[Any]]] = [
         (name, data[name], hints[name]) for name in hints
-        if name not in ("driver", "source") and isinstance(data.get(name), dict)
+        if name not in ("driver", "source", "tasks") and isinstance(data.get(name), dict)
     ]
+    tasks = data.get("tasks")
+    if isinstance(tasks, dict):  # a cycle's tasks, each a [task]
+        sections += [(f"tasks.{name}", table, TaskConfig) for name, table in tasks.items()
+                     if isinstance(table, dict)]
     driver = data.get("driver")
     if isinstance(driver, dict):
         for name, settings_type in _driver_tables(driver):
@@ -1137,6 +1272,37 @@ def _resolved(value: Any, base: Path, key: str) -> Any:
     return str(full)
 
 
+def _cycle_document(data: dict[str, Any]) -> None:
+    """A cycle's document: ``[tasks.<name>]`` tables and ``cycle`` (the tables' order when left
+    out), never beside a plain ``[task]``."""
+    tasks, cycle = data.get("tasks"), data.get("cycle")
+    if tasks is None:
+        if cycle is not None:
+            raise ConfigError("cycle: names tasks of [tasks.<name>] tables, and there are none "
+                              "(a plain [task] needs no cycle)")
+        return
+    if "task" in data:
+        raise ConfigError("task: give either one [task] or [tasks.<name>] tables (a cycle), not "
+                          "both")
+    if not isinstance(tasks, dict) or not tasks:
+        raise ConfigError("tasks: must be tables of tasks, [tasks.<name>], one at least")
+    if cycle is None or cycle == []:
+        data["cycle"] = list(tasks)
+
+
+def _resolve_plans_from(data: dict[str, Any], base: Path) -> None:
+    """``learning.plans_from``, a folder, relative to the config file's folder like the file
+    paths, but not required to exist yet (it is looked at when the run starts: a daemon's
+    folder of runs may not exist before its first run); ``newest`` names no folder."""
+    learning = data.get("learning")
+    value = learning.get("plans_from") if isinstance(learning, dict) else None
+    if not isinstance(value, str) or value in ("", "newest") or "\x00" in value:
+        return
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        learning["plans_from"] = os.path.normpath(base / path)  # type: ignore[index]
+
+
 def config_from_dict(
     data: dict[str, Any], source: str = "<dict>", *, prefix: bool = True,
     base: Path | None = None,
@@ -1158,13 +1324,17 @@ def config_from_dict(
         if "source" in data:
             raise ConfigError("source: unknown key")
         data = copy.deepcopy(data)
+        _cycle_document(data)
         if base is not None:
             resolve_paths(data, base)
+            _resolve_plans_from(data, base)
         _expand_urdf_arm(data)
         _broadcast(data)
         rest = {k: v for k, v in data.items() if k != "driver"}
         driver = parse_driver_section(data.get("driver", {}))
         config = parse_section(RunConfig, rest, "")
+        if config.tasks:  # code that knows one task sees the cycle's first
+            config = dataclasses.replace(config, task=config.tasks[config.cycle[0]])
         return validate(dataclasses.replace(config, driver=driver, source=source))
     except ConfigError as exc:
         if not prefix:

@@ -1,4 +1,5 @@
-"""The trial sequencer: reset, settle, play, log, learn, repeat until converged.
+"""The trial sequencer: reset, settle, play, log, learn, repeat until converged, for one task
+or a cycle of tasks played in turn, each with its own learner (``runtime.control.cycle``).
 
 One trial::
 
@@ -23,19 +24,20 @@ before the motors are released (``runtime.trial.StopRecord``).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import sys
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import orjson
 
 from drivers.base import Driver, JointState
 from runtime.arm.models import ArmModel, full_model
-from runtime.config import RunConfig
+from runtime.config import PLAIN_TASK, RunConfig
+from runtime.control.cycle import Cycle, TaskRun, continues
 from runtime.control.loop import Loop, StopFlag
 from runtime.control.player import Player
 from runtime.control.safety import SafetyMonitor
@@ -78,13 +80,19 @@ class RunResult:
 
 def trial_metadata(
     config: RunConfig, run_id: str, trial: int, plan_source: str = "first",
-    plan_from_trial: int | None = None,
+    plan_from_trial: int | None = None, plan_from_run: str | None = None,
+    task: str = PLAIN_TASK, task_trial: int | None = None, hold_bias: np.ndarray | None = None,
 ) -> dict[str, str]:
-    """A trial file's ``malc.trial`` metadata: the learning parameters the trial was played
-    under, and where its plan came from (``--resume`` checks a logged run against them)."""
+    """A trial file's ``malc.trial`` metadata: the task it played (and its index among that
+    task's own trials, ``trial`` for a plain ``[task]``), the learning parameters it was played
+    under, where its plan came from (``--resume`` checks a logged run against them), and the
+    settle's hold torque at its start (``hold_bias``, N m as JSON: what a carried or resumed
+    task's settle starts from)."""
     lc = config.learning
     return {
         "trial": str(trial),
+        "task": task,
+        "task_trial": str(trial if task_trial is None else task_trial),
         "law": lc.law,
         "s": repr(lc.s),
         "kp": repr(lc.kp),
@@ -101,23 +109,42 @@ def trial_metadata(
         "run_id": run_id,
         "plan_source": plan_source,
         "plan_from_trial": repr(plan_from_trial),
+        **({} if plan_from_run is None else {"plan_from_run": plan_from_run}),
+        **({} if hold_bias is None else {"hold_bias": orjson.dumps(hold_bias.tolist()).decode()}),
     }
 
 
-class Sequencer:
-    """Runs trials of one task on one driver with one learner.
 
-    ``logger`` and ``status`` follow ``runtime.logs.RunLogger`` and
-    ``runtime.status.StatusPublisher``; ``on_trial`` receives every trial's summary (progress
-    output). The driver must be open and enabled.
+def run_convergence(tasks: dict[str, TaskRun]) -> dict[str, Any]:
+    """The run's convergence from its tasks' (``LearningWatch.convergence``): the trial by which
+    every task had first converged (None while one has not) and the trials since that fell
+    outside the tolerance, in all tasks; a cycle's also per task (``tasks``)."""
+    each = {name: task.guard.watch.convergence() for name, task in tasks.items()}
+    at = [c["converged_at"] for c in each.values()]
+    run: dict[str, Any] = {
+        "converged_at": None if None in at else max(a for a in at if a is not None),
+        "trials_outside_since": sum(c["trials_outside_since"] or 0 for c in each.values()),
+    }
+    if len(each) > 1:
+        run["tasks"] = each
+    return run
+
+class Sequencer:
+    """Runs the trials of a cycle of tasks (one task, or several in turn: ``runtime.control.
+    cycle``) on one driver, each task with its own learner.
+
+    A single task is given as ``learner`` and ``desired`` (and ``guard``); a cycle as ``tasks``,
+    one ``TaskRun`` per task of ``config.cycle_order``. ``logger`` and ``status`` follow
+    ``runtime.logs.RunLogger`` and ``runtime.status.StatusPublisher``; ``on_trial`` receives
+    every trial's summary (progress output). The driver must be open and enabled.
     """
 
     def __init__(
         self,
         config: RunConfig,
         driver: Driver,
-        learner: Learner,
-        desired: DesiredPath,
+        learner: Learner | None = None,
+        desired: DesiredPath | None = None,
         *,
         loop: Loop,
         run_id: str,
@@ -127,11 +154,10 @@ class Sequencer:
         on_notice: Callable[[str], None] | None = None,
         guard: LearningGuard | None = None,
         model: ArmModel | None = None,
+        tasks: Sequence[TaskRun] | None = None,
     ) -> None:
         self.config = config
         self.driver = driver
-        self.learner = learner
-        self.desired = desired
         self.run_id = run_id
         self.logger = logger
         self.status = status
@@ -153,18 +179,75 @@ class Sequencer:
             joint_names=driver.joint_names,
         )
         self.player = Player(config, driver, loop, self._notice)
-        # The arm with every term, built once (a URDF model is a PyBullet client of its own).
+        if tasks is None:
+            if learner is None or desired is None:
+                raise ValueError("Sequencer: a learner and a desired path, or tasks")
+            name = config.cycle_order[0]
+            # The learner behind its guards; a resumed run passes the one that decided its plan.
+            tasks = [TaskRun(name, config, desired, learner,
+                             guard or make_guard(config, learner, desired, driver.joint_names))]
+        self.tasks = {task.name: task for task in tasks}
+        self.cycle = Cycle(config.cycle_order if len(self.tasks) > 1 else list(self.tasks))
+        missing = [name for name in self.cycle.order if name not in self.tasks]
+        if missing:
+            raise ValueError(f"Sequencer: no TaskRun for task {missing[0]!r} of the cycle")
+        # The arm with every term, built once (a URDF model is a PyBullet client of its own),
+        # for every task's settle and the stops.
         self.model = model if model is not None else full_model(config)
-        self.settle = Settle(config, self.player, desired.start, self.reset_safety, self.model)
+        for task in self.tasks.values():
+            # Each task settles at its own start, its hold's integrator its own.
+            task.settle = Settle(task.config, self.player, task.desired.start, self.reset_safety,
+                                 self.model)
+            if task.hold_bias is not None:  # what an earlier run's settle had learned there
+                task.settle.hold_bias = task.hold_bias.copy()
+        self.current = self.tasks[self.cycle.order[0]]  # the task played or to be played
         self.stopper = Stop(config, self.player, self.settle)
         self._trial = 0  # the trial being played or last played (for the run's fault log)
         self._last_stop: Brake | None = None  # the run's last stop, once it has been played
-        # The learner behind its guards; a resumed run passes the one that decided its plan.
-        self.guard = guard or make_guard(config, learner, desired, driver.joint_names)
-        # Where the plan being played came from (its trial summary says so).
-        self.plan_source: PlanSource = "first"
-        self.plan_from_trial: int | None = None
-        self.plan_gain: list[float] | None = None  # the learning gain the plan was learned with
+
+    # The task being played (or to be played first): what one task's callers knew as the
+    # sequencer's own.
+    @property
+    def learner(self) -> Learner:
+        return self.current.learner
+
+    @property
+    def desired(self) -> DesiredPath:
+        return self.current.desired
+
+    @property
+    def guard(self) -> LearningGuard:
+        return self.current.guard
+
+    @property
+    def settle(self) -> Settle:
+        assert self.current.settle is not None
+        return self.current.settle
+
+    @property
+    def plan_source(self) -> PlanSource:
+        """Where the plan being played came from (its trial summary says so)."""
+        return self.current.source
+
+    @property
+    def plan_from_trial(self) -> int | None:
+        return self.current.from_trial
+
+    @property
+    def plan_gain(self) -> list[float] | None:
+        """The learning gain the plan being played was learned with, per joint."""
+        return self.current.gain
+
+    @property
+    def plan_from_run(self) -> str | None:
+        """A carried plan's earlier run."""
+        return self.current.from_run
+
+    def _switch(self, trial: int) -> TaskRun:
+        """Make the task trial ``trial`` plays the current one: its settle, its stop's hold."""
+        self.current = self.tasks[self.cycle.task_of(trial)]
+        self.stopper.settle = self.settle
+        return self.current
 
     @property
     def loop(self) -> Loop:
@@ -191,12 +274,16 @@ class Sequencer:
     def _notice(self, text: str) -> None:
         self.on_notice(text)
 
-    @functools.cached_property
+    @property
     def _tool_error(self) -> Callable[[np.ndarray], float]:
-        """A Cartesian task's tool path error of a trial, mm (runtime.paths.cartesian)."""
-        from runtime.paths.cartesian import ToolPathError
+        """A Cartesian task's tool path error of a trial, mm (runtime.paths.cartesian), made
+        once per task."""
+        task = self.current
+        if task.tool_error is None:
+            from runtime.paths.cartesian import ToolPathError
 
-        return ToolPathError(self.config, self.desired)
+            task.tool_error = ToolPathError(task.config, task.desired)
+        return task.tool_error
 
     def _publish(
         self, state: str, summary: TrialSummary | None = None, **fields: object
@@ -210,6 +297,14 @@ class Sequencer:
         """Move to the start state and settle there (``Settle.reset``). None on success, else
         why it failed."""
         return self.settle.reset()
+
+    def _reset_after(self, previous: TaskRun | None) -> str | None:
+        """The reset before the current task's trial: where the task before it ended at this
+        one's start, no move, only the settle there (``runtime.control.cycle.continues``)."""
+        within = math.radians(self.config.reset.settle_deg)
+        if previous is not None and continues(previous, self.current, within):
+            return self.settle.settle(np.asarray(self.config.reset.kp, float))
+        return self.reset()
 
     def brake_and_hold(
         self, why: str = "stop", *, record: StopRecord | None = None, kind: int = 0
@@ -238,9 +333,12 @@ class Sequencer:
         saturated = saturated_ticks(record.tau, self.driver.limits.torque, ticks)
         ratio = watch.error_ratio() if record.complete else None
         return {
+            "task": self.current.name,
+            "task_trial": self.cycle.task_trial(self._trial),
             "plan_source": self.plan_source,
             "plan_from_trial": self.plan_from_trial,
             "learning_gain": self.plan_gain,
+            **({} if self.plan_from_run is None else {"plan_from_run": self.plan_from_run}),
             "saturated": any(saturated),
             "saturated_ticks": saturated,
             "peak_feedforward": np.abs(plan.tau_ff).max(axis=0).tolist(),
@@ -259,10 +357,15 @@ class Sequencer:
         plan.clamp_feedforward(self.driver.limits.torque)
         if self.logger is not None:
             metadata = trial_metadata(self.config, self.run_id, trial, self.plan_source,
-                                      self.plan_from_trial)
+                                      self.plan_from_trial, self.plan_from_run,
+                                      self.current.name, self.cycle.task_trial(trial),
+                                      self.settle.hold_bias)
             record = self.logger.begin_trial(trial, plan, self.desired, metadata)
         else:
             record = Record.allocate(plan, self.desired)
+        # The telemetry names the trial by its index in the run and its task (the plan's own
+        # index is its learner's).
+        record.extra.update(trial=trial, task=self.current.name)
         self._publish("running")
         if self.status is not None:
             self.status.start_telemetry(record)
@@ -290,7 +393,7 @@ class Sequencer:
         )
         if record.interrupted:
             typed.aborted = True
-        if self.config.task.kind == "cartesian":
+        if self.current.config.task.kind == "cartesian":
             typed.tool_error_mm = self._tool_error(record.q[: record.ticks_done])
         self.guard.observe(trial, record)
         summary = dataclasses.replace(typed, **self._learning_fields(record))
@@ -304,7 +407,7 @@ class Sequencer:
 
     def run(
         self,
-        plan: Plan,
+        plan: Plan | None = None,
         *,
         first_trial: int = 0,
         max_trials: int | None = None,
@@ -312,26 +415,37 @@ class Sequencer:
         forever: bool = False,
         plan_source: PlanSource = "first",
         plan_from_trial: int | None = None,
+        plan_from_run: str | None = None,
     ) -> RunResult:
-        """Play trials from ``plan`` until converged, the trial budget, an abort or a signal.
+        """Play trials until every task has converged, the trial budget, an abort or a signal.
 
-        ``forever`` keeps learning after convergence, until a signal, an abort or, when
-        ``trials_requested``, ``max_trials``. ``plan_source`` and ``plan_from_trial`` say where
-        ``plan`` came from (a resumed run's next plan need not be its learner's first). Every
-        run ends through ``brake_and_hold`` (module docstring), also when an exception leaves
-        it, so the caller disables motors that are at rest.
+        ``plan`` is the first plan of the task trial ``first_trial`` plays (the only task, for
+        one), and ``plan_source``, ``plan_from_trial`` and ``plan_from_run`` say where it came
+        from (a resumed run's next plan need not be its learner's first; a carried plan is an
+        earlier run's); the other tasks' first plans are their ``TaskRun``'s (``take``).
+        ``max_trials`` is each task's budget of trials (``learning.max_trials``): with a cycle of
+        three tasks, ``max_trials`` cycles. ``forever`` keeps learning after convergence, until
+        a signal, an abort or, when ``trials_requested``, ``max_trials``. Every run ends through
+        ``brake_and_hold`` (module docstring), also when an exception leaves it, so the caller
+        disables motors that are at rest.
         """
-        self.plan_source, self.plan_from_trial = plan_source, plan_from_trial
+        if plan is not None:
+            self.tasks[self.cycle.task_of(first_trial)].take(
+                Decision(plan, plan_source, plan_from_trial, from_run=plan_from_run))
+        unplanned = [task.name for task in self.tasks.values() if task.plan is None]
+        if unplanned:
+            raise ValueError(f"Sequencer.run: no first plan for task {unplanned[0]!r}")
+        self._switch(first_trial)
         self._last_stop = None
         for text in self.stopper.notices():
             self.on_notice(text)
         try:
-            result = self._run_trials(plan, first_trial, max_trials, trials_requested, forever)
+            result = self._run_trials(first_trial, max_trials, trials_requested, forever)
         except BaseException:
             self._end_of_run()
             raise
         result = self._released(result, self._end_of_run())
-        result.convergence = self.guard.watch.convergence()
+        result.convergence = run_convergence(self.tasks)
         # The run's verdict, not its last trial's: a run that learned on past convergence
         # (--forever) has converged only if no trial since fell outside the tolerance.
         result.converged = result.converged and not result.convergence["trials_outside_since"]
@@ -364,26 +478,32 @@ class Sequencer:
 
     def _run_trials(
         self,
-        plan: Plan,
         first_trial: int,
         max_trials: int | None,
         trials_requested: bool,
         forever: bool,
     ) -> RunResult:
+        """The trial policy, the same for every task: reset (to the task's start), play, learn
+        the task's next plan; the cycle's next task each time (``runtime.control.cycle``)."""
         limit = max_trials if max_trials is not None else self.config.learning.max_trials
+        unlimited = forever and max_trials is None
         summaries: deque[TrialSummary] = deque(maxlen=KEPT_SUMMARIES)
-        converged = False
+        converged = False  # every task's last trial converged
         trial = first_trial
         played = 0
+        previous: TaskRun | None = None  # the task of the trial before, in this run
         self._publish("idle")
-        while (forever and max_trials is None) or played < limit:
+        while True:
+            task = self._switch(trial)
+            if not unlimited and task.played >= limit:
+                break  # the task's budget is spent: the run ends at its turn
             if self.stop:
                 return self._stopped(summaries, converged, played)
             self._publish("resetting")
             self._trial = trial
             if self.logger is not None:
                 self.logger.frames_for_trial(trial)  # the raw CAN frames, if recorded
-            failure = self.reset()
+            failure = self._reset_after(previous)
             if failure is not None or self.stop:
                 self._log_stop("reset", self.brake_and_hold(failure or "stopped"))
             if self.stop:
@@ -393,9 +513,12 @@ class Sequencer:
                 self._record_fault("reset", failure)
                 self._publish("aborted", aborted=True, abort_reason=failure)
                 return RunResult(EXIT_SAFETY, played, False, summaries, failure)
-            record, summary = self.play_trial(plan, trial)
+            assert task.plan is not None
+            record, summary = self.play_trial(task.plan, trial)
             summaries.append(summary)
             played += 1
+            task.played += 1
+            previous = task
             self.on_trial(summary)
             if record.aborted:
                 self._record_fault("trial", record.abort_reason or "aborted")
@@ -403,25 +526,29 @@ class Sequencer:
                 return RunResult(EXIT_SAFETY, played, False, summaries, record.abort_reason)
             if record.interrupted or self.stop:
                 return self._stopped(summaries, converged, played)
-            converged = summary.converged
+            task.converged = summary.converged
+            converged = all(t.converged for t in self.tasks.values())
             if converged and not forever:
                 self._publish("converged", summary)
                 return RunResult(EXIT_OK, played, True, summaries)
-            if not (forever and max_trials is None) and played >= limit:
+            following = self.tasks[self.cycle.task_of(trial + 1)]
+            if not unlimited and following.played >= limit:
                 break  # no next trial: nothing to decide, nothing to log about it
+            if not unlimited and task.played >= limit:
+                trial += 1  # this task plays no more: its next plan would never be played
+                continue
             self._publish("learning", summary)
-            decision = self.guard.decide(trial, record)
+            next_trial = self.cycle.next_trial_of(trial)
+            decision = task.guard.decide(trial, record, next_trial)
             if decision.event is not None:
-                self._learning_event(trial + 1, decision, summary)
+                self._learning_event(next_trial, decision, summary)
             if decision.plan is None:
                 reason = decision.reason or "learning diverged"
-                self._trial = trial + 1
+                self._trial = next_trial
                 self._record_fault("learning", reason)
                 self._publish("aborted", summary, aborted=True, abort_reason=reason)
                 return RunResult(EXIT_SAFETY, played, converged, summaries, reason)
-            plan = decision.plan
-            self.plan_source, self.plan_from_trial = decision.source, decision.from_trial
-            self.plan_gain = decision.gain
+            task.take(decision)
             trial += 1
         code = EXIT_OK if trials_requested else EXIT_NOT_CONVERGED
         self._publish("stopped", summaries[-1] if summaries else None)
@@ -432,6 +559,7 @@ class Sequencer:
         last trial's ``summary``."""
         event = {
             "trial": trial,
+            "task": self.current.name,
             "event": decision.event,
             "plan_from_trial": decision.from_trial,
             "reason": decision.reason,

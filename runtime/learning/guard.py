@@ -68,10 +68,11 @@ DIVERGING_FRACTION = 0.2
 errors of 1e-4 degrees (a converged 7-joint arm's wrist) double and halve from trial to trial
 at the rounding of the start state."""
 
-PlanSource = Literal["first", "learned", "kept", "rollback", "fallback"]
+PlanSource = Literal["first", "learned", "kept", "rollback", "fallback", "carried"]
 """Where a trial's plan came from: the learner's first plan, the update of a played trial, the
-same plan kept (deadband), the best plan after a run of worse trials (rollback), or the best plan
-in place of a refused one (fallback)."""
+same plan kept (deadband), the best plan after a run of worse trials (rollback), the best plan
+in place of a refused one (fallback), or the best plan of an earlier run, carried over
+(``malc run --plans-from``, ``runtime.logs.plans``)."""
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,7 @@ class Decision:
     event: str | None = None
     reason: str | None = None
     gain: list[float] | None = None
+    from_run: str | None = None  # a carried plan's run (its run_id); ``from_trial`` is its trial
 
 
 @dataclass(frozen=True)
@@ -369,6 +371,15 @@ class LearningGuard:
             return Decision(None, "first", None, violation, "stop", str(violation))
         return Decision(plan, "first", None)
 
+    def carried(self, plan: Plan, from_run: str, from_trial: int) -> Decision:
+        """The first trial's plan taken from an earlier run (trial ``from_trial`` of run
+        ``from_run``), checked like every other: refused, the run stops before anything moves."""
+        violation = self.bounds.check(plan, 0)
+        if violation is not None:
+            return Decision(None, "carried", from_trial, violation, "stop", str(violation),
+                            from_run=from_run)
+        return Decision(plan, "carried", from_trial, from_run=from_run)
+
     def observe(self, trial: int, record: Record) -> None:
         """Take a played trial into the watch (only complete ones count)."""
         if record.complete:
@@ -376,12 +387,14 @@ class LearningGuard:
             self.watch.observe(trial, record.plan, float(np.max(errors)))
             self.joints.observe(errors)
 
-    def decide(self, trial: int, record: Record) -> Decision:
-        """The plan for trial ``trial + 1``, after the complete trial ``trial`` (``record``)."""
+    def decide(self, trial: int, record: Record, next_trial: int | None = None) -> Decision:
+        """The plan for trial ``next_trial`` (``trial + 1``: in a cycle of tasks the task's
+        next trial), after the complete trial ``trial`` (``record``)."""
+        following = trial + 1 if next_trial is None else next_trial
         watch = self.watch
         diverging = np.flatnonzero(self.joints.diverging())
         if diverging.size and watch.best_plan is not None:
-            return self._answer_divergence(trial, diverging)
+            return self._answer_divergence(trial, diverging, following)
         if watch.rollback_due:
             assert watch.best_plan is not None
             decision = Decision(
@@ -394,15 +407,15 @@ class LearningGuard:
         if watch.in_deadband:
             return Decision(record.plan, "kept", trial)
         plan = self.learner.update(record, self.gain)
-        violation = self.bounds.check(plan, trial + 1)
+        violation = self.bounds.check(plan, following)
         if violation is None:
             self.refused = 0
             return Decision(plan, "learned", trial, gain=self.gain.tolist())
         if self.on_divergence == "stop" or watch.best_plan is None:
             return Decision(None, "learned", trial, violation, "stop", str(violation))
-        return self._fall_back(trial, record, violation)
+        return self._fall_back(trial, record, violation, following)
 
-    def _answer_divergence(self, trial: int, joints: np.ndarray) -> Decision:
+    def _answer_divergence(self, trial: int, joints: np.ndarray, following: int) -> Decision:
         """Halve the learning gain of each diverging joint (what it learns with now, the
         falling gain included, which starts again from there) and play the best plan."""
         watch, names = self.watch, self.bounds.joint_names
@@ -423,11 +436,13 @@ class LearningGuard:
         return Decision(
             watch.best_plan, "rollback", watch.best_trial, first, "gain",
             f"{first}: learning gain lowered to {lowered} of its configured value; trial "
-            f"{trial + 1} plays trial {watch.best_trial}'s plan",
+            f"{following} plays trial {watch.best_trial}'s plan",
             gain=self.gain.tolist(),
         )
 
-    def _fall_back(self, trial: int, record: Record, violation: PlanViolation) -> Decision:
+    def _fall_back(
+        self, trial: int, record: Record, violation: PlanViolation, following: int
+    ) -> Decision:
         """The best plan in place of the refused one, ``fallback_limit`` times in a row (a
         refusal may be one bad trial's); then the refused joint's learning gain is halved and
         the update of the same trial tried again, down to ``LOWEST_GAIN`` on every joint a
@@ -437,7 +452,7 @@ class LearningGuard:
         if self.refused <= self.fallback_limit:
             return Decision(
                 watch.best_plan, "fallback", watch.best_trial, violation, "fallback",
-                f"{violation}; trial {trial + 1} plays trial {watch.best_trial}'s plan instead "
+                f"{violation}; trial {following} plays trial {watch.best_trial}'s plan instead "
                 f"(refused {self.refused} of {self.fallback_limit})",
             )
         first = violation
@@ -452,7 +467,7 @@ class LearningGuard:
                 )
             self.lowered[joint] *= LOWER_FACTOR
             plan = self.learner.update(record, self.gain)
-            violation = self.bounds.check(plan, trial + 1)  # type: ignore[assignment]
+            violation = self.bounds.check(plan, following)  # type: ignore[assignment]
             if violation is None:
                 break
         self.refused = 0
@@ -465,21 +480,26 @@ class LearningGuard:
             gain=self.gain.tolist(),
         )
 
-    def restore(self, trials: Sequence[tuple[int, Record]]) -> Decision:
+    def restore(
+        self, trials: Sequence[tuple[int, Record]], start: Decision | None = None,
+        next_trial: int | None = None,
+    ) -> Decision:
         """The next plan of a run whose trials so far are ``trials`` (index, record), in order.
 
         Replays the guard over them as the run saw them, every decision included (a rollback
         resets the count of worse trials, a refused plan counts towards lowering a gain), so
         the state it decides the next plan in is the run's; it costs one update per trial. The
-        last complete trial decides. Used by ``malc run --resume``.
+        last complete trial decides. ``start`` is the run's first decision when it was not the
+        learner's first plan (a plan carried from an earlier run): it stands while no trial has
+        completed. ``next_trial`` is the trial the decision is for (``decide``; each earlier
+        one was for the next trial in ``trials``). Used by ``malc run --resume``.
         """
         complete = [(trial, record) for trial, record in trials if record.complete]
-        if not complete:
-            return self.first()
-        decision = self.first()
-        for trial, record in complete:
+        decision = start if start is not None else self.first()
+        for k, (trial, record) in enumerate(complete):
             self.observe(trial, record)
-            decision = self.decide(trial, record)
+            following = next_trial if k == len(complete) - 1 else complete[k + 1][0]
+            decision = self.decide(trial, record, following)
         return decision
 
 

@@ -395,6 +395,8 @@ class Cia402Driver(Driver):
             reason="the drive cannot give it",
             control_delay_periods=1,
             law_at_drive=False,
+            # Cyclic synchronous torque with kp = kd = 0 is the feedforward alone.
+            hand_guiding=True,
             # 0x606C and 0x6064 at the joint: one count of each through the gear.
             velocity_resolution=tuple(float(abs(r * g)) for r, g in zip(
                 self._rad_s, self._per_gear, strict=True)),

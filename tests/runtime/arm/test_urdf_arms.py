@@ -309,7 +309,7 @@ def test_the_default_soak_keeps_to_the_two_link_cases_and_the_7_joint_ones_run_b
                                       "payload", "noise"])
     seven = [case.name for case in soak_cases() if not case.default]
     assert sorted(seven) == ["iiwa", "iiwa+1kg", "iiwa-can-emulated", "iiwa-cia402-emulated",
-                             "iiwa-circle", "panda", "panda+1kg"]
+                             "iiwa-circle", "iiwa-cycle", "panda", "panda+1kg"]
     # Every packaged run config is a case of its own (the linear plant of Example 1 is not an
     # arm): a config merged later joins the soak without a list to keep.
     folder = ROOT / "runtime" / "config" / "packaged"

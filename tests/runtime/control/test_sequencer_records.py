@@ -797,7 +797,7 @@ def test_a_rollback_after_a_disturbed_trial_is_said_and_recorded_without_a_viola
     assert result.trials == 3
     (event,) = document["learning_events"]
     assert {k: v for k, v in event.items() if k != "time"} == {
-        "trial": 2, "event": "rollback", "plan_from_trial": 0, "violation": None,
+        "trial": 2, "task": "task", "event": "rollback", "plan_from_trial": 0, "violation": None,
         "reason": "1 trials in a row worse than twice trial 0's error: back to its plan"}
     assert f"trial 2: rollback: {event['reason']}" in notices
     assert status.records[2].plan.equals(status.records[0].plan)  # trial 0's plan again
