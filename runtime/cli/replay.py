@@ -355,14 +355,14 @@ def verify(trials: list[TrialLog], config: RunConfig,
                                              _played(expected, ticks))
                 if difference is None:
                     continue
-                name, tick, relative = difference
+                field_name, tick, relative = difference
                 if not relative <= VERIFY_TOLERANCE:
-                    result.mismatch = Mismatch(k, name, tick, source, played.path.name)
+                    result.mismatch = Mismatch(k, field_name, tick, source, played.path.name)
                     return result
                 exact = False
                 if result.largest is None or relative > result.largest.relative:
-                    result.largest = Difference(k, name, tick, relative)
-            if exact:
+                    result.largest = Difference(k, field_name, tick, relative)
+            if exact and k in result.checked:  # a carried plan not checked counts in neither
                 result.bit_for_bit.append(k)
         if decision is not None and log.record.complete:
             guard.observe(k, log.record)

@@ -691,7 +691,16 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         tasks[name].take(decision)
 
     install_signal_handlers(stop)  # a signal from here on stops the run cleanly (exit 130)
-    open_driver(driver, progress)
+    frames = None
+    if config.logs.can_frames != "off":
+        from drivers.can.framelog import FrameLog
+
+        # Given to the driver before it opens: the buses it opens record through it, the
+        # enable sequence's frames included.
+        frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
+                          on_fault=lambda why: stop.set(why, fault=True))
+        driver.frame_log = frames  # records_frames: checked above
+    notes = open_driver(driver)
     status: Any = None  # Zenoh status, the Foxglove live view, or both (StatusFanout)
     live: Any = None
     logger = None
@@ -725,12 +734,7 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
                 lock=lock[0] if lock else None,
                 on_fault=lambda why: stop.set(why, fault=True),
             )
-            if config.logs.can_frames != "off":
-                from drivers.can.framelog import FrameLog
-
-                frames = FrameLog(driver.settings.channel,  # type: ignore[attr-defined]
-                                  on_fault=lambda why: stop.set(why, fault=True))
-                driver.frame_log = frames  # records_frames: checked above
+            if frames is not None:
                 logger.record_frames(frames, first_trial, "." + config.logs.can_frames)
         if logger is not None and resume is None:
             logger.record_run_fields(run_fields(config, paths, carried))
@@ -742,6 +746,8 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
         progress.stops = sequencer.stops
         progress.start(config, run_id, logger.run_dir if logger else None, stop, first_trial,
                        bus=driver.bus_name)
+        for note in notes:  # below the header, which stays the run's first line
+            progress.notice(note)
         result = drive(driver, sequencer, first_trial, args, progress)
         if live is not None:
             progress.notice(f"foxglove: watched by {live.watchers()}" if live.clients else
@@ -764,21 +770,21 @@ def run(args: argparse.Namespace, lock: list[RunFolderLock]) -> int:
     return progress.done(result, run_id, log_dir)
 
 
-def open_driver(driver: Driver, progress: Progress) -> None:
+def open_driver(driver: Driver) -> list[str]:
     """Open the driver's hardware (a CAN bus, the simulation) before anything else is set up:
     a bus that cannot open is a setup error (exit 2, the checks to try in its one line), said
-    before a log folder is made or a header printed. Nothing has been sent to the arm yet."""
+    before a log folder is made or a header printed. Nothing has been sent to the arm yet.
+    What the run must say about the buses opened (an emulated bus named like a real one)."""
     try:
         driver.open()
     except DriverFault as exc:
         raise BadInput(str(exc)) from exc
     channels = driver.emulated_channels()
-    if channels:
-        progress.notice(
-            f"note: driver.{driver.table_name()}.emulator = true: the motors on channel "
+    if not channels:
+        return []
+    return [f"note: driver.{driver.table_name()}.emulator = true: the motors on channel "
             f"{', '.join(channels)} are EMULATED in this process (interface malc-emulator); "
-            f"nothing is sent on a real CAN bus (emulator = false drives real motors)"
-        )
+            f"nothing is sent on a real CAN bus (emulator = false drives real motors)"]
 
 
 def drive(

@@ -218,10 +218,16 @@ def test_plans_from_carries_every_task_its_own_best_plan(two_cycles, config, tmp
 
 def test_check_reports_every_task_of_the_cycle(config):
     done = run_malc("check", str(config), "--json")
-    assert done.returncode == 0, done.stderr
+    # The prediction starts each trial anywhere within the settle's window, so at this config's
+    # 0.01 degree tolerance it forecasts a floor above it (exit 1) where the run gets below it
+    # (runtime/learning/CHECK.md, what is not modelled): each task is still reported, its law's
+    # learning map converging.
+    assert done.returncode in (0, 1), done.stderr
     report = json.loads(done.stdout)
     assert report["cycle"] == TASKS and list(report["tasks"]) == TASKS
     ticks = [report["tasks"][name]["ticks"] for name in TASKS]
     assert len(set(ticks)) == 3 and report["ticks"] == ticks[0]  # the first task's at the top
     for name in TASKS:
-        assert report["tasks"][name]["learning_map"]["converges"] is True, name
+        prediction = report["tasks"][name]["prediction"]
+        assert prediction["ticks"] == report["tasks"][name]["ticks"], name
+        assert prediction["map"]["verdict"] == "converges" and prediction["map"]["rho"] < 1, name

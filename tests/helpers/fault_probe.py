@@ -201,9 +201,9 @@ def install() -> None:
     def sequencer_init(self, *args, **kwargs):
         init(self, *args, **kwargs)
         CASE[0].probe["sequencer"] = self
-        self.learner = LearningPhase(self.learner)
-        if getattr(self, "guard", None) is not None:
-            self.guard.learner = self.learner  # the guard decides the next plan through it
+        for task in self.tasks.values():  # each task's learner, which its guard decides through
+            task.learner = LearningPhase(task.learner)
+            task.guard.learner = task.learner
 
     class LearningPhase:
         """The run's learner, with its update marked as the ``learning`` phase."""
@@ -214,11 +214,11 @@ def install() -> None:
         def __getattr__(self, name):
             return getattr(self._learner, name)
 
-        def update(self, record):
+        def update(self, record, *args, **kwargs):
             CASE[0].phase.append("learning")
             fire("learning")
             try:
-                return self._learner.update(record)
+                return self._learner.update(record, *args, **kwargs)
             finally:
                 CASE[0].phase.pop()
 

@@ -84,8 +84,9 @@ def test_a_real_channel_name_with_the_emulator_on_is_said_loudly(tmp_path):
     code, lines, err = malc_run(tmp_path, str(can_config(tmp_path)), "--channel", "can0",
                                 "--fast", "--trials", "1")
     assert code == 0, err
-    first = err.splitlines()[0]
-    assert first == ("malc: note: driver.mit_can.emulator = true: the motors on channel can0 "
+    header, note = err.splitlines()[:2]  # the header first, then the note, before any trial
+    assert "driver mit-can on malc-emulator:can0" in header
+    assert note == ("malc: note: driver.mit_can.emulator = true: the motors on channel can0 "
                      "are EMULATED in this process (interface malc-emulator); nothing is sent "
                      "on a real CAN bus (emulator = false drives real motors)")
     assert lines[-1]["trials"] == 1

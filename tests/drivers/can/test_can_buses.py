@@ -386,7 +386,7 @@ def test_emulate_picks_a_bus_per_config_bus_and_refuses_channel():
 def test_iiwa_can_emulated_learns_through_seven_motors_on_two_buses(tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "runtime", "run", "iiwa-can-emulated", "--fast", "--no-status",
-         "--trials", "3", "--json", "--logs", str(tmp_path)],
+         "--forever", "--trials", "3", "--json", "--logs", str(tmp_path)],  # it converges at 1
         capture_output=True, text=True, timeout=600,
     )
     assert done.returncode == 0, done.stderr

@@ -199,7 +199,7 @@ def test_capabilities_are_each_joints_motor_through_its_gear():
     cfg, _ = two_buses(MAPPED)
     caps = build_driver(cfg).capabilities()
     assert caps.carrier == ("motor AK10-9", "motor AK80-9 at gear 2")
-    assert caps.reason == "the protocol cannot send it"
+    assert caps.reason == "the protocol cannot send it (the motor models are driver.mit_can.models)"
     plain = build_driver(two_buses()[0]).capabilities()
     assert plain.carrier == ("motor AK10-9", "motor AK80-9")
     assert caps.torque_max[0] == plain.torque_max[0] and caps.kp_max[0] == plain.kp_max[0]

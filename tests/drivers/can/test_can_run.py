@@ -90,10 +90,10 @@ def test_motor_error_code_aborts_with_the_reason(tmp_path: Path) -> None:
 def test_motor_error_during_a_trial_is_logged_with_its_reason(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    # Lockstep is deterministic: 5000 plant ticks (enable, reset move, settle) land the fault
+    # Lockstep is deterministic: 7000 plant ticks (enable, reset move, settle) land the fault
     # inside trial 0 with the sequencer of this writing. If its reset timing changes, the
     # fault may land in a reset instead, whose reason goes to stderr and not to a trial log.
-    config = can_config(tmp_path, "[driver.mit_can.faults]\nerror_motor = 2\nerror_after = 5000\n")
+    config = can_config(tmp_path, "[driver.mit_can.faults]\nerror_motor = 2\nerror_after = 7000\n")
     code, lines, err = malc_run(tmp_path, str(config))
     assert code == 3
     aborted = [t for t in lines[:-1] if t["aborted"]]

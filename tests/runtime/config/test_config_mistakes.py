@@ -38,7 +38,10 @@ def test_an_unknown_key_names_the_near_one_first(document, suggestion):
 def test_a_key_nothing_is_near_lists_the_known_ones_only():
     with pytest.raises(ConfigError) as error:
         config_from_dict({"learning": {"colour": "red"}})
-    assert "learning.colour: unknown key (known: deadband, filter_hz" in str(error.value)
+    message = str(error.value)
+    assert "learning.colour: unknown key (known: deadband, " in message
+    known = message.split("(known: ", 1)[1].rstrip(")").split(", ")
+    assert known == sorted(known) and {"filter_hz", "tolerance_deg", "kp"} <= set(known)
     assert "did you mean" not in str(error.value)
 
 

@@ -112,7 +112,7 @@ def test_a_drift_the_arm_cannot_feel_is_reported_as_drift(malc, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "DIVERGES" not in result.stdout
     assert "drift: x1.0000" in result.stdout and "the arm cannot feel" in result.stdout
-    assert "within 1 deg after 18 updates" in result.stdout  # the run: 18
+    assert "within 1 deg after 17 updates" in result.stdout  # the run: 18 trials, 17 updates
 
 
 def test_limits_checks_without_predicting(malc):

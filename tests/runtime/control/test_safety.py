@@ -243,7 +243,8 @@ def test_a_reset_that_leaves_its_envelope_ends_the_run_before_any_trial():
     assert result.trials == 0 and result.summaries == []  # nothing played, nothing learned
     assert result.reason.startswith("trial 0 reset: ")
     assert "shoulder: tracking error" in result.reason
-    assert result.reason.endswith("outside envelope +-5 deg")
+    # The reset's reason first; a release not at rest after it is said after it (the stop's).
+    assert result.reason.split("; ")[0].endswith("outside envelope +-5 deg")
     assert np.all(np.isfinite(state.q))
 
 

@@ -12,7 +12,7 @@ from runtime.arm.models import full_model
 from runtime.config import load_config
 from runtime.errors import ConfigError
 from runtime.learning import make_learner
-from runtime.learning.convergence import linearise
+from runtime.learning.convergence import DriverHold, HoldIntegration, held_arm, linear_arm
 from runtime.learning.norm_optimal import NormOptimal, batched_expm, held_torque_response
 from runtime.paths.tasks import paper_path
 from runtime.trial import Record
@@ -49,16 +49,24 @@ def test_the_update_is_the_minimiser_of_the_predicted_error_and_the_change(name)
 
 
 def test_the_held_model_is_the_checks_linearisation_of_the_same_arm():
-    """Two linearisations, one through the inverse dynamics' Jacobians, one (``malc check``'s)
-    through the forward dynamics, of the model under the gains with a held torque."""
+    """Two linearisations of the model under the gains with a held torque: the law's, exact
+    over the tick (a matrix exponential of the inverse dynamics' Jacobians), and ``malc
+    check``'s, a driver's inner steps on the forward dynamics: they agree as the check's step
+    shrinks (first order in the step)."""
     config = load_config("default")
     kp, kd = np.asarray(config.learning.kp), np.asarray(config.learning.kd)
     model = full_model(config)
     a, b = held_torque_response(model, SHORT, kp, kd, SHORT.period)
-    check = linearise(model, SHORT, kp, kd, SHORT.period)
-    assert np.abs(a - check.a).max() < 1e-5 * np.abs(check.a).max()
-    torque = check.b[:, :, 2 * SHORT.joints:]
-    assert np.abs(b - torque).max() < 1e-5 * np.abs(torque).max()
+    arm = linear_arm(model, SHORT)
+    apart = []
+    for substeps in (16, 256):
+        hold = DriverHold(HoldIntegration("sampled-pd", SHORT.period / substeps, "fine"),
+                          substeps, 0, "fine")
+        check = held_arm(arm, kp, kd, hold)
+        torque = check.b[:, :, 2 * SHORT.joints:]
+        apart.append(max(np.abs(a - check.a).max() / np.abs(check.a).max(),
+                         np.abs(b - torque).max() / np.abs(torque).max()))
+    assert apart[1] < 2e-3 and apart[1] < apart[0] / 8, apart
 
 
 def test_the_batched_exponential_is_the_exponential():
