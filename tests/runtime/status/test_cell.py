@@ -247,7 +247,7 @@ def test_a_daemon_a_router_and_the_monitor_on_tls_with_passwords(tmp_path):
         # Without the CA the TLS handshake fails; without the password the router refuses.
         refused = run_malc("monitor", "--once", "--connect", endpoint, "--timeout", "2",
                            timeout=60)
-        assert refused.returncode == 1 and "no arm seen" in refused.stderr
+        assert refused.returncode == 1 and "no arm answered on tls/127.0.0.1:" in refused.stderr
         for name, user, password in (("no-ca.json5", "arm7", "arm-secret"),
                                      ("wrong.json5", "arm7", "guess")):
             path = client_file(name, user, password)
