@@ -80,6 +80,11 @@ def printed(out: io.StringIO) -> list[dict]:
     return [json.loads(line) for line in out.getvalue().splitlines()]
 
 
+def router_states(out: io.StringIO) -> list[tuple[str, bool]]:
+    """The router lines the monitor printed so far: (endpoint, connected)."""
+    return [(line["router"], line["connected"]) for line in printed(out) if "router" in line]
+
+
 def test_twenty_arms_through_a_router_a_late_monitor_a_kill_and_a_router_restart(tmp_path):
     endpoint = loopback(free_port())
     reals = [f"real{i}" for i in range(4)]
@@ -116,6 +121,8 @@ def test_twenty_arms_through_a_router_a_late_monitor_a_kill_and_a_router_restart
             assert gone < 1.5
             assert len(shown(picture, True)) == 19
             time.sleep(1.0)  # a death this close to a router's loss would count as the router's
+            # The monitor prints a row when it changes, on its next redraw: said connected.
+            wait_for(lambda: router_states(out) == [(endpoint, True)], timeout=5)
 
             # The router lost: shown as such, the arms lost with it, not gone.
             first.popen.kill()
@@ -132,9 +139,9 @@ def test_twenty_arms_through_a_router_a_late_monitor_a_kill_and_a_router_restart
                 print(f"router restarted: 19 arms back in {back:.2f} s")
                 wait_for(lambda: [r["connected"] for r in picture.router_rows()] == [True])
                 assert shown(picture, False) == {"real0"}
+                wait_for(lambda: len(router_states(out)) == 3, timeout=5)  # its next redraw
     lines = printed(out)
-    routers = [(line["router"], line["connected"]) for line in lines if "router" in line]
-    assert routers == [(endpoint, True), (endpoint, False), (endpoint, True)]
+    assert router_states(out) == [(endpoint, True), (endpoint, False), (endpoint, True)]
     arm_lines = [line for line in lines if "arm" in line]
     assert {line["arm"] for line in arm_lines if line["alive"] is False} == {"real0"}
     assert {line["arm"] for line in arm_lines if line["alive"] is None} == set(
