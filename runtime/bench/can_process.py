@@ -47,6 +47,11 @@ import numpy as np
 import orjson
 
 from drivers.base import ArmDescription, Driver, JointLimits
+from drivers.can.cia402.config import Cia402Bus, Cia402Config
+from drivers.can.cia402.dictionary import drive_files
+from drivers.can.cia402.drive import DriveBus, drives_on_buses
+from drivers.can.cia402.driver import Cia402Driver
+from drivers.can.cia402.objects import bus_load as cia402_load
 from drivers.can.config import CanBusConfig, MitCanConfig
 from drivers.can.driver import MitCanDriver
 from drivers.can.emulator import MotorEmulator, RotorPlant
@@ -73,6 +78,14 @@ class CanRig:
     driver: Callable[[Sequence[int], Sequence[tuple[str, str]], float], Driver]
     motors: Callable[[Sequence[int], Sequence[can.BusABC], float],
                      Sequence[contextlib.AbstractContextManager[Any]]]
+    bus_load: Callable[[int, float], tuple[float, float]] = bus_load
+
+
+def bench_arm(joints: int, period: float) -> ArmDescription:
+    """``joints`` joints within 3 rad, 10 rad/s and 18 N m, at ``period`` s."""
+    limits = JointLimits(np.full(joints, -3.0), np.full(joints, 3.0), np.full(joints, 10.0),
+                         np.full(joints, 18.0))
+    return ArmDescription(tuple(f"joint{j + 1}" for j in range(joints)), limits, period)
 
 
 def mit_driver(counts: Sequence[int], buses: Sequence[tuple[str, str]], period: float) -> Driver:
@@ -94,10 +107,7 @@ def mit_driver(counts: Sequence[int], buses: Sequence[tuple[str, str]], period: 
         max_missed=1_000_000,
         max_late_fraction=1.0,
     )
-    limits = JointLimits(np.full(motors, -3.0), np.full(motors, 3.0), np.full(motors, 10.0),
-                         np.full(motors, 18.0))
-    arm = ArmDescription(tuple(f"joint{j + 1}" for j in range(motors)), limits, period)
-    return MitCanDriver(arm, settings)
+    return MitCanDriver(bench_arm(motors, period), settings)
 
 
 def mit_motors(counts: Sequence[int], buses: Sequence[can.BusABC],
@@ -112,8 +122,66 @@ def mit_motors(counts: Sequence[int], buses: Sequence[can.BusABC],
     ]
 
 
-RIGS: dict[str, CanRig] = {"mit-can": CanRig(mit_driver, mit_motors)}
-"""The drivers the section can bench, by name (a driver's own module may add its rig)."""
+def cia402_settings(counts: Sequence[int], buses: Sequence[tuple[str, str]],
+                    period: float) -> Cia402Config:
+    """Drives numbered from 1 on every bus, each the packaged generic CST drive (20 N m rated,
+    18 N m at most), as the bench's driver and its emulated drives both see them: measuring,
+    never aborting on missed or late TPDOs nor on a heartbeat a loaded host sends late."""
+    configs = [Cia402Bus(interface, channel, 0, list(range(1, n + 1)))
+               for (interface, channel), n in zip(buses, counts, strict=True)]
+    one = len(configs) == 1
+    joints = sum(counts)
+    return Cia402Config(
+        interface=configs[0].interface if one else "",
+        channel=configs[0].channel if one else "",
+        node_ids=configs[0].node_ids if one else [1, 2],
+        buses=[] if one else configs,
+        eds=[""] * joints,
+        rated_torque=[20.0] * joints,
+        max_torque=[18.0] * joints,
+        emulator=False,
+        enable_timeout_ms=ENABLE_TIMEOUT_MS,
+        reply_timeout_us=int(0.6 * period * 1e6),
+        heartbeat_timeout_ms=60_000,
+        max_missed=1_000_000,
+        max_late_fraction=1.0,
+    )
+
+
+def cia402_driver(counts: Sequence[int], buses: Sequence[tuple[str, str]],
+                  period: float) -> Driver:
+    """The ``cia402-can`` driver on the bench's drives (``cia402_settings``): SYNC, each axis's
+    RPDO and its two TPDOs per tick, the TPDOs' deadline 0.6 of the period."""
+    return Cia402Driver(bench_arm(sum(counts), period), cia402_settings(counts, buses, period))
+
+
+def cia402_drives(counts: Sequence[int], buses: Sequence[can.BusABC],
+                  period: float) -> list[DriveBus]:
+    """The emulated drives (canopen's ``LocalNode`` each) of every bus, in real time, an
+    independent rotor behind each drive, as ``malc emulate`` serves them."""
+    settings = cia402_settings(counts, [("", "")] * len(counts), period)
+    joints = sum(counts)
+
+    def rotors(limits: list[float]) -> RotorPlant:
+        return RotorPlant(joints, period, inertia=0.01, torque_limit=limits)
+
+    return drives_on_buses(settings, bench_arm(joints, period), rotors, buses)
+
+
+def cia402_bus_load(drives: int, rate_hz: float) -> tuple[float, float]:
+    """A SYNC and each drive's RPDO1, TPDO1 and TPDO2 per tick, and each drive's heartbeat
+    (``drivers/can/cia402/PROTOCOL.md``, the bus budget), as ``cia402_settings`` has them."""
+    settings = cia402_settings([1], [("", "")], 1.0 / rate_hz)
+    (file,) = drive_files(settings, 1)
+    low, high = (cia402_load(file.frame_bytes() * drives, rate_hz, 1e6, heartbeats=drives,
+                             heartbeat_ms=settings.heartbeat_ms, worst=worst)
+                 for worst in (False, True))
+    return low, high
+
+
+RIGS: dict[str, CanRig] = {"mit-can": CanRig(mit_driver, mit_motors),
+                           "cia402-can": CanRig(cia402_driver, cia402_drives, cia402_bus_load)}
+"""The drivers the section can bench, by name."""
 
 CASES: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("mit_2", "mit-can", (2,)),
@@ -350,7 +418,7 @@ def bench_can_process(
             "driver": name, "buses": list(counts), "motors": motors,
             **{mode: summary(parts[mode], motors) for mode in MODES},
             "bare": lateness_stats(np.concatenate(bare), period_ns),
-            "bus_load_1mbit": dict(zip(("min", "max"), (round(x, 3) for x in bus_load(
+            "bus_load_1mbit": dict(zip(("min", "max"), (round(x, 3) for x in RIGS[name].bus_load(
                 max(counts), rate_hz)), strict=True)),
         }
         inside = found["in_process"]["round_trip_us"]["p99"]

@@ -3,6 +3,8 @@ process of their own, side by side, with the driver's own CPU per tick."""
 
 from __future__ import annotations
 
+import pytest
+
 from runtime.bench.can_process import MODES, bench_can_process
 from runtime.bench.suite import verdicts
 
@@ -38,3 +40,26 @@ def test_each_case_runs_in_and_out_of_process_and_a_driver_without_a_rig_is_skip
     assert set(judged) == {"mit_2.own_process.round_trip_us.p99",
                            "mit_2.own_process.missed_fraction"}
     assert judged["mit_2.own_process.round_trip_us.p99"]["target"] == "< 600"
+
+
+def test_two_cia402_axes_are_benched_in_and_out_of_process_on_their_own_bus_budget():
+    """The CiA 402 rig: the cia402-can driver enabled on canopen LocalNode drives (in its
+    process, then in their own), their TPDOs answering its SYNCs, and the bus load of a SYNC
+    and each axis's RPDO1, TPDO1, TPDO2 and heartbeat (drivers/can/cia402/PROTOCOL.md's table:
+    62.3 % and 75.1 % for two drives at 1 kHz), not an MIT motor's."""
+    result = bench_can_process(0.4, rounds=2, priority=0, cases=[("cia402_2", "cia402-can", (2,))])
+    axes = result["cia402_2"]
+    assert (axes["driver"], axes["buses"], axes["motors"]) == ("cia402-can", [2], 2)
+    assert axes["bus_load_1mbit"] == {"min": pytest.approx(0.623, abs=1e-3),
+                                      "max": pytest.approx(0.751, abs=1e-3)}
+    for mode in MODES:
+        side = axes[mode]
+        assert side["ticks"] == 400
+        # The drives answered: fewer TPDO sets missed than asked for, the rest in time or late.
+        assert side["missed_replies"] < 400 * 2
+        assert side["emulator_cpu_per_tick_us"] > 0
+    assert axes["in_process"]["emulators"] == "threads of the driver's process"
+    assert axes["own_process"]["emulators"] == "normal scheduling"
+    judged = {v["key"] for v in verdicts({"can_process": result})}
+    assert judged == {"cia402_2.own_process.round_trip_us.p99",
+                      "cia402_2.own_process.missed_fraction"}
