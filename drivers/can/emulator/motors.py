@@ -612,6 +612,12 @@ class MotorEmulator:
                 next_step += period
                 if now - next_step > 10 * period:
                     next_step = now + period  # fell far behind (machine stalled): resync
+                # A motor behind on its physics still answers what came meanwhile: a step that
+                # takes about a period on a loaded host would otherwise keep this loop stepping
+                # and never reading the bus (a 20 kHz enable then found motors silent for 5 s).
+                msg = recv(timeout=0.0)
+                if msg is not None:
+                    self._on_frame(msg, clock())
                 continue
             self._send_due(now)
             wait = next_step - now

@@ -585,7 +585,8 @@ class SimulatedTime:
     """Stands for ``time`` in ``drivers.can.emulator.motors``: a clock that moves only when the
     emulator's clock thread sleeps, so its schedule is exact and the same on any host. The
     first sleep that starts at ``stall_at`` or later lasts ``stall_s`` longer (the host stalls
-    the thread). Frames are handed in (``emu.handle``) at set instants while the thread sleeps
+    the thread; a poll of no time, as the emulator reads the bus between steps, is not a
+    sleep). Frames are handed in (``emu.handle``) at set instants while the thread sleeps
     through them, as another thread's frames come in on a real host. At ``until`` the clock
     stops moving, ``done`` is set, and the thread idles in real sleeps until stopped."""
 
@@ -605,7 +606,7 @@ class SimulatedTime:
             self.done.set()
             time.sleep(0.001)
             return None
-        if self.now >= self.stall_at:
+        if self.now >= self.stall_at and dt > 0:  # a poll that does not wait is not the sleep
             dt, self.stall_at = dt + self.stall_s, math.inf
         return self.now + dt
 
@@ -666,7 +667,8 @@ WHERE = ["in process", "on its own bus"]
 
 
 def simulated_clock(monkeypatch, where: str, until: float, stall_at: float = math.inf,
-                    stall_s: float = 0.0, frames_at: tuple[float, ...] = (), **kwargs: object):
+                    stall_s: float = 0.0, frames_at: tuple[float, ...] = (),
+                    plant_type: type[TimedPlant] = TimedPlant, **kwargs: object):
     """A real-time emulator on ``SimulatedTime`` run to ``until``, in process (its clock
     thread; frames handed in) or on a bus of its own (its reading thread), with an
     ENTER_MOTOR_MODE frame at each of ``frames_at``; its plant, and the replies sent, each with
@@ -675,7 +677,7 @@ def simulated_clock(monkeypatch, where: str, until: float, stall_at: float = mat
 
     sim = SimulatedTime(until, stall_at, stall_s)
     monkeypatch.setattr(emulator_module, "time", sim)
-    plant = TimedPlant(sim)
+    plant = plant_type(sim)
     bus = SimulatedBus(sim, frames_at) if where == "on its own bus" else None
     emu = MotorEmulator(bus, [1], ["AK80-9"], plant, mode="realtime",  # type: ignore[arg-type]
                         command_timeout_s=0, **kwargs)  # type: ignore[arg-type]
@@ -729,6 +731,25 @@ def test_a_delayed_reply_is_sent_at_its_time_between_plant_steps(monkeypatch, wh
     _, sent = simulated_clock(monkeypatch, where, 0.0055, frames_at=(0.0025,), faults=faults)
     assert [at for at, _ in sent] == [3800]
     assert sent[0][1].data[0] == 1
+
+
+class SlowPlant(TimedPlant):
+    """Rotors whose every step takes a whole period of the host's time (a loaded host)."""
+
+    def step(self, q_ref, qd_ref, kp, kd, tau_ff) -> None:  # type: ignore[override]
+        super().step(q_ref, qd_ref, kp, kd, tau_ff)
+        self.sim.now += PERIOD
+
+
+def test_a_motor_whose_every_step_takes_a_period_still_answers_its_bus(monkeypatch):
+    # Each step ends when the next is due, so the clock is always behind: the frame at 2.5 ms
+    # is answered right after the step that follows it, where a loop that only steps while
+    # behind never read its bus again (a 20 kHz enable on a loaded host: motors "silent").
+    plant, sent = simulated_clock(monkeypatch, "on its own bus", 0.0055, frames_at=(0.0025,),
+                                  plant_type=SlowPlant)
+    assert [at for at, _ in sent] == [3000]
+    assert sent[0][1].data[0] == 1
+    assert plant.times_us[:4] == ms(1, 2, 3, 4)  # back to back, each a period long
 
 
 class FailingPlant(RotorPlant):
