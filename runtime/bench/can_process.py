@@ -140,6 +140,10 @@ def cia402_settings(counts: Sequence[int], buses: Sequence[tuple[str, str]],
         rated_torque=[20.0] * joints,
         max_torque=[18.0] * joints,
         emulator=False,
+        # The drives' own stop holds each rotor where it stops: a rotor has no weight for the
+        # stop's held torque to carry, so with damping alone it would coast on that torque.
+        emulator_hold_kp=[20.0] * joints,
+        emulator_hold_kd=[1.0] * joints,
         enable_timeout_ms=ENABLE_TIMEOUT_MS,
         reply_timeout_us=int(0.6 * period * 1e6),
         heartbeat_timeout_ms=60_000,
