@@ -313,7 +313,7 @@ class Settle:
     def __init__(self, config: RunConfig, plant: ArmModel, friction: np.ndarray | None,
                  desired: DesiredPath, hold: DriverHold, model: ArmModel | None = None) -> None:
         from runtime.arm.models import full_model, holding_torque, joint_inertia
-        from runtime.control.settle import SETTLE_CHUNK_S, SETTLE_MARGIN
+        from runtime.control.settle import SETTLE_CHUNK_S, SETTLE_MARGIN, trimmed
         from runtime.paths import motion
         from runtime.trial import DesiredPath as Path
 
@@ -331,6 +331,8 @@ class Settle:
         self.bias = holding_torque(model, self.start)
         inertia = joint_inertia(model, self.start)
         self.gain = np.minimum(1.0, self.kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
+        self.trimmed_joints, self.trim_chunks = trimmed(inertia, self.kd)
+        self.trim = reset.trim
         self.limit = np.asarray(config.arm.limits.torque, dtype=float)
         n = desired.joints
         # The move from the path's end at rest to its start, as the sequencer plans it.
@@ -370,20 +372,36 @@ class Settle:
 
     def _hold(self, x: np.ndarray) -> np.ndarray:
         """The settle hold from the deviation ``x`` at the start: chunk by chunk until within
-        the band (or the timeout, where the run would stop; the check plays on from there)."""
+        the band (or the timeout, where the run would stop; the check plays on from there),
+        with the trim once inside it, as ``runtime.control.settle.Settle.settle`` does: the
+        hold left to come to rest, its mean static error over the stiffness added to the bias
+        of the trimmed joints, the hold left to rest again and judged once more."""
         n = self.kp.shape[0]
+        tail_from = self.chunk - max(1, self.chunk // 4)
+        # The trim's stage: 0 integrating, 1 coming to rest, 2 trimmed (or no trim).
+        stage = 0 if self.trim and self.trim_chunks else 2
+        wait = 0
         for _ in range(self.chunks):
             c = np.concatenate([np.zeros(2 * n),
                                 np.clip(self.bias, -self.limit, self.limit) - self.hold_torque])
-            tail = []
-            for i in range(self.chunk):
+            states = []
+            for _ in range(self.chunk):
                 x = self.a @ x + self.b @ c
-                if i >= self.chunk - max(1, self.chunk // 4):
-                    tail.append(x)
-            mean = np.mean(tail, axis=0)
+                states.append(x)
+            if wait > 0:
+                wait -= 1
+                if wait == 0 and stage == 1:
+                    static = -np.mean(states, axis=0)[:n]
+                    self.bias = self.bias + self.trimmed_joints * self.kp * static
+                    stage, wait = 2, self.trim_chunks
+                continue
+            mean = np.mean(states[tail_from:], axis=0)
             error = -mean[:n]
             if np.all(np.abs(error) <= self.band) and np.all(np.abs(mean[n:]) <= self.speed):
-                return x
+                if stage == 2:
+                    return x
+                stage, wait = 1, self.trim_chunks
+                continue
             self.bias = self.bias + self.gain * self.kp * error
         return x
 

@@ -46,6 +46,21 @@ TRIM_WAIT_S = 1.0
 """The longest a joint's hold may take to come to rest for the settle to trim it, s."""
 
 
+def trimmed(inertia: np.ndarray, kd: np.ndarray) -> tuple[np.ndarray, int]:
+    """Which joints the settle trims, and how many chunks it waits for them to come to rest.
+
+    ``inertia`` (kg m^2, the model's at the start) and the hold's ``kd`` (N m s/rad) per joint.
+    A joint's hold comes to rest after its bias is trimmed in four time constants 2 I / kd,
+    doubled for the model's inertia (Table I's is half the arm's). Joints slower than
+    ``TRIM_WAIT_S`` are not trimmed (a lightly damped wrist rings for seconds); the wait is the
+    slowest trimmed joint's, in chunks. ``runtime.control.prediction`` plays the same rule.
+    """
+    settling = 2.0 * 4.0 * 2.0 * inertia / np.maximum(kd, 1e-12)
+    joints = (kd > 0) & (settling <= TRIM_WAIT_S)
+    slowest = float(settling[joints].max(initial=0.0))
+    return joints, math.ceil(slowest / SETTLE_CHUNK_S)
+
+
 class Settle:
     """The reset move and the settle hold at the start state ``start`` (rad).
 
@@ -69,14 +84,7 @@ class Settle:
         inertia = joint_inertia(model, start)
         kd = np.asarray(config.reset.kd, float)
         self.gain = np.minimum(1.0, kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
-        # How long each joint's hold takes to come to rest after its bias is trimmed: four
-        # time constants 2 I / kd, doubled for the model's inertia (Table I's is half the
-        # arm's). Joints slower than TRIM_WAIT_S are not trimmed (a lightly damped wrist rings
-        # for seconds); the wait is the slowest trimmed joint's, in chunks.
-        settling = 2.0 * 4.0 * 2.0 * inertia / np.maximum(kd, 1e-12)
-        self.trimmed_joints = (kd > 0) & (settling <= TRIM_WAIT_S)
-        slowest = float(settling[self.trimmed_joints].max(initial=0.0))
-        self.trim_chunks = math.ceil(slowest / SETTLE_CHUNK_S)
+        self.trimmed_joints, self.trim_chunks = trimmed(inertia, kd)
 
     def reset(self) -> str | None:
         """Move to the start state and settle there. None on success, else why it failed."""
