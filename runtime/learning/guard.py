@@ -23,6 +23,10 @@ make a plan that should not be played. Two guards sit between the law and the lo
 - A refused plan falls back to the best plan ``learning.fallback_limit`` times in a row, then
   the refused joint's gain is lowered, and if no gain down to 1/16 makes a plan that passes,
   the run stops.
+- The best plan played again (a rollback, a fallback) is a measurement: when it misses by
+  more than the best trial did (outside the tolerance and over ``WORSE_FACTOR`` times), the
+  plant has changed since, not the law; that trial becomes the best and learning goes on
+  from it (``LearningGuard.observe``).
 
 The guard is pure: the same trials give the same decisions and the same gains, so
 ``malc replay --verify`` and ``malc run --resume`` reach the same plans as the run did.
@@ -351,6 +355,9 @@ class LearningGuard:
         self.lowered = np.ones(learner.joints)  # by refused plans and diverging joints
         self.refused = 0  # learned plans refused in a row
         self.joints = JointWatch(learner.joints, watch.tolerance)
+        # The next trial plays the best plan again (a rollback or a fallback): the gains as they
+        # were before the decision, for when that trial shows the plant, not the law, changed.
+        self._replaying: np.ndarray | None = None
 
     @property
     def gain(self) -> np.ndarray:
@@ -381,11 +388,32 @@ class LearningGuard:
         return Decision(plan, "carried", from_trial, from_run=from_run)
 
     def observe(self, trial: int, record: Record) -> None:
-        """Take a played trial into the watch (only complete ones count)."""
-        if record.complete:
-            errors = record.max_error()
-            self.watch.observe(trial, record.plan, float(np.max(errors)))
-            self.joints.observe(errors)
+        """Take a played trial into the watch (only complete ones count).
+
+        A trial that played the best plan again and is itself worse than the best trial (over
+        the tolerance and over ``WORSE_FACTOR`` times its error) shows that the plan no longer
+        gives what it gave: the plant has changed since (a load, a payload picked up, a warm
+        motor), not the law. That trial becomes the best (its plan is the best plan, measured
+        now), each joint's best is its error now, and a gain the guard lowered for the trend
+        goes back to what it was: otherwise the guard plays a stale plan for ever while the
+        error grows with the change (the iiwa with 1 kg and the soak's slow load: from 0.07
+        degrees to 11 over 40 trials of rollbacks, never learning again).
+        """
+        replaying, self._replaying = self._replaying, None
+        if not record.complete:
+            return
+        errors = record.max_error()
+        worst = float(np.max(errors))
+        watch = self.watch
+        if replaying is not None and worst > max(watch.tolerance,
+                                                 WORSE_FACTOR * watch.best_error):
+            watch.best_trial, watch.best_error, watch.best_plan = trial, worst, record.plan
+            watch.worse = 0
+            self.joints.best = np.asarray(errors, dtype=float).copy()
+            self.joints.growing[:] = 0
+            self.lowered = replaying
+        watch.observe(trial, record.plan, worst)
+        self.joints.observe(errors)
 
     def decide(self, trial: int, record: Record, next_trial: int | None = None) -> Decision:
         """The plan for trial ``next_trial`` (``trial + 1``: in a cycle of tasks the task's
@@ -397,6 +425,7 @@ class LearningGuard:
             return self._answer_divergence(trial, diverging, following)
         if watch.rollback_due:
             assert watch.best_plan is not None
+            self._replaying = self.lowered.copy()
             decision = Decision(
                 watch.best_plan, "rollback", watch.best_trial, event="rollback",
                 reason=(f"{watch.worse} trials in a row worse than twice trial "
@@ -420,6 +449,7 @@ class LearningGuard:
         falling gain included, which starts again from there) and play the best plan."""
         watch, names = self.watch, self.bounds.joint_names
         gain = self.gain
+        self._replaying = self.lowered.copy()
         first: JointDivergence | None = None
         for j in joints:
             self.lowered[j] = max(LOWEST_GAIN, LOWER_FACTOR * gain[j])
@@ -450,6 +480,7 @@ class LearningGuard:
         watch = self.watch
         self.refused += 1
         if self.refused <= self.fallback_limit:
+            self._replaying = self.lowered.copy()
             return Decision(
                 watch.best_plan, "fallback", watch.best_trial, violation, "fallback",
                 f"{violation}; trial {following} plays trial {watch.best_trial}'s plan instead "

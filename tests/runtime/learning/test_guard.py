@@ -294,6 +294,53 @@ def test_a_joint_whose_error_keeps_growing_is_answered_on_that_joint():
                                   "value; trial 6 plays trial 3's plan")
 
 
+def diverged_elbow() -> tuple[LearningGuard, Record]:
+    """A guard that has just answered the elbow's growing error (as in the test above): the
+    elbow's gain halved, the next trial (6) to play trial 3's plan again; and its record."""
+    guard, config = guard_for(**{"learning.tolerance_deg": 0.1})
+    record = play(guard.first().plan, config)
+    errors = [(3.0, 2.0), (0.5, 0.4), (0.16, 0.1), (0.08, 0.12), (0.05, 0.15), (0.03, 0.25)]
+    for k, degrees in enumerate(errors):
+        guard.observe(k, with_errors(record, degrees))
+        answer = guard.decide(k, with_errors(record, degrees))
+    assert (answer.event, answer.from_trial) == ("gain", 3) and answer.gain == [1.0, 0.5]
+    replay = Record.allocate(answer.plan, DESIRED)
+    replay.progress[0] = answer.plan.ticks
+    return guard, replay
+
+
+def test_a_best_plan_that_gives_its_error_again_keeps_the_lowered_gain():
+    """Trial 3's plan played again gives trial 3's errors: the law, not the plant, grew the
+    elbow's error, so its gain stays halved and trial 3 stays the best."""
+    guard, replay = diverged_elbow()
+    replay.q[:], replay.qd[:] = DESIRED.q - np.radians((0.08, 0.12)), DESIRED.qd
+    guard.observe(6, replay)
+    after = guard.decide(6, replay)
+    assert guard.watch.best_trial == 3 and guard.lowered.tolist() == [1.0, 0.5]
+    assert after.source == "learned" and after.gain[1] <= 0.5
+
+
+def test_a_best_plan_that_no_longer_gives_its_error_is_measured_again_and_learning_resumes():
+    """Trial 3's plan played again misses by 0.3 degrees where it missed by 0.12: the plant has
+    changed since (a slow load), the plan is stale. That trial is the best now, each joint's
+    best its error now, the elbow's gain back to whole, and the next plan is learned from it,
+    not trial 3's played again for ever while the error grows with the load."""
+    guard, replay = diverged_elbow()
+    replay.q[:], replay.qd[:] = DESIRED.q - np.radians((0.05, 0.3)), DESIRED.qd
+    guard.observe(6, replay)
+    assert (guard.watch.best_trial, guard.watch.best_plan) == (6, replay.plan)
+    assert guard.watch.best_error == pytest.approx(math.radians(0.3))
+    assert np.degrees(guard.joints.best).tolist() == pytest.approx([0.05, 0.3])
+    assert guard.lowered.tolist() == [1.0, 1.0] and guard.watch.worse == 0
+    after = guard.decide(6, replay)
+    assert (after.source, after.from_trial, after.event) == ("learned", 6, None)
+    assert after.gain == [1.0, 1.0]
+    # The next trial, learned, is held against the best measured now: no rollback to trial 3.
+    learned = with_errors(replay, (0.04, 0.2))
+    guard.observe(7, learned)
+    assert guard.decide(7, learned).source == "learned" and guard.watch.best_trial == 7
+
+
 def test_the_learning_gain_falls_once_a_joint_stops_improving_and_returns_when_it_must():
     """Once the run has converged, 1 / (1 + m) after m trials in which a joint's error did not
     fall by a tenth, down to settled_gain; the whole gain again once the error is over twice
@@ -340,8 +387,9 @@ def test_a_first_plan_out_of_bounds_is_refused():
 @pytest.mark.parametrize("worse_trials", [(3, 4), (3, 4, 5)])
 def test_restore_decides_as_the_run_did(worse_trials):
     """Replaying the watch over a run's trials gives the plan the run would have played next,
-    after every prefix of the run (as ``--resume`` would meet it). A worse trial right after
-    the rollback starts a new count from zero."""
+    after every prefix of the run (as ``--resume`` would meet it). A rolled-back trial that is
+    worse still (trial 5, the best plan played again) is measured again as the best: the plant
+    changed, not the law, and learning goes on from it."""
     changes = {"learning.rollback_after": 2, "learning.tolerance_deg": 1e-6}
     live, config = guard_for(**changes)
     plan, history, seen = live.first().plan, [], []
@@ -358,7 +406,7 @@ def test_restore_decides_as_the_run_did(worse_trials):
     if worse_trials == (3, 4):
         assert seen[-1][0].source == "learned"
     else:
-        assert seen[5][2] == 1  # the count after the rollback starts again from zero
+        assert (seen[5][0].source, seen[5][0].from_trial, seen[5][1:]) == ("learned", 5, (5, 0))
     for m in range(1, len(history) + 1):
         replayed, _ = guard_for(**changes)
         again = replayed.restore(history[:m])
