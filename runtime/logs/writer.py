@@ -417,7 +417,9 @@ class RunLogger:
                     self._writer_fault(text)
         except (EOFError, OSError):
             if not self._closing:
-                self._writer_fault(self._death_reason("the trial"))
+                active = self._active
+                self._writer_fault(self._death_reason(
+                    "the run, between trials" if active is None else f"trial {active[0]}"))
 
     def _writer_fault(self, text: str) -> None:
         if self.fault is None:
@@ -532,6 +534,10 @@ class RunLogger:
                 f"({desired.ticks} ticks) and the arm's {len(self.joint_names)} joints"
             )
         if self.fault is not None:
+            if self._proc is not None and self._proc.poll() is not None:
+                # Dead: said as a request to it would say it, whether or not the watcher saw
+                # the death first.
+                raise LogWriterError(self._death_reason(f"begin_trial({trial})"))
             raise LogWriterError(f"log writer: {self.fault}")
         final = self.run_dir / ch.trial_filename(trial)
         if os.path.lexists(final):

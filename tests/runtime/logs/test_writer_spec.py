@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -247,9 +248,19 @@ def test_a_writer_that_does_not_answer_or_answers_otherwise_is_a_fault(logger, m
         os.kill(logger.writer_pid, 18)  # SIGCONT
 
 
-def test_a_writer_that_died_is_named_with_its_exit_status(logger):
+@pytest.mark.parametrize("watched", [False, True], ids=["at-once", "after-the-watcher-saw-it"])
+def test_a_writer_that_died_is_named_with_its_exit_status(logger, watched):
+    # Whether the next request or the logger's watcher thread sees the death first (a race
+    # on a loaded host), the refusal reads the same.
     pid = logger.writer_pid
     os.kill(pid, 9)
+    if watched:
+        deadline = time.monotonic() + 30
+        while logger.fault is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert logger.fault == ("log writer process died (exit status -9) during the run, "
+                                "between trials; no trial file was open")
     plan, desired = make_path(50)
     with pytest.raises(LogWriterError) as refused:
         logger.begin_trial(0, plan, desired, {})
