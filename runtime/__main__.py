@@ -8,7 +8,7 @@ import was cut (PyBullet, numpy) can crash in it.
 
 Before this module runs at all, Python starts (``site``, the standard library): a Ctrl-C there
 is Python's, a "Fatal Python error: init_import_site" with a traceback. The ``malc`` command is
-therefore a launcher (``scripts/malc``) that starts this entry point (``malc-python``) with
+therefore a launcher (``runtime/cli/malc``) that starts this entry point (``malc-python``) with
 SIGINT and SIGTERM blocked: a signal that comes during Python's start-up stays pending.
 ``python -m runtime`` blocks them here, at its first line.
 

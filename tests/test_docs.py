@@ -112,7 +112,7 @@ def test_the_changelog_starts_at_the_packages_version():
 
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
     assert declared == __version__
-    versions = re.findall(r"^## (\S+)", (ROOT / "CHANGELOG.md").read_text(), re.M)
+    versions = re.findall(r"^## (\S+)", (ROOT / "runtime/CHANGELOG.md").read_text(), re.M)
     assert versions[0] == declared, "the changelog's newest entry is the package's version"
     assert versions == sorted(versions, key=lambda v: tuple(map(int, v.split("."))),
                               reverse=True)

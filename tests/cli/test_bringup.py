@@ -1,4 +1,4 @@
-"""BRINGUP.md, the bring-up of a user's own arm, run as printed.
+"""runtime/BRINGUP.md, the bring-up of a user's own arm, run as printed.
 
 Every command of the guide runs in one shell, in order, in an empty folder holding only
 ``.venv``, as on a fresh clone after the README's set-up. That ``.venv`` is the installed
@@ -36,7 +36,7 @@ from tests.helpers.guides import (
 )
 from tests.helpers.malc import ROOT, run_malc
 
-GUIDE = (ROOT / "BRINGUP.md").read_text()
+GUIDE = (ROOT / "runtime/BRINGUP.md").read_text()
 README = (ROOT / "README.md").read_text()
 HOST_STALLS = "overrun budget exceeded"
 ON_THE_ARM = ("needs the bus", "needs root")
@@ -63,7 +63,7 @@ def test_the_guide_goes_from_the_urdf_to_the_service_in_the_order_of_a_bring_up(
     assert commands[0] == ". .venv/bin/activate"
     assert "malc check my-arm/arm.toml --limits" in commands
     assert "malc run my-arm/real.toml --trials 1" in commands
-    assert "](BRINGUP.md)" in README, "the README links the guide"
+    assert "](runtime/BRINGUP.md)" in README, "the README links the guide"
 
 
 def test_every_command_of_the_guide_as_printed(tmp_path):

@@ -1,4 +1,4 @@
-"""The ``malc`` command's launcher (``scripts/malc``): Ctrl-C while malc starts is a quiet 130.
+"""The ``malc`` command's launcher (``runtime/cli/malc``): Ctrl-C while malc starts is a quiet 130.
 
 Real signals, sent at many delays after ``malc run`` was started, to the command as pip
 installed it: most land in Python's own start-up or in malc's imports (tenths of a second, more
