@@ -62,6 +62,9 @@ LOSS_WINDOW_S = 0.5
 #: An arm not back this long after a router is up again is gone (a client daemon retries its
 #: routers every few seconds at most).
 REJOIN_S = 10.0
+#: An arm first heard of this long ago is still joining: its status and its token come on
+#: separate keys, in either order.
+JOIN_S = 1.0
 COLUMNS = (
     ("ARM", 10), ("STATE", 14), ("TASK", 8), ("TRIAL", 5), ("MAX ERR deg", 16), ("CONV", 4),
     ("P99 us", 8), ("OVERRUNS", 8), ("ALIVE", 5), ("AGE s", 6),
@@ -78,7 +81,8 @@ class ArmView:
     alive: bool | None = False  # None: unreachable since a router went (shown "lost")
     last_ns: int = 0
     appeared: float = field(default_factory=time.monotonic)
-    lost_at: float = 0.0  # when a router's loss took its token (monotonic)
+    lost_at: float = 0.0  # when its token went, or a router's loss took it (monotonic)
+    had_token: bool = False  # its liveliness token was seen at least once
 
     def heard(self, at_ns: int) -> None:
         self.last_ns = max(self.last_ns, at_ns)
@@ -201,7 +205,7 @@ class Picture:
         with self._lock:
             view = self._view(arm)
             if alive:
-                view.alive = True
+                view.alive = view.had_token = True
                 self._asked.pop(arm, None)
             elif self._routers_down(now):
                 view.alive, view.lost_at = None, now
@@ -258,7 +262,23 @@ class Picture:
             self._asked.update(dict.fromkeys(silent, now))
             return silent
 
-    def young(self, arm: str, seconds: float = 1.0) -> bool:
+    def undecided(self, arm: str, now: float | None = None) -> bool:
+        """Whether ``arm`` has no token and it is too early to call it gone.
+
+        Its token went less than ``LOSS_WINDOW_S`` ago: its router's own event may still follow
+        and make it ``lost`` (the tokens of a router's arms often go a moment before its link).
+        Or it was first heard of by its status less than ``JOIN_S`` ago: its token is on the way.
+        """
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            view = self.arms.get(arm)
+            if view is None or view.alive is not False:
+                return False
+            if view.had_token:
+                return now - view.lost_at < LOSS_WINDOW_S
+            return now - view.appeared < JOIN_S
+
+    def young(self, arm: str, seconds: float = JOIN_S) -> bool:
         """Whether ``arm`` was first seen less than ``seconds`` ago."""
         with self._lock:
             view = self.arms.get(arm)
@@ -459,6 +479,42 @@ def print_picture(picture: Picture, out: TextIO, *, as_json: bool) -> int:
     return len(rows)
 
 
+class ChangePrinter:
+    """The lines of the monitor's log (not a terminal): a line per router or row that changed.
+
+    A row is printed once complete (an arm first seen prints when its status is in) and once
+    decided (``Picture.undecided``): an arm whose token just went is held back for
+    ``LOSS_WINDOW_S``, so an arm lost with its router is never printed ``gone`` first, and an
+    arm heard of by its status alone for ``JOIN_S``, so a joining monitor does not print the
+    arms whose tokens are still on their way as ``gone``.
+    """
+
+    def __init__(self, *, as_json: bool) -> None:
+        self.as_json = as_json
+        self._rows: dict[str, dict[str, Any]] = {}
+        self._routers: dict[str, dict[str, Any]] = {}
+
+    def lines(self, picture: Picture, now: float | None = None) -> list[str]:
+        """What changed since the last call, each line without its newline."""
+        lines = []
+        for router in picture.router_rows():
+            said = router["router"] or router["zid"]
+            if self._routers.get(said) != router:
+                self._routers[said] = router
+                lines.append(json.dumps(router) if self.as_json else format_router(router))
+        for row in picture.rows():
+            arm = row["arm"]
+            if row["state"] is None and row["alive"] and picture.young(arm):
+                continue  # its status is on the way: print the row once, complete
+            if picture.undecided(arm, now):
+                continue  # gone, or lost with a router whose event is on the way
+            key = {k: v for k, v in row.items() if k != "age_s"}
+            if self._rows.get(arm) != key:
+                self._rows[arm] = key
+                lines.append(json.dumps(row) if self.as_json else format_row(row))
+        return lines
+
+
 def watch(
     session: zenoh.Session,
     picture: Picture,
@@ -470,12 +526,11 @@ def watch(
     """Show ``picture`` live until ``until()`` or Ctrl-C / SIGTERM.
 
     On a terminal (and without ``as_json``) the table is redrawn in place; otherwise each row
-    is printed when it changes (its age excepted).
+    is printed when it changes (its age excepted), see ``ChangePrinter``.
     """
     subscribers = subscribe(session, picture)
     in_place = out.isatty() and not as_json
-    previous: dict[str, dict[str, Any]] = {}
-    routers_said: dict[str, dict[str, Any]] = {}
+    printer = ChangePrinter(as_json=as_json)
     drawn = 0
     restore = _sigterm_as_interrupt()
     try:
@@ -484,10 +539,9 @@ def watch(
         while not until():
             ask_silent_arms(session, picture)
             picture.expire()
-            rows = picture.rows()
-            routers = picture.router_rows()
             if in_place:
-                lines = [format_router(r) for r in routers]
+                rows = picture.rows()
+                lines = [format_router(r) for r in picture.router_rows()]
                 lines += [format_header()] + [format_row(r) for r in rows]
                 if not rows:
                     lines.append("(no arm seen yet)")
@@ -496,19 +550,7 @@ def watch(
                 out.write(up + "".join(f"{line}\x1b[K\n" for line in lines) + "\x1b[J")
                 drawn = len(lines)
             else:
-                for router in routers:
-                    said = router["router"] or router["zid"]
-                    if routers_said.get(said) != router:
-                        routers_said[said] = router
-                        out.write((json.dumps(router) if as_json else format_router(router))
-                                  + "\n")
-                for row in rows:
-                    if row["state"] is None and row["alive"] and picture.young(row["arm"]):
-                        continue  # its status is on the way: print the row once, complete
-                    key = {k: v for k, v in row.items() if k != "age_s"}
-                    if previous.get(row["arm"]) != key:
-                        previous[row["arm"]] = key
-                        out.write((json.dumps(row) if as_json else format_row(row)) + "\n")
+                out.write("".join(f"{line}\n" for line in printer.lines(picture)))
             out.flush()
             time.sleep(REDRAW_S)
     finally:

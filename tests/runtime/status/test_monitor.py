@@ -19,7 +19,10 @@ import pytest
 from runtime.config import StatusConfig, load_config
 from runtime.logs.reader import RunLog, TrialLog
 from runtime.status.monitor import (
+    JOIN_S,
+    LOSS_WINDOW_S,
     REJOIN_S,
+    ChangePrinter,
     Picture,
     format_router,
     format_row,
@@ -444,6 +447,56 @@ def test_arms_behind_a_lost_router_show_lost_then_alive_or_after_rejoin_s_gone()
     assert (picture.arms["a"].alive, picture.arms["b"].alive) == (True, None)
     picture.expire(time.monotonic() + REJOIN_S + 0.1)
     assert (picture.arms["a"].alive, picture.arms["b"].alive) == (True, False)
+
+
+def test_the_log_never_prints_gone_for_arms_whose_tokens_went_just_before_their_router():
+    """The tokens of a router's arms can go a redraw before the router's own event."""
+    picture = Picture()
+    printer = ChangePrinter(as_json=True)
+    picture.on_router("z1", True, "tcp/127.0.0.1:7447")
+    for arm in ("a", "b"):
+        picture.on_alive(f"malc/{arm}/alive", True)
+        picture.on_status(f"malc/{arm}/status", json.dumps(
+            {"arm": arm, "state": "learning", "time_ns": time.time_ns()}).encode())
+    assert [json.loads(line).get("alive") for line in printer.lines(picture)] == [
+        None, True, True]  # the router's line, then both arms
+    picture.on_alive("malc/a/alive", False)
+    picture.on_alive("malc/b/alive", False)
+    assert printer.lines(picture) == []  # a redraw between the tokens and the router's event
+    picture.on_router("z1", False)
+    printed = [json.loads(line) for line in printer.lines(picture)]
+    assert [(p.get("arm"), p.get("alive"), p.get("connected")) for p in printed] == [
+        (None, None, False), ("a", None, None), ("b", None, None)]
+
+
+def test_the_log_prints_a_daemon_that_died_with_its_router_up_gone_after_the_loss_window():
+    picture = Picture()
+    printer = ChangePrinter(as_json=False)
+    picture.on_router("z1", True, "tcp/127.0.0.1:7447")
+    picture.on_alive("malc/a/alive", True)
+    picture.on_status("malc/a/status", json.dumps(
+        {"arm": "a", "state": "learning", "time_ns": time.time_ns()}).encode())
+    assert len(printer.lines(picture)) == 2
+    picture.on_alive("malc/a/alive", False)
+    assert printer.lines(picture) == []
+    (line,) = printer.lines(picture, time.monotonic() + LOSS_WINDOW_S)
+    assert line.startswith("a ") and "gone" in line
+    assert printer.lines(picture, time.monotonic() + LOSS_WINDOW_S) == []  # printed once
+
+
+def test_the_log_waits_for_the_token_of_an_arm_first_heard_of_by_its_status():
+    """A joining monitor gets the cached statuses and the tokens on separate keys, any order."""
+    picture = Picture()
+    printer = ChangePrinter(as_json=True)
+    for arm in ("a", "b"):
+        picture.on_status(f"malc/{arm}/status", json.dumps(
+            {"arm": arm, "state": "learning", "time_ns": time.time_ns()}).encode())
+    assert printer.lines(picture) == []
+    picture.on_alive("malc/a/alive", True)
+    assert [json.loads(line)["arm"] for line in printer.lines(picture)] == ["a"]
+    # b's token never comes (its daemon died; its status was a router's cache): gone.
+    (line,) = printer.lines(picture, time.monotonic() + JOIN_S)
+    assert json.loads(line)["arm"] == "b" and json.loads(line)["alive"] is False
 
 
 def test_a_status_from_a_publishers_cache_ages_from_when_it_was_sent():
