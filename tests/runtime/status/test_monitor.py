@@ -310,7 +310,10 @@ def test_replay_publish_republishes_a_logged_run_at_its_real_pace(tmp_path):
         began = time.monotonic()
         assert publish_run(run, argparse.Namespace(json=False)) == 0
         took = time.monotonic() - began
-        wait_for(lambda: got and got[-1][2].get("state") == "stopped")
+        # Every status and the cut trial's last telemetry sample in: the two keys are not
+        # ordered (telemetry goes at a lower priority, so the final status can overtake it).
+        wait_for(lambda: [m.get("state") for _, _, m in got].count("stopped") == 2
+                 and any(m.get("trial") == 1 and m.get("tick") == 199 for _, _, m in got))
         sub.undeclare()
     finally:
         watcher.close()
