@@ -60,9 +60,13 @@ a law reach its tolerance, and a joint that turns away from it afterwards."""
 
 GROWING = 1.05
 """The error is growing again when the last trials' worst error rises by more than this factor
-per trial (the geometric mean over ``TREND_TRIALS``) while outside the tolerance."""
+per trial (its trend over ``2 TREND_TRIALS`` trials) while outside the tolerance."""
 
 TREND_TRIALS = 5
+
+LEVEL = 0.9
+"""With sensor noise, an error outside the tolerance whose trend falls by less than this factor
+per trial has levelled off there: the noise's floor, not a slow convergence."""
 
 HORIZON = 10_000
 """A divergence slower than this many trials (from where the error settles to the tolerance)
@@ -74,6 +78,36 @@ STEADY = 0.01
 within the tolerance, differs by less than this fraction: the run has levelled off (a joint
 that turns away from the tolerance does so within a few trials of reaching it, as on the
 Panda with a payload, and the learning map covers what grows more slowly)."""
+
+
+@dataclass
+class SensorNoise:
+    """The position-sensor noise of the simulated arm (``[driver.sim] noise_rad``, its seed),
+    added to every position the predicted run reads: the law learns from it and the settle
+    judges the start through it, as on the arm. The noise is not the arm's: its draws are not
+    the run's, only its law (Gaussian, the standard deviation configured)."""
+
+    std: float  # rad
+    rng: np.random.Generator
+
+    def draw(self, shape: tuple[int, ...]) -> np.ndarray:
+        drawn: np.ndarray = self.std * self.rng.standard_normal(shape)
+        return drawn
+
+
+def sensor_noise(config: RunConfig) -> SensorNoise | None:
+    """The noise the driver's arm reads its positions with, or None: the simulated arm's
+    ``[driver.sim]`` noise, for the sim driver and for the motors emulated in front of it."""
+    from runtime.learning.convergence import emulates_sim
+
+    if not (config.driver.name == "sim" or emulates_sim(config)):
+        return None
+    from drivers.sim.config import SimConfig
+
+    sim = config.driver.table_settings("sim", SimConfig)
+    if sim.noise_rad <= 0:
+        return None
+    return SensorNoise(float(sim.noise_rad), np.random.default_rng(sim.noise_seed))
 
 
 @dataclass
@@ -98,6 +132,7 @@ class Forecast:
     torque_limit: np.ndarray
     last_plan: Plan
     seconds: float = 0.0
+    noisy: bool = False  # read through sensor noise (``SensorNoise``)
 
     def worst(self) -> np.ndarray:
         """The worst joint's max error per trial, rad."""
@@ -110,14 +145,29 @@ class Forecast:
     def rate(self) -> float | None:
         return rate_to_tolerance(self.worst(), self.tolerance)
 
-    def growing(self) -> float | None:
-        """The worst error's growth per trial over the last ``TREND_TRIALS`` trials, if it is
-        growing outside the tolerance (``GROWING``), else None."""
-        worst = self.worst()
-        if worst.size <= TREND_TRIALS or worst[-1] <= self.tolerance:
+    def trend(self) -> float | None:
+        """The worst error's factor per trial over the last ``2 TREND_TRIALS`` trials: the
+        least-squares slope of its logarithm (noise in one trial does not make a trend), or
+        None with fewer trials."""
+        worst = self.worst()[-2 * TREND_TRIALS:]
+        if worst.size <= TREND_TRIALS or not np.all(worst > 0):
             return None
-        growth = float((worst[-1] / worst[-1 - TREND_TRIALS]) ** (1.0 / TREND_TRIALS))
+        slope = np.polyfit(np.arange(worst.size, dtype=float), np.log(worst), 1)[0]
+        return float(np.exp(slope))
+
+    def growing(self) -> float | None:
+        """The worst error's growth per trial (``trend``), if it is growing outside the
+        tolerance (``GROWING``), else None."""
+        growth = self.trend()
+        if growth is None or self.worst()[-1] <= self.tolerance:
+            return None
         return growth if growth > GROWING else None
+
+    def levelled(self) -> bool:
+        """Read through noise, outside the tolerance and no longer falling (``LEVEL``)."""
+        trend = self.trend()
+        return (self.noisy and trend is not None and trend >= LEVEL
+                and self.worst()[-1] > self.tolerance)
 
     def saturating(self) -> list[int]:
         return [t.trial for t in self.trials if t.saturated_ticks.any()]
@@ -311,7 +361,8 @@ class Settle:
     """
 
     def __init__(self, config: RunConfig, plant: ArmModel, friction: np.ndarray | None,
-                 desired: DesiredPath, hold: DriverHold, model: ArmModel | None = None) -> None:
+                 desired: DesiredPath, hold: DriverHold, model: ArmModel | None = None,
+                 noise: SensorNoise | None = None) -> None:
         from runtime.arm.models import full_model, holding_torque, joint_inertia
         from runtime.control.settle import SETTLE_CHUNK_S, SETTLE_MARGIN, trimmed
         from runtime.paths import motion
@@ -333,6 +384,7 @@ class Settle:
         self.gain = np.minimum(1.0, self.kd * SETTLE_CHUNK_S / (SETTLE_MARGIN * inertia))
         self.trimmed_joints, self.trim_chunks = trimmed(inertia, self.kd)
         self.trim = reset.trim
+        self.noise = noise
         self.limit = np.asarray(config.arm.limits.torque, dtype=float)
         n = desired.joints
         # The move from the path's end at rest to its start, as the sequencer plans it.
@@ -388,14 +440,18 @@ class Settle:
             for _ in range(self.chunk):
                 x = self.a @ x + self.b @ c
                 states.append(x)
+            # What the settle reads: the positions through the sensor's noise, if any.
+            read = np.array(states)
+            if self.noise is not None:
+                read[:, :n] += self.noise.draw((self.chunk, n))
             if wait > 0:
                 wait -= 1
                 if wait == 0 and stage == 1:
-                    static = -np.mean(states, axis=0)[:n]
+                    static = -np.mean(read, axis=0)[:n]
                     self.bias = self.bias + self.trimmed_joints * self.kp * static
                     stage, wait = 2, self.trim_chunks
                 continue
-            mean = np.mean(states[tail_from:], axis=0)
+            mean = np.mean(read[tail_from:], axis=0)
             error = -mean[:n]
             if np.all(np.abs(error) <= self.band) and np.all(np.abs(mean[n:]) <= self.speed):
                 if stage == 2:
@@ -414,10 +470,11 @@ def forecast(
     hold: DriverHold,
     settle: Settle,
     trials: int = FORECAST_TRIALS,
+    noise: SensorNoise | None = None,
 ) -> Forecast:
     """The run's first ``trials`` trials on ``arm``, each from the start ``settle`` leaves,
-    planned by ``guard`` around ``learner``. ``guard`` is consumed (its watch sees the
-    predicted trials): pass a fresh one."""
+    planned by ``guard`` around ``learner``, the positions read through ``noise`` if given.
+    ``guard`` is consumed (its watch sees the predicted trials): pass a fresh one."""
     started = time.perf_counter()
     desired = learner.desired
     limit = np.asarray(config.arm.limits.torque, dtype=float)
@@ -444,6 +501,8 @@ def forecast(
         read = held.read(states)
         record = Record.allocate(plan, desired)
         record.q[:] = desired.q + read[:, :n]
+        if noise is not None:
+            record.q += noise.draw(record.q.shape)
         record.qd[:] = desired.qd + read[:, n:]
         record.tau[:] = held.read(applied)
         record.progress[0] = desired.ticks
@@ -460,7 +519,7 @@ def forecast(
         plan, source = decision.plan, decision.source
         if plan is not None:
             last = plan
-    return Forecast(predicted, config.learning.tolerance, limit, last,
+    return Forecast(predicted, config.learning.tolerance, limit, last, noisy=noise is not None,
                     seconds=time.perf_counter() - started)
 
 
@@ -494,8 +553,9 @@ def check_arm(
     arm = linear_arm(plant_model, desired, friction)
     trials = min(FORECAST_TRIALS, config.learning.max_trials)
     n = desired.joints
-    settle = Settle(config, plant_model, friction, desired, hold, model)
-    predicted = forecast(config, learner, guards(), arm, hold, settle, trials)
+    noise = sensor_noise(config)
+    settle = Settle(config, plant_model, friction, desired, hold, model, noise)
+    predicted = forecast(config, learner, guards(), arm, hold, settle, trials, noise)
     names = list(config.arm.joints)
     report: dict[str, Any] = {
         "law": learner.law,
@@ -546,6 +606,8 @@ def overall_verdict(predicted: Forecast, spectrum: Spectrum | None) -> str:
     if predicted.growing() is not None:
         return "diverges"
     if predicted.to_tolerance() is None:
+        if predicted.levelled():
+            return "exceeds-tolerance"  # the noise's floor is above the tolerance
         return "marginal" if found is None else "converges-slowly"
     if predicted.floor() > predicted.tolerance:
         return "exceeds-tolerance"
@@ -582,6 +644,7 @@ def _forecast_summary(predicted: Forecast, config: RunConfig, names: list[str]) 
         "to_tolerance": predicted.to_tolerance(),
         "rate": predicted.rate(),
         "growing": predicted.growing(),
+        "levelled": predicted.levelled(),
         "floor": floor if math.isfinite(floor) else None,
         "floor_trial": None if where is None else where[0],
         "floor_joint": None if where is None else names[where[1]],
@@ -616,9 +679,14 @@ def format_arm_check(report: dict, tolerance_deg: float) -> list[str]:
     elif rate is not None:
         lines.append(f"    error x{rate:.2f} per trial: not within {tolerance_deg:g} deg in "
                      f"{len(f['trials'])} trials")
+    if f.get("levelled"):
+        recent = np.degrees(f["worst_error"][-2 * TREND_TRIALS:])
+        lines.append(f"    through the sensor's noise the error levels off over the tolerance: "
+                     f"{recent.min():.3g}-{recent.max():.3g} deg over the last "
+                     f"{recent.size} trials")
     if f["growing"] is not None:
         last = f["trials"][-1]["max_error"]
-        lines.append(f"    GROWS: x{f['growing']:.3g} per trial over the last {TREND_TRIALS} "
+        lines.append(f"    GROWS: x{f['growing']:.3g} per trial over the last {2 * TREND_TRIALS} "
                      f"trials ({names[int(np.argmax(last))]} worst)")
     lines.extend(_event_lines(f["trials"], "    "))
     for t in f["trials"]:

@@ -175,8 +175,9 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
     For the ``sim`` driver, and for ``mit-can`` and ``cia402-can`` against their emulated
     motors or drives, the simulated arm of ``[driver.sim]`` as PyBullet builds it: its URDF (the
     packaged one with Table I's true values), its payload on its payload link, its viscous
-    friction, gravity as the arm's plane puts it. Coulomb friction and sensor noise are not
-    linear and are left out (``runtime/learning/CHECK.md``). For any other driver, the
+    friction, gravity as the arm's plane puts it. Coulomb friction is not linear and is left
+    out (``runtime/learning/CHECK.md``); the sensor's noise is drawn in the predicted trials
+    (``runtime.control.prediction.SensorNoise``), not here. For any other driver, the
     configured model with every term (``runtime.arm.models.full_model``).
     """
     emulated = emulates_sim(config)
@@ -203,7 +204,7 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
         if any(sim.coulomb):
             extras.append("Coulomb friction left out")
         if sim.noise_rad > 0:
-            extras.append("sensor noise left out")
+            extras.append(f"sensor noise {sim.noise_rad:g} rad in the predicted trials")
         detail = "; ".join([urdf, *extras])
         return UrdfArm(plant_config), np.asarray(sim.friction, dtype=float), f"{what} ({detail})"
     from runtime.arm.models import full_model

@@ -17,6 +17,7 @@ from runtime.control.prediction import (
     measured_rate,
     overall_verdict,
     rate_to_tolerance,
+    sensor_noise,
     slow_growth,
 )
 from runtime.learning import make_learner
@@ -142,6 +143,50 @@ def test_the_verdicts():
     aborted = _forecast([4.0])
     aborted.trials[0].abort = "tick 3: joint: velocity 20 rad/s outside [-3, 3]"
     assert overall_verdict(aborted, None) == "aborts"
+
+
+def test_through_noise_an_error_levelled_over_the_tolerance_is_not_a_slow_convergence():
+    """A noisy prediction scattering over the tolerance: one high trial is no growth, and an
+    error no longer falling is the noise's floor, not a convergence still on its way."""
+    rng = np.random.default_rng(3)
+    scatter = [4.0] + list(np.maximum(1.2, 2.0 * np.exp(0.3 * rng.standard_normal(29))))
+    noisy = _forecast(scatter)
+    noisy.noisy = True
+    assert noisy.growing() is None and noisy.levelled()
+    assert overall_verdict(noisy, _spectrum(0.6)) == "exceeds-tolerance"
+    # the same figures without noise: levelled says nothing (the map decides)
+    quiet = _forecast(scatter)
+    assert not quiet.levelled()
+    assert overall_verdict(quiet, _spectrum(0.6)) == "converges-slowly"
+    # still falling at x0.85 per trial: slow, not levelled, noise or not
+    falling = _forecast([200.0 * 0.85**i for i in range(30)])
+    falling.noisy = True
+    assert falling.trend() is not None and falling.trend() < 0.9
+    assert not falling.levelled()
+    assert overall_verdict(falling, _spectrum(0.6)) == "converges-slowly"
+
+
+def test_the_check_reads_the_sims_noise_and_its_seed():
+    config = load_config("default")
+    assert sensor_noise(config) is None
+    noisy = config.replace(**{"driver.sim.noise_rad": 2e-4, "driver.sim.noise_seed": 7})
+    first, again = sensor_noise(noisy), sensor_noise(noisy)
+    assert first is not None and again is not None and first.std == 2e-4
+    draws = first.draw((2000, 2))
+    assert np.array_equal(draws, again.draw((2000, 2)))  # seeded: the same check twice
+    assert np.std(draws) == pytest.approx(2e-4, rel=0.05)
+
+
+def test_the_predicted_trials_read_the_noise_the_sim_reads():
+    """The default arm through 2e-4 rad: its predicted floor is the noise's (about 3.5 standard
+    deviations of 2,002 readings, 0.04 degrees), far over the quiet arm's 0.0008 degrees."""
+    quiet = predict(load_config("default"))
+    noisy = predict(load_config("default").replace(**{"driver.sim.noise_rad": 2e-4}))
+    assert "sensor noise 0.0002 rad in the predicted trials" in noisy["plant"]
+    assert "noise" not in quiet["plant"]
+    assert math.degrees(quiet["forecast"]["floor"]) < 0.005
+    assert 0.02 < math.degrees(noisy["forecast"]["floor"]) < 0.08
+    assert noisy["verdict"] == "converges"  # within its 1 degree tolerance for all that
 
 
 def _spectrum(rho: float) -> Spectrum:

@@ -50,16 +50,26 @@ CASES = [
     Case("panda-payload", "panda", {"driver.sim.payload_kg": 1.0}, 16),
     Case("iiwa", "iiwa", {}, 6),
     Case("can-emulated", "can-emulated", {}, 12),
+    # Through the soak's sensor noise: the two-link arm stays within its tolerance; the Panda's
+    # wrist with 1 kg its model lacks scatters over it from trial to trial (LEARNING.md), which
+    # the check sees only with the noise in its predicted trials.
+    Case("two-link-noise", "default", {"driver.sim.noise_rad": 2e-4}, 8),
+    Case("panda-payload-noise", "panda",
+         {"driver.sim.payload_kg": 1.0, "driver.sim.noise_rad": 2e-4}, 30),
 ]
 
 
 def run_verdict(worst: np.ndarray, tolerance: float) -> str:
     """The run's own class: within the tolerance from some trial on and every trial after it;
-    never within it but falling (``slow``); else not staying within it (``diverges``)."""
+    never within it but falling (``slow``: each of the last five trials under the best of the
+    five before them, which one noisy trial cannot fake); else not staying within it
+    (``diverges``)."""
     within = np.flatnonzero(worst <= tolerance)
     if within.size == 0:
-        tail = worst[-6:]
-        return "slow" if tail[-1] < tail[0] else "diverges"
+        last, before = worst[-5:], worst[:-5][-5:]
+        if before.size == 0:
+            return "slow" if last[-1] < last[0] else "diverges"
+        return "slow" if last.max() < before.min() else "diverges"
     return "converges" if np.all(worst[within[0]:] <= tolerance) else "diverges"
 
 
