@@ -51,8 +51,8 @@ CASES = [
     Case("iiwa", "iiwa", {}, 6),
     Case("can-emulated", "can-emulated", {}, 12),
     # Through the soak's sensor noise: the two-link arm stays within its tolerance; the Panda's
-    # wrist with 1 kg its model lacks scatters over it from trial to trial (LEARNING.md), which
-    # the check sees only with the noise in its predicted trials.
+    # wrist with 1 kg its model lacks scatters over it from trial to trial
+    # (runtime/learning/LEARNING.md), which the check sees only with the noise in its trials.
     Case("two-link-noise", "default", {"driver.sim.noise_rad": 2e-4}, 8),
     Case("panda-payload-noise", "panda",
          {"driver.sim.payload_kg": 1.0, "driver.sim.noise_rad": 2e-4}, 30),
