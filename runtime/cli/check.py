@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,6 +44,7 @@ EPILOG = """\
 examples:
   malc check my-arm.toml
   malc check my-arm.toml --limits   the limits and the holds only: no prediction
+  malc check my-arm.toml --tune     also the learning gain and Q-filter predicted best
   malc check paper-example-1    rho = ||I - L PM S|| for the paper's Example 1
 """
 
@@ -58,15 +60,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the config, the task, the holds and the first plan against the "
                         "arm's limits only: no prediction of the run (seconds, not tens of "
                         "seconds)")
+    parser.add_argument("--tune", action="store_true",
+                        help="also predict the run with lower learning gains and Q-filter "
+                        "cut-offs, and name the best pair (a prediction each: a minute on a "
+                        "7-joint arm)")
 
 
 def main(args: argparse.Namespace) -> int:
     data, source = read_config_document(args.config)
     from runtime.paper.condition import check_linear_plant, format_check, is_linear_plant
 
+    tune = getattr(args, "tune", False)
+    if tune and getattr(args, "limits", False):
+        raise BadInput("--tune: predicts the run, which --limits leaves out; give one of them")
     if is_linear_plant(data):
         if getattr(args, "limits", False):
             raise BadInput(f"--limits: {source} is a linear plant, it has no arm limits")
+        if tune:
+            raise BadInput(f"--tune: {source} is a linear plant (the paper's condition), it "
+                           "has no run to predict")
         report = check_linear_plant(data, source)
         print(orjson.dumps(report).decode() if args.json else format_check(report))
         return EXIT_OK if report["contracts"] else EXIT_NOT_CONVERGED
@@ -80,7 +92,7 @@ def main(args: argparse.Namespace) -> int:
     checked = preflight(config)
     cycle = len(checked.tasks) > 1
     predict = not getattr(args, "limits", False)  # --limits: the checks only, no prediction
-    tasks = {name: _task_report(checked, task, cycle, args.compare, predict)
+    tasks = {name: _task_report(checked, task, cycle, args.compare, predict, tune)
              for name, task in checked.tasks.items()}
     report = {
         "config": source,
@@ -148,14 +160,20 @@ def main(args: argparse.Namespace) -> int:
 
         for line in format_arm_check(task["prediction"], config.learning.tolerance_deg):
             print(line)
+        if task.get("tuning") is not None:
+            from runtime.control.tuning import format_tuning
+
+            for line in format_tuning(task["tuning"]):
+                print(line)
     return code
 
 
 def _task_report(checked: Preflight, task: TaskPreflight, cycle: bool, compare: bool,
-                 predict: bool) -> dict[str, Any]:
+                 predict: bool, tune: bool = False) -> dict[str, Any]:
     """One task's part of the report: its path's length and demands, its first plan's peak,
     the run's prediction on it (``runtime.control.prediction.check_arm``; None without
-    ``predict``), and what a recorded path's file held."""
+    ``predict``), with ``tune`` the gains and cut-offs tried (``runtime.control.tuning``), and
+    what a recorded path's file held."""
     from runtime.control.preflight import TaskRefused
     from runtime.learning.guard import make_guard
     from runtime.paths.recorded import RecordedPath
@@ -175,6 +193,17 @@ def _task_report(checked: Preflight, task: TaskPreflight, cycle: bool, compare: 
             compare=compare, plant=checked.plant, model=checked.model,
             capabilities=checked.driver.capabilities(),
         )
+    tuning = None
+    if tune:
+        from runtime.control.tuning import tune_learning
+
+        where = f"task {task.name}: " if cycle else ""
+        tuning = tune_learning(
+            config, desired, learner, plant=checked.plant, model=checked.model,
+            capabilities=checked.driver.capabilities(),
+            progress=lambda line: print(f"malc check: {where}{line}", file=sys.stderr,
+                                        flush=True),
+        )
     report = {
         "task": config.task.kind,
         "duration_s": float(desired.t[-1]),
@@ -182,6 +211,7 @@ def _task_report(checked: Preflight, task: TaskPreflight, cycle: bool, compare: 
         **task.demands,
         "first_plan_peak_tau_ff": np.abs(first.plan.tau_ff).max(axis=0).tolist(),
         "prediction": prediction,
+        "tuning": tuning,
     }
     if isinstance(desired, RecordedPath):
         report["recording"] = {
