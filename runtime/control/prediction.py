@@ -65,8 +65,9 @@ per trial (its trend over ``2 TREND_TRIALS`` trials) while outside the tolerance
 TREND_TRIALS = 5
 
 LEVEL = 0.9
-"""With sensor noise, an error outside the tolerance whose trend falls by less than this factor
-per trial has levelled off there: the noise's floor, not a slow convergence."""
+"""With sensor noise or a slow load, an error outside the tolerance whose trend falls by less
+than this factor per trial has levelled off there: the floor of what changes from trial to
+trial, not a slow convergence."""
 
 HORIZON = 10_000
 """A divergence slower than this many trials (from where the error settles to the tolerance)
@@ -110,6 +111,41 @@ def sensor_noise(config: RunConfig) -> SensorNoise | None:
     return SensorNoise(float(sim.noise_rad), np.random.default_rng(sim.noise_seed))
 
 
+@dataclass(frozen=True)
+class SlowLoad:
+    """The simulated arm's slow load (``[driver.sim] disturbance``): ``A sin(2 pi t / T)`` on
+    each joint, ``t`` the simulated time since the sim started, evaluated at the start of each
+    tick and held over it, an outside torque the motor does not report
+    (``drivers.sim.physics.PyBulletArm.step``). The sim's clock runs through every tick it
+    steps: the trials, the reset moves and the settles, so the check keeps the same clock
+    (``Settle.elapsed``)."""
+
+    amplitude: np.ndarray  # N m, per joint
+    period_s: float
+
+    def at(self, start: float, ticks: int, dt: float) -> np.ndarray:
+        """The load over ``ticks`` ticks of ``dt`` from the simulated time ``start``, (ticks, n)."""
+        t = start + dt * np.arange(ticks)
+        load: np.ndarray = np.sin(2.0 * math.pi * t / self.period_s)[:, None] * self.amplitude
+        return load
+
+
+def slow_load(config: RunConfig) -> SlowLoad | None:
+    """The slow load on the driver's arm, or None: the simulated arm's ``[driver.sim]
+    disturbance``, for the sim driver and for the motors emulated in front of it."""
+    from runtime.learning.convergence import emulates_sim
+
+    if not (config.driver.name == "sim" or emulates_sim(config)):
+        return None
+    from drivers.sim.config import SimConfig
+
+    sim = config.driver.table_settings("sim", SimConfig)
+    amplitude = np.asarray(sim.disturbance, dtype=float)
+    if not np.any(amplitude):
+        return None
+    return SlowLoad(amplitude, float(sim.disturbance_period_s))
+
+
 @dataclass
 class PredictedTrial:
     """One predicted trial: its error and torques per joint, and how the run goes on."""
@@ -133,6 +169,7 @@ class Forecast:
     last_plan: Plan
     seconds: float = 0.0
     noisy: bool = False  # read through sensor noise (``SensorNoise``)
+    loaded: bool = False  # under a slow load that changes from trial to trial (``SlowLoad``)
 
     def worst(self) -> np.ndarray:
         """The worst joint's max error per trial, rad."""
@@ -164,9 +201,10 @@ class Forecast:
         return growth if growth > GROWING else None
 
     def levelled(self) -> bool:
-        """Read through noise, outside the tolerance and no longer falling (``LEVEL``)."""
+        """Read through noise or under a slow load (what changes from trial to trial), outside
+        the tolerance and no longer falling (``LEVEL``)."""
         trend = self.trend()
-        return (self.noisy and trend is not None and trend >= LEVEL
+        return ((self.noisy or self.loaded) and trend is not None and trend >= LEVEL
                 and self.worst()[-1] > self.tolerance)
 
     def saturating(self) -> list[int]:
@@ -263,22 +301,30 @@ class Player:
         return law
 
     def play(
-        self, plan: Plan, start: np.ndarray
+        self, plan: Plan, start: np.ndarray, load: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The states of the ticks (ticks, 2n) from the start deviation ``start`` (2n,), the
-        torque the law asks at them (ticks, n) and the torque applied (clamped at the limit)."""
+        torque the law asks at them (ticks, n) and the torque applied (clamped at the limit).
+        ``load`` (ticks, n) is an outside torque on the joints (``SlowLoad``): it moves the arm
+        and is in neither the law's torque nor the motor's."""
         command = self.deviation(plan)
-        states = self.held.trajectory(command[:, :, None], start[:, None])[:, :, 0]
+        n = self.kp.shape[0]
+        driven = command
+        if load is not None:
+            driven = command.copy()
+            driven[:, 2 * n:] += load
+        states = self.held.trajectory(driven[:, :, None], start[:, None])[:, :, 0]
         asked = self.torque(states, command)
         if np.all(np.abs(asked) <= self.limit):
             return states, asked, asked
-        return self.clamped(command, start)
+        return self.clamped(command, start, load)
 
     def clamped(
-        self, command: np.ndarray, start: np.ndarray
+        self, command: np.ndarray, start: np.ndarray, load: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The trial tick by tick with the torque clamped at every inner step, as the sim's
-        motor law and an MIT motor's current limit clamp it: (states, asked, applied)."""
+        motor law and an MIT motor's current limit clamp it: (states, asked, applied), with
+        the outside ``load`` (``play``) added after the clamp."""
         if self._substep is None:
             zero = np.zeros_like(self.kp)
             self._substep = substep_matrices(self.arm, zero, zero, self.hold.integration)
@@ -297,14 +343,18 @@ class Player:
             applied[i] = np.clip(tau, -limit, limit)
             if i == ticks - 1:
                 break
+            outside = 0.0 if load is None else load[i]
             if np.all(np.abs(tau) < 0.9 * limit):
+                if load is not None:
+                    c = c.copy()
+                    c[2 * n:] += outside
                 x = held.a[i] @ x + held.b[i] @ c
                 continue
             # Near or at the limit: every inner step with its own clamped torque.
             torque_in = np.zeros(3 * n)
             for _ in range(self.hold.substeps):
                 tau = arm.torque[i] + kp * (c[:n] - x[:n]) + kd * (c[n:2 * n] - x[n:]) + c[2 * n:]
-                torque_in[2 * n:] = np.clip(tau, -limit, limit) - arm.torque[i]
+                torque_in[2 * n:] = np.clip(tau, -limit, limit) - arm.torque[i] + outside
                 x = open_a[i] @ x + open_b[i] @ torque_in
         return states, asked, applied
 
@@ -358,11 +408,14 @@ class Settle:
     chunk by the static-error integrator, until the chunk's tail is within ``settle_deg`` and
     ``settle_velocity``; the hold torque carries over from one trial to the next. What the
     settle leaves is each trial's start state: the start error the law learns from.
+
+    ``elapsed`` is the simulated time the driver's arm has stepped, s: the settle's own ticks,
+    and the trials' (the forecast adds them), which a ``SlowLoad`` is evaluated at.
     """
 
     def __init__(self, config: RunConfig, plant: ArmModel, friction: np.ndarray | None,
                  desired: DesiredPath, hold: DriverHold, model: ArmModel | None = None,
-                 noise: SensorNoise | None = None) -> None:
+                 noise: SensorNoise | None = None, load: SlowLoad | None = None) -> None:
         from runtime.arm.models import full_model, holding_torque, joint_inertia
         from runtime.control.settle import SETTLE_CHUNK_S, SETTLE_MARGIN, trimmed
         from runtime.paths import motion
@@ -385,6 +438,9 @@ class Settle:
         self.trimmed_joints, self.trim_chunks = trimmed(inertia, self.kd)
         self.trim = reset.trim
         self.noise = noise
+        self.load = load
+        self.elapsed = 0.0
+        self.dt = config.period
         self.limit = np.asarray(config.arm.limits.torque, dtype=float)
         n = desired.joints
         # The move from the path's end at rest to its start, as the sequencer plans it.
@@ -419,7 +475,10 @@ class Settle:
             command = np.zeros((self.move.ticks, 3 * n, 1))
             command[:, 2 * n :, 0] = (np.clip(self.bias, -self.limit, self.limit)
                                       - self.move_torque)
+            if self.load is not None:
+                command[:, 2 * n:, 0] += self.load.at(self.elapsed, self.move.ticks, self.dt)
             x = self.move.trajectory(command, ended[:, None])[-1, :, 0]
+            self.elapsed += self.move.ticks * self.dt
         return self._hold(x)
 
     def _hold(self, x: np.ndarray) -> np.ndarray:
@@ -436,6 +495,9 @@ class Settle:
         for _ in range(self.chunks):
             c = np.concatenate([np.zeros(2 * n),
                                 np.clip(self.bias, -self.limit, self.limit) - self.hold_torque])
+            if self.load is not None:  # slow: held over a chunk
+                c[2 * n:] += self.load.at(self.elapsed, 1, self.dt)[0]
+            self.elapsed += self.chunk * self.dt
             states = []
             for _ in range(self.chunk):
                 x = self.a @ x + self.b @ c
@@ -496,7 +558,11 @@ def forecast(
             break
         plan.clamp_feedforward(limit)  # as the sequencer plays it
         start = settle.first() if trial == 0 else settle.after(ended)
-        states, asked, applied = player.play(plan, start)
+        load = None
+        if settle.load is not None:
+            load = settle.load.at(settle.elapsed, desired.ticks, settle.dt)
+        settle.elapsed += desired.ticks * settle.dt
+        states, asked, applied = player.play(plan, start, load)
         ended = states[-1]
         read = held.read(states)
         record = Record.allocate(plan, desired)
@@ -520,6 +586,7 @@ def forecast(
         if plan is not None:
             last = plan
     return Forecast(predicted, config.learning.tolerance, limit, last, noisy=noise is not None,
+                    loaded=settle.load is not None,
                     seconds=time.perf_counter() - started)
 
 
@@ -554,7 +621,8 @@ def check_arm(
     trials = min(FORECAST_TRIALS, config.learning.max_trials)
     n = desired.joints
     noise = sensor_noise(config)
-    settle = Settle(config, plant_model, friction, desired, hold, model, noise)
+    settle = Settle(config, plant_model, friction, desired, hold, model, noise,
+                    slow_load(config))
     predicted = forecast(config, learner, guards(), arm, hold, settle, trials, noise)
     names = list(config.arm.joints)
     report: dict[str, Any] = {
@@ -645,6 +713,8 @@ def _forecast_summary(predicted: Forecast, config: RunConfig, names: list[str]) 
         "rate": predicted.rate(),
         "growing": predicted.growing(),
         "levelled": predicted.levelled(),
+        "driven_by": [what for what, on in (("sensor noise", predicted.noisy),
+                                            ("slow load", predicted.loaded)) if on],
         "floor": floor if math.isfinite(floor) else None,
         "floor_trial": None if where is None else where[0],
         "floor_joint": None if where is None else names[where[1]],
@@ -681,7 +751,10 @@ def format_arm_check(report: dict, tolerance_deg: float) -> list[str]:
                      f"{len(f['trials'])} trials")
     if f.get("levelled"):
         recent = np.degrees(f["worst_error"][-2 * TREND_TRIALS:])
-        lines.append(f"    through the sensor's noise the error levels off over the tolerance: "
+        driven = " and ".join({"sensor noise": "through the sensor's noise",
+                               "slow load": "under the slow load"}[what]
+                              for what in f["driven_by"])
+        lines.append(f"    {driven} the error levels off over the tolerance: "
                      f"{recent.min():.3g}-{recent.max():.3g} deg over the last "
                      f"{recent.size} trials")
     if f["growing"] is not None:

@@ -131,6 +131,7 @@ def tune_learning(
         Settle,
         forecast,
         sensor_noise,
+        slow_load,
     )
     from runtime.learning.convergence import driver_hold, linear_arm
     from runtime.learning.guard import make_guard
@@ -143,7 +144,8 @@ def tune_learning(
     trials = min(FORECAST_TRIALS, config.learning.max_trials)
     # One settle, with the noise at its seed, copied for each variant: every variant's trials
     # start from the same settle and read through the same noise draws as far as they go alike.
-    template = Settle(config, plant_model, friction, desired, hold, model, sensor_noise(config))
+    template = Settle(config, plant_model, friction, desired, hold, model, sensor_noise(config),
+                      slow_load(config))
     names = list(config.arm.joints)
     configured_s = np.asarray(learner.s, dtype=float)
     hz_tried = cutoffs(learner.filter_hz)

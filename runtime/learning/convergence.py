@@ -205,6 +205,9 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
             extras.append("Coulomb friction left out")
         if sim.noise_rad > 0:
             extras.append(f"sensor noise {sim.noise_rad:g} rad in the predicted trials")
+        if any(sim.disturbance):
+            extras.append(f"a slow load of up to {max(sim.disturbance):g} N m over "
+                          f"{sim.disturbance_period_s:g} s of simulated time")
         detail = "; ".join([urdf, *extras])
         return UrdfArm(plant_config), np.asarray(sim.friction, dtype=float), f"{what} ({detail})"
     from runtime.arm.models import full_model

@@ -19,6 +19,7 @@ from runtime.control.prediction import (
     rate_to_tolerance,
     sensor_noise,
     slow_growth,
+    slow_load,
 )
 from runtime.learning import make_learner
 from runtime.learning.convergence import Spectrum, driver_hold, held_arm, linear_arm, plant_for
@@ -187,6 +188,39 @@ def test_the_predicted_trials_read_the_noise_the_sim_reads():
     assert math.degrees(quiet["forecast"]["floor"]) < 0.005
     assert 0.02 < math.degrees(noisy["forecast"]["floor"]) < 0.08
     assert noisy["verdict"] == "converges"  # within its 1 degree tolerance for all that
+
+
+def test_the_check_reads_the_sims_slow_load_as_the_sim_applies_it():
+    config = load_config("default")
+    assert slow_load(config) is None
+    loaded = slow_load(config.replace(**{"driver.sim.disturbance": [3.0, 1.0],
+                                         "driver.sim.disturbance_period_s": 8.0}))
+    assert loaded is not None
+    # A sin(2 pi t / T) per joint, from the simulated time given, one value per tick
+    load = loaded.at(1.0, 6001, 1e-3)
+    assert load.shape == (6001, 2)
+    assert load[0] == pytest.approx([3.0 * math.sin(math.pi / 4), math.sin(math.pi / 4)])
+    assert load[1000] == pytest.approx([3.0, 1.0])  # t = 2 s, a quarter period
+    assert load[5000] == pytest.approx([-3.0, -1.0])  # t = 6 s
+    # where the sim's arm is the driver's: its motors emulated in front of it, not real ones
+    motors = {"driver.name": "mit-can", "driver.sim.disturbance": [3.0, 1.0]}
+    assert slow_load(config.replace(**motors)) is not None
+    assert slow_load(config.replace(**motors, **{"driver.mit_can.emulator": False})) is None
+
+
+def test_a_slow_load_keeps_the_predicted_error_out_of_the_tolerance():
+    """Without the load the default arm is within 0.1 degree after an update; under 5 N m on
+    the shoulder over 20 s of simulated time each trial meets a load one trial's change away
+    from the one it learned, and the check says the error levels off over the tolerance."""
+    config = load_config("default").replace(**{"learning.tolerance_deg": 0.1})
+    quiet = predict(config)
+    loaded = predict(config.replace(**{"driver.sim.disturbance": [5.0, 2.0],
+                                       "driver.sim.disturbance_period_s": 20.0}))
+    assert quiet["verdict"] == "converges" and "load" not in quiet["plant"]
+    assert "a slow load of up to 5 N m over 20 s of simulated time" in loaded["plant"]
+    assert loaded["verdict"] == "exceeds-tolerance"
+    assert loaded["forecast"]["levelled"] and loaded["forecast"]["driven_by"] == ["slow load"]
+    assert min(loaded["forecast"]["worst_error"][1:]) > math.radians(0.2)
 
 
 def _spectrum(rho: float) -> Spectrum:

@@ -107,3 +107,30 @@ def test_the_check_predicts_the_run(malc, tmp_path, case):
     reached = np.flatnonzero(worst <= tolerance)
     if forecast["to_tolerance"] is not None and reached.size:
         assert abs(forecast["to_tolerance"] - reached[0]) <= max(2, math.ceil(0.2 * reached[0]))
+
+
+SLOW_LOAD = {"driver.sim.disturbance": [5.0, 2.0], "driver.sim.disturbance_period_s": 20.0,
+             "learning.tolerance_deg": 0.1}
+"""A load that turns in 20 s of simulated time: about seven trials of the default arm."""
+
+
+def test_the_check_follows_a_slow_load_trial_by_trial(malc, tmp_path):
+    """The sim's slow load is a torque of the simulated time, which runs through the trials,
+    the reset moves and the settles alike: the check keeps the same clock, so its trials meet
+    the load the run's meet, and its error per trial is the run's (measured: 3.143 against
+    3.155 degrees at trial 0, 0.497 against 0.516 at trial 12)."""
+    path = tmp_path / "load.toml"
+    path.write_text(load_config("default").replace(**SLOW_LOAD).to_toml())
+    checked = malc("check", str(path), "--json")
+    assert checked.returncode == 1, checked.stderr
+    predicted = np.array(json.loads(checked.stdout)["prediction"]["forecast"]["worst_error"])
+    trials = 15
+    ran = malc("run", str(path), "--fast", "--forever", "--trials", str(trials), "--json",
+               "--no-status", "--logs", str(tmp_path / "logs"))
+    assert ran.returncode in (0, 1), ran.stderr
+    worst = np.array([max(json.loads(line)["max_error"]) for line in ran.stdout.splitlines()
+                      if '"max_error"' in line])
+    assert worst.size == trials
+    assert np.degrees(worst[1:]).min() > 0.2  # the load keeps the run out of its tolerance
+    assert predicted[:trials] == pytest.approx(worst, rel=0.1), (
+        np.degrees(predicted[:trials]).round(3).tolist(), np.degrees(worst).round(3).tolist())
