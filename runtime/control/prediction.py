@@ -194,11 +194,19 @@ class Forecast:
 
     def growing(self) -> float | None:
         """The worst error's growth per trial (``trend``), if it is growing outside the
-        tolerance (``GROWING``), else None."""
+        tolerance (``GROWING``), else None. Read through noise or under a slow load, a fitted
+        trend over a scatter is no growth unless the last ``TREND_TRIALS`` trials are all over
+        the ``TREND_TRIALS`` before them (a scatter of 0.12-0.79 degrees fits x1.06 per trial
+        by chance)."""
         growth = self.trend()
-        if growth is None or self.worst()[-1] <= self.tolerance:
+        worst = self.worst()
+        if growth is None or worst[-1] <= self.tolerance or growth <= GROWING:
             return None
-        return growth if growth > GROWING else None
+        if self.noisy or self.loaded:
+            last, before = worst[-TREND_TRIALS:], worst[-2 * TREND_TRIALS:-TREND_TRIALS]
+            if last.min() <= before.max():
+                return None
+        return growth
 
     def levelled(self) -> bool:
         """Read through noise or under a slow load (what changes from trial to trial), outside

@@ -10,6 +10,7 @@ import pytest
 
 from runtime.config import load_config
 from runtime.control.prediction import (
+    GROWING,
     Forecast,
     Player,
     PredictedTrial,
@@ -165,6 +166,27 @@ def test_through_noise_an_error_levelled_over_the_tolerance_is_not_a_slow_conver
     assert falling.trend() is not None and falling.trend() < 0.9
     assert not falling.levelled()
     assert overall_verdict(falling, _spectrum(0.6)) == "converges-slowly"
+
+
+def test_through_noise_a_scatter_whose_fit_rises_is_levelled_and_a_climb_still_grows():
+    """The Panda's first leg with a payload and noise, as its check predicted it (degrees
+    over 0.1): the fitted trend of the last ten trials is x1.06, but their two halves
+    overlap; the run scatters, bounded, as the check then says. Trials that climb out of
+    the last five's range still grow, noise or not."""
+    scatter = [0.885, 0.237, 0.468, 0.512, 0.236, 0.281, 0.215, 0.329, 0.204, 0.128,
+               0.123, 0.2, 0.15, 0.3, 0.18, 0.35, 0.25, 0.5, 0.3, 0.794]
+    predicted = _forecast(scatter, tolerance=0.1)
+    predicted.noisy = True
+    assert predicted.trend() > GROWING  # the fit alone would call it growing
+    assert predicted.growing() is None and predicted.levelled()
+    assert overall_verdict(predicted, _spectrum(0.6)) == "exceeds-tolerance"
+    quiet = _forecast(scatter, tolerance=0.1)
+    assert quiet.growing() == pytest.approx(quiet.trend())  # without noise a trend is a trend
+    climbing = _forecast([0.9, 0.3, 0.2, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8],
+                         tolerance=0.1)
+    climbing.loaded = True
+    assert climbing.growing() is not None
+    assert overall_verdict(climbing, _spectrum(0.6)) == "diverges"
 
 
 def test_the_check_reads_the_sims_noise_and_its_seed():
