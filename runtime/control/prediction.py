@@ -810,8 +810,14 @@ def _floor_lines(f: dict, tolerance_deg: float) -> list[str]:
              f"{f['settle_velocity']:g} rad/s)")
     if degrees <= tolerance_deg:
         return [f"    {start}: the error settles at up to {degrees:.3g} deg"]
-    return [f"    OVER the tolerance again: up to {degrees:.3g} deg on {f['floor_joint']} "
-            f"(trial {f['floor_trial']}); {start}, and the law amplifies that start error"]
+    over = (f"    OVER the tolerance again: up to {degrees:.3g} deg on {f['floor_joint']} "
+            f"(trial {f['floor_trial']}); ")
+    driven = f.get("driven_by") or []
+    if driven:  # what changes from trial to trial, which a law learning the last trial leaves
+        what = " and ".join({"sensor noise": "reads other noise",
+                             "slow load": "meets another load"}[d] for d in driven)
+        return [over + f"each trial {what} than the last one, which the law learned"]
+    return [over + f"{start}, and the law amplifies that start error"]
 
 
 def _event_lines(trials: list[dict], indent: str) -> list[str]:

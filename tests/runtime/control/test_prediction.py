@@ -15,6 +15,7 @@ from runtime.control.prediction import (
     Player,
     PredictedTrial,
     check_arm,
+    format_arm_check,
     measured_rate,
     overall_verdict,
     rate_to_tolerance,
@@ -243,6 +244,14 @@ def test_a_slow_load_keeps_the_predicted_error_out_of_the_tolerance():
     assert loaded["verdict"] == "exceeds-tolerance"
     assert loaded["forecast"]["levelled"] and loaded["forecast"]["driven_by"] == ["slow load"]
     assert min(loaded["forecast"]["worst_error"][1:]) > math.radians(0.2)
+    # within a coarser tolerance once, then out of it: the load, not the settle, is said
+    coarse = predict(config.replace(**{"learning.tolerance_deg": 0.3,
+                                       "driver.sim.disturbance": [5.0, 2.0],
+                                       "driver.sim.disturbance_period_s": 20.0}))
+    lines = "\n".join(format_arm_check(coarse, 0.3))
+    assert "OVER the tolerance again" in lines
+    assert "each trial meets another load than the last one, which the law learned" in lines
+    assert "amplifies that start error" not in lines
 
 
 def _spectrum(rho: float) -> Spectrum:
