@@ -48,6 +48,7 @@ from runtime.trial import Plan, Record
 
 if TYPE_CHECKING:
     from drivers.base import DriverCapabilities
+    from drivers.sim.config import SimConfig
     from runtime.arm.models import ArmModel
     from runtime.config import RunConfig
     from runtime.learning import Learner
@@ -96,17 +97,22 @@ class SensorNoise:
         return drawn
 
 
-def sensor_noise(config: RunConfig) -> SensorNoise | None:
-    """The noise the driver's arm reads its positions with, or None: the simulated arm's
-    ``[driver.sim]`` noise, for the sim driver and for the motors emulated in front of it."""
+def simulated_arm(config: RunConfig) -> SimConfig | None:
+    """The ``[driver.sim]`` settings of the arm the driver moves, or None for real hardware:
+    the sim driver's, and those of the arm behind motors emulated in front of it."""
     from runtime.learning.convergence import emulates_sim
 
     if not (config.driver.name == "sim" or emulates_sim(config)):
         return None
     from drivers.sim.config import SimConfig
 
-    sim = config.driver.table_settings("sim", SimConfig)
-    if sim.noise_rad <= 0:
+    return config.driver.table_settings("sim", SimConfig)
+
+
+def sensor_noise(config: RunConfig) -> SensorNoise | None:
+    """The noise the driver's arm reads its positions with (``simulated_arm``), or None."""
+    sim = simulated_arm(config)
+    if sim is None or sim.noise_rad <= 0:
         return None
     return SensorNoise(float(sim.noise_rad), np.random.default_rng(sim.noise_seed))
 
@@ -131,15 +137,10 @@ class SlowLoad:
 
 
 def slow_load(config: RunConfig) -> SlowLoad | None:
-    """The slow load on the driver's arm, or None: the simulated arm's ``[driver.sim]
-    disturbance``, for the sim driver and for the motors emulated in front of it."""
-    from runtime.learning.convergence import emulates_sim
-
-    if not (config.driver.name == "sim" or emulates_sim(config)):
+    """The slow load on the driver's arm (``simulated_arm``'s ``disturbance``), or None."""
+    sim = simulated_arm(config)
+    if sim is None:
         return None
-    from drivers.sim.config import SimConfig
-
-    sim = config.driver.table_settings("sim", SimConfig)
     amplitude = np.asarray(sim.disturbance, dtype=float)
     if not np.any(amplitude):
         return None
