@@ -10,8 +10,8 @@ the motion (the Panda's sixth joint then levels at 0.2 degrees), so the best pai
 own, and the check's prediction (``runtime.control.prediction``) is what can find it before
 anything moves.
 
-``tune_learning`` plays the same predicted run (the same plant, hold, settle and sensor noise,
-drawn from the same seed, with the run's own guard) for each pair of a fraction of the configured
+``tune_learning`` plays the same predicted run (the same plant, hold, settle, slow load and
+sensor noise, drawn from the same seed, with the run's own guard) for each pair of a fraction of the configured
 ``learning.s`` (``GAIN_FACTORS``; the mac law only: the other laws have no S) and a
 ``learning.filter_hz`` (``cutoffs``), and ranks them by what a user asks of a run: to stay
 within the tolerance, soonest; else the lowest level over the last trials. The figures are
