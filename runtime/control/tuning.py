@@ -11,9 +11,9 @@ own, and the check's prediction (``runtime.control.prediction``) is what can fin
 anything moves.
 
 ``tune_learning`` plays the same predicted run (the same plant, hold, settle, slow load and
-sensor noise, drawn from the same seed, with the run's own guard) for each pair of a fraction of the configured
-``learning.s`` (``GAIN_FACTORS``; the mac law only: the other laws have no S) and a
-``learning.filter_hz`` (``cutoffs``), and ranks them by what a user asks of a run: to stay
+sensor noise, drawn from the same seed, with the run's own guard) for each pair of a fraction
+of the configured ``learning.s`` (``GAIN_FACTORS``; the mac law only: the other laws have no
+S) and a ``learning.filter_hz`` (``cutoffs``), and ranks them by what a user asks of a run: to stay
 within the tolerance, soonest; else the lowest level over the last trials. The figures are
 predictions, as good as the check's plant (``runtime/learning/CHECK.md``, "Tuning").
 """
@@ -149,10 +149,11 @@ def tune_learning(
     names = list(config.arm.joints)
     configured_s = np.asarray(learner.s, dtype=float)
     hz_tried = cutoffs(learner.filter_hz)
+    has_s = learner.law == "mac"
     variants = [
-        Variant(factor, [float(x) for x in configured_s * factor], float(hz),
+        Variant(factor, [float(x) for x in configured_s * factor] if has_s else [], float(hz),
                 configured=factor == 1.0 and hz == hz_tried[0])
-        for factor in (GAIN_FACTORS if learner.law == "mac" else (1.0,))
+        for factor in (GAIN_FACTORS if has_s else (1.0,))
         for hz in hz_tried
     ]
     for number, variant in enumerate(variants, 1):
@@ -164,7 +165,7 @@ def tune_learning(
         except ConfigError as refused:
             variant.refused = str(refused).split(": ", 1)[-1]
         else:
-            gains = np.asarray(variant.s)
+            gains = np.asarray(variant.s) if has_s else learner.s
             gains.setflags(write=False)
             tried = dataclasses.replace(learner, s=gains, filter_hz=variant.filter_hz)
             settle = copy.deepcopy(template)
@@ -221,9 +222,11 @@ def _better(best: Variant, configured: Variant) -> bool:
 
 
 def _pair(v: Variant) -> str:
-    s = f"S x{_fraction(v.gain_factor)} ({_gains(v.s)})"
+    """The pair in a line's words; a law without S (``s`` empty) by its cut-off alone."""
     hz = f"{v.filter_hz:.3g} Hz" if v.filter_hz > 0 else "no Q-filter"
-    return f"{s}, {hz}"
+    if not v.s:
+        return hz
+    return f"S x{_fraction(v.gain_factor)} ({_gains(v.s)}), {hz}"
 
 
 def _fraction(factor: float) -> str:
@@ -243,7 +246,8 @@ def _level(v: Variant) -> str:
     assert v.level is not None and v.low is not None
     text = f"{math.degrees(v.low):.3g}-{math.degrees(v.level):.3g} deg"
     if v.within:
-        text += f", within the tolerance after {v.to_tolerance} updates"
+        text += (f", within the tolerance after {v.to_tolerance} "
+                 f"update{'s' if v.to_tolerance != 1 else ''}")
     if v.events:
         text += f"; the guard stepped in {v.events} time{'s' if v.events != 1 else ''}"
     return text

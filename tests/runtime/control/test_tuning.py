@@ -87,6 +87,17 @@ def test_tune_tries_every_pair_and_says_which_cutoffs_the_trial_is_too_short_for
     assert len(progress) == 12 and progress[0].startswith("malc check: tuning 1/12: S x1 (0.95)")
 
 
+def test_a_law_without_s_is_tuned_by_its_cutoff_alone(malc, tmp_path):
+    path = tmp_path / "norm-optimal.toml"
+    path.write_text(load_config("default").replace(**{"learning.law": "norm-optimal"}).to_toml())
+    checked = malc("check", str(path), "--tune")
+    assert checked.returncode == 0, checked.stderr
+    rows = [line.strip() for line in checked.stdout.splitlines() if " deg" in line
+            and line.strip().split(" ")[0].replace(".", "").isdigit() and " Hz " in line]
+    assert [row.split(" ")[0] for row in rows] == ["30", "15", "10", "5"]
+    assert "S x" not in checked.stdout and "      s = " not in checked.stdout
+
+
 def test_tune_needs_the_prediction_and_an_arm(malc):
     for args in (["default", "--tune", "--limits"], ["paper-example-1", "--tune"]):
         refused = malc("check", *args)
