@@ -111,7 +111,8 @@ def test_the_check_predicts_the_run(malc, tmp_path, case):
 
 SLOW_LOAD = {"driver.sim.disturbance": [5.0, 2.0], "driver.sim.disturbance_period_s": 20.0,
              "learning.tolerance_deg": 0.1}
-"""A load that turns in 20 s of simulated time: about seven trials of the default arm."""
+"""A load that turns in 20 s of simulated time: about five trials of the default arm (3.8 s of
+the sim's time each: 1 s of motion, the reset move and the settle)."""
 
 
 def test_the_check_follows_a_slow_load_trial_by_trial(malc, tmp_path):
