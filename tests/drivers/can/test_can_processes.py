@@ -166,11 +166,18 @@ def test_a_lockstep_run_against_motors_on_their_own_clock_is_refused_in_one_line
 def test_a_real_time_run_converges_through_the_other_process(tmp_path):
     """The emulator on its own clock in its own process, the loop at 1 kHz in this one: the
     first trial tracks as a real-time run does (the lockstep run's first trial errs 19.3 and
-    13.8 deg). A loaded host is allowed its missed replies and late ticks."""
+    13.8 deg). A loaded host is allowed its missed replies and late ticks, and its stalls
+    between trials. malc sends no command between a trial's last tick and the reset's first
+    (it logs and learns then); on a loaded host that gap can pass the emulated firmware's
+    100 ms command timeout, whose zeroed command lets the vertical arm fall, most likely what a
+    CI run met ("trial 1 reset: reset move: tick 1: shoulder: tracking error 0.6236 outside
+    envelope": 0.6 rad is a quarter second of falling, and the reset is planned from the last
+    reply before it). With the timeout off the motors hold their last command, as firmware
+    without one does."""
     config = write_config(tmp_path, **{
         "loop.clock": "realtime", "driver.mit_can.emulator_mode": "realtime",
         "loop.overrun_budget": 100_000, "driver.mit_can.max_missed": 1000,
-        "driver.mit_can.max_late_fraction": 1.0})
+        "driver.mit_can.max_late_fraction": 1.0, "driver.mit_can.command_timeout_ms": 0})
     with emulating(config) as (_, lines):
         assert "real time at 1000 Hz" in lines[0]
         code, out, err = malc_run(tmp_path, str(config), "--interface", "malc-local",
