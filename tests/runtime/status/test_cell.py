@@ -140,8 +140,11 @@ def test_twenty_arms_through_a_router_a_late_monitor_a_kill_and_a_router_restart
                 wait_for(lambda: [r["connected"] for r in picture.router_rows()] == [True])
                 assert shown(picture, False) == {"real0"}
                 wait_for(lambda: len(router_states(out)) == 3, timeout=5)  # its next redraw
-    lines = printed(out)
-    assert router_states(out) == [(endpoint, True), (endpoint, False), (endpoint, True)]
+                # What it printed while the router was up: leaving these blocks stops the
+                # router before the monitor, which may print that loss too (a CI run did).
+                lines = printed(out)
+    assert [(line["router"], line["connected"]) for line in lines if "router" in line] == [
+        (endpoint, True), (endpoint, False), (endpoint, True)]
     arm_lines = [line for line in lines if "arm" in line]
     assert {line["arm"] for line in arm_lines if line["alive"] is False} == {"real0"}
     assert {line["arm"] for line in arm_lines if line["alive"] is None} == set(
