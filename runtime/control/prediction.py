@@ -541,11 +541,12 @@ def forecast(
     hold: DriverHold,
     settle: Settle,
     trials: int = FORECAST_TRIALS,
-    noise: SensorNoise | None = None,
 ) -> Forecast:
     """The run's first ``trials`` trials on ``arm``, each from the start ``settle`` leaves,
-    planned by ``guard`` around ``learner``, the positions read through ``noise`` if given.
-    ``guard`` is consumed (its watch sees the predicted trials): pass a fresh one."""
+    planned by ``guard`` around ``learner``; the positions read through the settle's sensor
+    noise and the arm under its slow load, if it has them (the settle and the trials meet the
+    same ones, as on the arm). ``guard`` is consumed (its watch sees the predicted trials):
+    pass a fresh one."""
     started = time.perf_counter()
     desired = learner.desired
     limit = np.asarray(config.arm.limits.torque, dtype=float)
@@ -576,8 +577,8 @@ def forecast(
         read = held.read(states)
         record = Record.allocate(plan, desired)
         record.q[:] = desired.q + read[:, :n]
-        if noise is not None:
-            record.q += noise.draw(record.q.shape)
+        if settle.noise is not None:
+            record.q += settle.noise.draw(record.q.shape)
         record.qd[:] = desired.qd + read[:, n:]
         record.tau[:] = held.read(applied)
         record.progress[0] = desired.ticks
@@ -594,8 +595,8 @@ def forecast(
         plan, source = decision.plan, decision.source
         if plan is not None:
             last = plan
-    return Forecast(predicted, config.learning.tolerance, limit, last, noisy=noise is not None,
-                    loaded=settle.load is not None,
+    return Forecast(predicted, config.learning.tolerance, limit, last,
+                    noisy=settle.noise is not None, loaded=settle.load is not None,
                     seconds=time.perf_counter() - started)
 
 
@@ -629,10 +630,9 @@ def check_arm(
     arm = linear_arm(plant_model, desired, friction)
     trials = min(FORECAST_TRIALS, config.learning.max_trials)
     n = desired.joints
-    noise = sensor_noise(config)
-    settle = Settle(config, plant_model, friction, desired, hold, model, noise,
+    settle = Settle(config, plant_model, friction, desired, hold, model, sensor_noise(config),
                     slow_load(config))
-    predicted = forecast(config, learner, guards(), arm, hold, settle, trials, noise)
+    predicted = forecast(config, learner, guards(), arm, hold, settle, trials)
     names = list(config.arm.joints)
     report: dict[str, Any] = {
         "law": learner.law,

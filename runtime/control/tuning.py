@@ -170,8 +170,8 @@ def tune_learning(
             tried = dataclasses.replace(learner, s=gains, filter_hz=variant.filter_hz)
             settle = copy.deepcopy(template)
             guard = make_guard(config, tried, desired, names)
-            _judge(variant, forecast(config, tried, guard, arm, hold, settle, trials,
-                                     settle.noise), config.learning.tolerance)
+            _judge(variant, forecast(config, tried, guard, arm, hold, settle, trials),
+                   config.learning.tolerance)
         variant.seconds = time.perf_counter() - begun
         if progress is not None:
             progress(f"tuning {number}/{len(variants)}: {_pair(variant)}: {_level(variant)} "

@@ -176,8 +176,9 @@ def plant_for(config: RunConfig) -> tuple[ArmModel, np.ndarray | None, str]:
     motors or drives, the simulated arm of ``[driver.sim]`` as PyBullet builds it: its URDF (the
     packaged one with Table I's true values), its payload on its payload link, its viscous
     friction, gravity as the arm's plane puts it. Coulomb friction is not linear and is left
-    out (``runtime/learning/CHECK.md``); the sensor's noise is drawn in the predicted trials
-    (``runtime.control.prediction.SensorNoise``), not here. For any other driver, the
+    out (``runtime/learning/CHECK.md``); the sensor's noise and the slow load change from trial
+    to trial and are applied in the predicted trials (``runtime.control.prediction``'s
+    ``SensorNoise`` and ``SlowLoad``), not here. For any other driver, the
     configured model with every term (``runtime.arm.models.full_model``).
     """
     emulated = emulates_sim(config)
